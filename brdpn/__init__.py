@@ -1,0 +1,1 @@
+"""brdpn package."""
