@@ -1,0 +1,435 @@
+"""The planner as the service and the robot cell see it: requests, goals, results, entry points.
+
+Everything here is a frozen value built from plain Python numbers, tuples and numpy
+arrays (no torch), so the service can map it onto its wire schema field by field. The two
+entry points are:
+
+    plan(model, state, req)     -> PlanResult   # mode "task", "explore" or "auto"
+    explore(model, state, req)  -> PlanResult   # same request, mode forced to "explore"
+
+Units are SI in the table frame (metres, seconds, radians; x, y on the table top, z up).
+Object indices refer to the objects of the belief state (0..N-1; the pusher is not an
+object). Bad input raises `PlanRequestError` (a `ValueError`) whose message starts with the
+offending field's dotted name, e.g. ``goal.targets[0].index: ...``; nothing is planned then.
+
+Shapes (dims legend in docs/ARCHITECTURE.md): D arm joints (6), N objects, S trajectory
+samples, M pusher path samples, T model frames, H hypotheses, C joint classes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from brdpn.api import BRDPN, BeliefState
+
+    from planner.timing import JointTrajectory
+
+__all__ = [
+    "Alternative",
+    "Goal",
+    "GroupTarget",
+    "LimitsApplied",
+    "ObjectTarget",
+    "Phase",
+    "PlanMode",
+    "PlanRequest",
+    "PlanRequestError",
+    "PlanResult",
+    "PlanStatus",
+    "PushSpec",
+    "Region",
+    "explore",
+    "plan",
+    "validate_request",
+]
+
+
+class PlanMode(str, Enum):
+    """What a plan optimises. ``AUTO`` is a request-only value: a result says which one it used."""
+
+    TASK = "task"
+    EXPLORE = "explore"
+    AUTO = "auto"
+
+
+class PlanStatus(str, Enum):
+    """Outcome code of a plan (after MoveIt's error codes)."""
+
+    SUCCESS = "success"
+    GOAL_ALREADY_MET = "goal_already_met"  # predicted and current state already meet the goal
+    NO_REACHABLE_CANDIDATE = "no_reachable_candidate"  # every candidate failed IK/limits/timing
+    TIMED_OUT = "timed_out"  # the budget ran out before any candidate was scored and verified
+    INVALID_GOAL = "invalid_goal"  # used by the service when plan() raises for a goal field
+    INVALID_REQUEST = "invalid_request"  # ... for any other request field
+    PLANNING_FAILED = "planning_failed"  # anything else (model error, NaN predictions)
+
+
+class PlanRequestError(ValueError):
+    """A request or goal field is invalid; ``field`` is its dotted name, ``status`` its code."""
+
+    def __init__(self, field_name: str, message: str) -> None:
+        super().__init__(f"{field_name}: {message}")
+        self.field = field_name
+        self.status = (
+            PlanStatus.INVALID_GOAL if field_name.startswith("goal") else PlanStatus.INVALID_REQUEST
+        )
+
+
+# --------------------------------------------------------------------------- goals
+
+
+@dataclass(frozen=True)
+class Region:
+    """An axis-aligned box on the table: ``lo <= (x, y) <= hi`` (metres, table frame)."""
+
+    lo: tuple[float, float]
+    hi: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class ObjectTarget:
+    """Bring object ``index`` to ``position`` (x, y), within ``tolerance`` metres of it."""
+
+    index: int
+    position: tuple[float, float]
+    tolerance: float = 0.03
+
+
+@dataclass(frozen=True)
+class GroupTarget:
+    """Bring every object of ``indices`` inside ``region`` (their centres)."""
+
+    indices: tuple[int, ...]
+    region: Region
+
+
+@dataclass(frozen=True)
+class Goal:
+    """What the task should achieve; every part is optional but a task needs a target.
+
+    Attributes:
+        targets: per-object target positions with tolerances.
+        groups: target regions for groups of objects.
+        keep_out: regions no object centre and no pusher sample may enter.
+        still: objects that must not move (more than ``still_tolerance`` metres).
+        still_tolerance: allowed displacement of a ``still`` object, metres.
+    """
+
+    targets: tuple[ObjectTarget, ...] = ()
+    groups: tuple[GroupTarget, ...] = ()
+    keep_out: tuple[Region, ...] = ()
+    still: tuple[int, ...] = ()
+    still_tolerance: float = 0.01
+
+    @property
+    def has_target(self) -> bool:
+        """True when the goal asks for some object to end somewhere."""
+        return bool(self.targets or self.groups)
+
+    def relevant_objects(self) -> tuple[int, ...]:
+        """Objects a task cost looks at (targets, groups, still objects), sorted, unique."""
+        idx = {t.index for t in self.targets} | set(self.still)
+        for g in self.groups:
+            idx |= set(g.indices)
+        return tuple(sorted(idx))
+
+
+# --------------------------------------------------------------------------- request
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """One planning query.
+
+    Attributes:
+        q_start: (D,) current joint positions of the arm, radians (at rest); the returned
+            trajectory starts here.
+        goal: what the task should achieve; required for mode "task" and "auto", optional
+            for "explore" (there it focuses the exploration on the goal's objects).
+        mode: "task", "explore" or "auto" (explore while the uncertainty that matters for
+            the goal is high, else the task).
+        time_budget_s: wall-clock budget for the search; None for no time limit.
+        sample_budget: number of candidate pushes to score; None for no sample limit. At
+            least one of the two budgets must be set; the search stops at the first reached.
+        seed: seeds every random choice; the same request on the same model and belief
+            gives the same plan when the sample budget (not the time budget) binds.
+        n_hypotheses: joint hypotheses sampled from the belief to score candidates (H).
+        n_pushes: length of the planned push sequence (the first is returned in full; the
+            caller executes it, observes and plans again).
+        n_alternatives: ranked alternatives returned besides the best push.
+        risk_aversion: weight of the cost's spread across hypotheses (score = mean + w std).
+        speed: pushing speed along the path, m/s.
+        warm_start: push parameters of an earlier plan (``PushSpec.params`` rows) to seed
+            the search with, e.g. the remaining pushes of the previous sequence.
+    """
+
+    q_start: tuple[float, ...]
+    goal: Goal | None = None
+    mode: PlanMode = PlanMode.AUTO
+    time_budget_s: float | None = 2.0
+    sample_budget: int | None = None
+    seed: int = 0
+    n_hypotheses: int = 8
+    n_pushes: int = 1
+    n_alternatives: int = 3
+    risk_aversion: float = 0.5
+    speed: float = 0.15
+    warm_start: tuple[tuple[float, ...], ...] = ()
+
+
+# --------------------------------------------------------------------------- result
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One phase of the returned joint trajectory: samples ``i0 <= i < i1``, times t0..t1 s."""
+
+    name: str  # "approach" | "contact" | "retreat"
+    t0: float
+    t1: float
+    i0: int
+    i1: int
+
+
+@dataclass(frozen=True)
+class LimitsApplied:
+    """The limits the trajectory respects (joint: (D,) arrays; Cartesian push: scalars)."""
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    qd_max: np.ndarray
+    qdd_max: np.ndarray
+    qddd_max: np.ndarray
+    push_speed: float  # m/s along the path
+    push_accel: float  # m/s^2
+    push_jerk: float  # m/s^3
+
+
+@dataclass(frozen=True)
+class PushSpec:
+    """One parametrised push and its contact path.
+
+    Attributes:
+        params: the optimiser's vector (x0, y0, heading, length, via offsets...).
+        path_xy: (M, 2) pusher contact path at table height (start: pre-contact point).
+        speed: pushing speed, m/s.
+    """
+
+    params: tuple[float, ...]
+    path_xy: np.ndarray
+    speed: float
+
+
+@dataclass(frozen=True)
+class Alternative:
+    """A ranked alternative push (rank 0 is the returned plan's first push)."""
+
+    push: PushSpec
+    score: float  # what the optimiser minimised (lower is better)
+    expected_cost: float
+    cost_std: float
+    info_gain: float  # nats
+    reachable: bool  # passed IK, joint limits and timing
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """What a robot controller needs to run the first push of a plan, and why it was chosen.
+
+    Attributes:
+        status, message: outcome code and a human-readable line.
+        mode: the mode the plan is in ("task" or "explore"); ``mode_reason`` says why.
+        joint_names: (D,) arm joint names, base to wrist 3.
+        q_start: (D,) the start state used.
+        trajectory: the time-stamped joint trajectory at a fixed step (t (S,), q, qd, qdd
+            (S, D), dt), from q_start through approach, contact, retreat; None on failure.
+        phases: approach / contact / retreat markers into ``trajectory``.
+        pusher_xyz: (S, 3) pusher tip along ``trajectory``, in ``frame``.
+        frame: the frame of every Cartesian quantity ("table").
+        push: the first push (its contact path at table height and speed).
+        sequence: every planned push, first included (later ones are re-planned anyway).
+        limits: the limits applied.
+        pred_t: (T+1,) times of the predicted frames from contact start, s.
+        pred_hand: (T+1, 2) pusher positions fed to the model.
+        pred_mean, pred_std: (T+1, N, 2) predicted object positions (frame 0: now) and
+            their spread across the belief's hypotheses.
+        expected_cost, cost_std: task cost under the belief and its spread (0 in pure
+            exploration without a goal).
+        info_gain: expected information about the joints from this push, nats.
+        goal_probability: share of the hypotheses' weight under which the goal is met.
+        hypotheses, hypothesis_weights: (H, N, N) joint classes and (H,) weights scored.
+        alternatives: ranked alternatives, best first (the plan itself first).
+        planning_time_s: wall-clock time of the call; ``timings`` splits it (s) into
+            "sample", "model", "score", "ik", "ruckig", "other".
+        n_scored: candidate pushes scored.
+        model_version, seed: the model that predicted and the seed used.
+    """
+
+    status: PlanStatus
+    message: str
+    mode: PlanMode
+    mode_reason: str
+    joint_names: tuple[str, ...]
+    q_start: np.ndarray
+    trajectory: JointTrajectory | None
+    phases: tuple[Phase, ...]
+    pusher_xyz: np.ndarray
+    frame: str
+    push: PushSpec | None
+    sequence: tuple[PushSpec, ...]
+    limits: LimitsApplied
+    pred_t: np.ndarray
+    pred_hand: np.ndarray
+    pred_mean: np.ndarray
+    pred_std: np.ndarray
+    expected_cost: float
+    cost_std: float
+    info_gain: float
+    goal_probability: float
+    hypotheses: np.ndarray
+    hypothesis_weights: np.ndarray
+    alternatives: tuple[Alternative, ...]
+    planning_time_s: float
+    timings: dict[str, float] = field(default_factory=dict)
+    n_scored: int = 0
+    model_version: str = ""
+    seed: int = 0
+
+    @property
+    def ok(self) -> bool:
+        """True when the result carries a trajectory to execute."""
+        return self.status is PlanStatus.SUCCESS and self.trajectory is not None
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _finite(name: str, values: tuple[float, ...] | list[float], n: int | None = None) -> None:
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise PlanRequestError(name, f"must be numbers, got {values!r}") from None
+    if n is not None and arr.shape != (n,):
+        raise PlanRequestError(name, f"must have {n} values, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise PlanRequestError(name, f"must be finite, got {values!r}")
+
+
+def _index(name: str, i: object, n_objects: int) -> None:
+    if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
+        raise PlanRequestError(name, f"must be an object index (int), got {i!r}")
+    if not 0 <= int(i) < n_objects:
+        raise PlanRequestError(name, f"object {i} does not exist (N = {n_objects})")
+
+
+def _region(name: str, r: Region) -> None:
+    _finite(f"{name}.lo", r.lo, 2)
+    _finite(f"{name}.hi", r.hi, 2)
+    if not (r.lo[0] < r.hi[0] and r.lo[1] < r.hi[1]):
+        raise PlanRequestError(name, f"lo {r.lo} must be below hi {r.hi} in x and y")
+
+
+def validate_goal(goal: Goal, n_objects: int) -> None:
+    """Check a goal against a scene of ``n_objects``; raises `PlanRequestError` (field named)."""
+    seen: set[int] = set()
+    for k, t in enumerate(goal.targets):
+        _index(f"goal.targets[{k}].index", t.index, n_objects)
+        _finite(f"goal.targets[{k}].position", t.position, 2)
+        if not (math.isfinite(t.tolerance) and t.tolerance > 0):
+            raise PlanRequestError(f"goal.targets[{k}].tolerance", "must be > 0")
+        if t.index in seen:
+            raise PlanRequestError(f"goal.targets[{k}].index", f"object {t.index} targeted twice")
+        seen.add(t.index)
+    for k, g in enumerate(goal.groups):
+        if not g.indices:
+            raise PlanRequestError(f"goal.groups[{k}].indices", "must name at least one object")
+        for m, i in enumerate(g.indices):
+            _index(f"goal.groups[{k}].indices[{m}]", i, n_objects)
+        _region(f"goal.groups[{k}].region", g.region)
+    for k, r in enumerate(goal.keep_out):
+        _region(f"goal.keep_out[{k}]", r)
+    for k, i in enumerate(goal.still):
+        _index(f"goal.still[{k}]", i, n_objects)
+        moved = seen | {j for g in goal.groups for j in g.indices}
+        if i in moved:
+            raise PlanRequestError(f"goal.still[{k}]", f"object {i} must move and stay still")
+    if not (math.isfinite(goal.still_tolerance) and goal.still_tolerance > 0):
+        raise PlanRequestError("goal.still_tolerance", "must be > 0")
+
+
+def validate_request(req: PlanRequest, n_objects: int, n_joints: int = 6) -> None:
+    """Check a request against a scene of ``n_objects``; raises `PlanRequestError` (field named).
+
+    Mode "task" needs a goal with a target; "auto" needs a goal (a goal without a target
+    but with keep-out/still parts makes "auto" explore within those constraints).
+    """
+    try:
+        mode = PlanMode(req.mode)
+    except ValueError:
+        msg = f"must be one of task/explore/auto, got {req.mode!r}"
+        raise PlanRequestError("mode", msg) from None
+    _finite("q_start", req.q_start, n_joints)
+    if req.time_budget_s is None and req.sample_budget is None:
+        raise PlanRequestError("time_budget_s", "set a time budget, a sample budget or both")
+    if req.time_budget_s is not None and not (
+        math.isfinite(req.time_budget_s) and req.time_budget_s > 0
+    ):
+        raise PlanRequestError("time_budget_s", f"must be > 0 s, got {req.time_budget_s!r}")
+    for name in ("sample_budget", "n_hypotheses", "n_pushes", "seed", "n_alternatives"):
+        v = getattr(req, name)
+        if name == "sample_budget" and v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise PlanRequestError(name, f"must be an int, got {v!r}")
+    if req.sample_budget is not None and req.sample_budget < 1:
+        raise PlanRequestError("sample_budget", "must be >= 1")
+    if not 1 <= req.n_hypotheses <= 256:
+        raise PlanRequestError("n_hypotheses", "must be in 1..256")
+    if not 1 <= req.n_pushes <= 8:
+        raise PlanRequestError("n_pushes", "must be in 1..8")
+    if not 0 <= req.n_alternatives <= 32:
+        raise PlanRequestError("n_alternatives", "must be in 0..32")
+    if req.seed < 0:
+        raise PlanRequestError("seed", "must be >= 0")
+    if not (math.isfinite(req.risk_aversion) and req.risk_aversion >= 0):
+        raise PlanRequestError("risk_aversion", "must be >= 0")
+    if not (math.isfinite(req.speed) and 0.01 <= req.speed <= 0.5):
+        raise PlanRequestError("speed", "must be in 0.01..0.5 m/s")
+    for k, w in enumerate(req.warm_start):
+        _finite(f"warm_start[{k}]", w)
+    if req.goal is None:
+        if mode is not PlanMode.EXPLORE:
+            raise PlanRequestError("goal", f"mode {mode.value!r} needs a goal")
+        return
+    if not isinstance(req.goal, Goal):
+        raise PlanRequestError("goal", f"must be a Goal, got {type(req.goal).__name__}")
+    validate_goal(req.goal, n_objects)
+    if mode is PlanMode.TASK and not req.goal.has_target:
+        raise PlanRequestError("goal.targets", "mode 'task' needs a target or a group region")
+
+
+# --------------------------------------------------------------------------- entry points
+
+
+def plan(model: BRDPN, state: BeliefState, req: PlanRequest) -> PlanResult:
+    """Plan the next push (and a sequence after it) for ``req`` under the belief ``state``.
+
+    Raises:
+        PlanRequestError: (a ValueError) for an invalid request or goal, field named.
+    """
+    from planner.shell import run_plan  # the heavy machinery, imported on first use
+
+    return run_plan(model, state, req)
+
+
+def explore(model: BRDPN, state: BeliefState, req: PlanRequest) -> PlanResult:
+    """Plan the most informative push about the joints (``plan`` with mode "explore")."""
+    from dataclasses import replace
+
+    return plan(model, state, replace(req, mode=PlanMode.EXPLORE))
