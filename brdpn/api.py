@@ -1,0 +1,463 @@
+"""The model as the service and the planner see it: ``BRDPN``, ``BeliefState``, ``Prediction``.
+
+SI units at this boundary (metres, seconds, table frame); nothing here exposes scaled
+features. Joint distributions always have C = 4 classes indexed by ``JointType``
+(none, fixed, prismatic, revolute); a fixed-joint model gives prismatic and revolute
+probability 0 and refuses relations that use them.
+
+``BeliefState`` is an immutable value: ``observe`` returns a new state and never changes
+the one it was given, so a caller may keep old states (e.g. to branch or roll back).
+Observing frames one at a time or all at once gives the same belief (the LSTM state is
+carried), and one new frame costs the same whatever the history length.
+
+Shapes: N objects (hand not counted), T frames, K candidate pushes, H joint hypotheses,
+C joint classes (4).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from brdpn import checkpoint
+from brdpn.belief_net import BeliefConfig, BeliefNet
+from brdpn.configs import n_model_classes, session_belief_config, session_physics_config
+from brdpn.joints import JOINT_NAMES, NUM_JOINT_CLASSES
+from brdpn.physics import PhysicsConfig, PhysicsNet
+from brdpn.system import belief_logits, pair_matrix, rollout
+
+log = logging.getLogger(__name__)
+
+FRAME_DT: float = 0.05
+"""Seconds per model frame (20 Hz)."""
+
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+"""Where the shipped checkpoints live (``default-fixed.*``, ``default-mixed.*``)."""
+
+_PROB_TOL = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class BeliefState:
+    """What the belief regulator knows about one scene after some observed frames.
+
+    Immutable by contract: ``BRDPN.observe`` returns a new value. Arrays are read-only.
+
+    Attributes:
+        diameters: (N,) object diameters in metres.
+        hand_diameter: pusher diameter in metres.
+        allowed: (N, N, C) bool, classes allowed per pair (prior mask), symmetric.
+        n_frames: frames observed so far.
+        last_pos: (N, 2) object positions at the last observed frame (None before any).
+        last_hand: (2,) hand position at the last observed frame (None before any).
+        last_disp: (N, 2) objects' last displacement pos[t] - pos[t-1] in m/frame (zeros
+            before two frames).
+        raw: (N, N, C) symmetric belief of the net before the prior mask (None before two
+            frames: the model's class prior is used then).
+        lstm: the belief net's per-pair LSTM state (torch tensors; None before two frames).
+    """
+
+    diameters: np.ndarray
+    hand_diameter: float
+    allowed: np.ndarray
+    n_frames: int = 0
+    last_pos: np.ndarray | None = None
+    last_hand: np.ndarray | None = None
+    last_disp: np.ndarray | None = None
+    raw: np.ndarray | None = None
+    lstm: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+
+    @property
+    def n_objects(self) -> int:
+        return int(self.diameters.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class Prediction:
+    """Predicted object positions for K candidate pushes under H joint hypotheses.
+
+    Attributes:
+        mean: (K, T, N, 2) weighted mean over hypotheses (m).
+        std: (K, T, N, 2) weighted standard deviation over hypotheses (m).
+        most_likely: (K, T, N, 2) rollout under the most likely joint assignment (m).
+        hypotheses: (H, N, N) int joint class per pair of each sampled hypothesis.
+        weights: (H,) hypothesis weights (sum to 1).
+        samples: (K, H, T, N, 2) rollout under each hypothesis (m).
+        most_likely_joints: (N, N) int the most likely joint assignment.
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+    most_likely: np.ndarray
+    hypotheses: np.ndarray
+    weights: np.ndarray
+    samples: np.ndarray
+    most_likely_joints: np.ndarray
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, a.shape, strict=True)
+    ):
+        want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains non-finite values")
+    return a
+
+
+class BRDPN:
+    """Physics predictor + belief regulator behind a numpy, SI-unit interface."""
+
+    frame_dt: float = FRAME_DT
+    joint_classes: tuple[str, ...] = JOINT_NAMES
+    n_classes: int = NUM_JOINT_CLASSES
+
+    def __init__(
+        self,
+        physics: PhysicsNet,
+        belief: BeliefNet,
+        meta: dict[str, Any] | None = None,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if physics.config.n_classes != belief.config.n_classes:
+            raise ValueError(
+                "physics and belief nets disagree on n_classes "
+                f"({physics.config.n_classes} vs {belief.config.n_classes})"
+            )
+        self.device = torch.device(device)
+        self.physics = physics.to(self.device).eval()
+        self.belief_net = belief.to(self.device).eval()
+        self.meta: dict[str, Any] = dict(meta or {})
+        self.model_classes: int = physics.config.n_classes
+        self.joints: str = "fixed" if self.model_classes == 2 else "mixed"
+        self.version: str = str(self.meta.get("version", "untrained"))
+        prior = self.meta.get("class_prior")
+        if prior is None:
+            prior = [0.9, 0.1] if self.model_classes == 2 else [0.85, 0.05, 0.05, 0.05]
+        prior4 = np.zeros(NUM_JOINT_CLASSES)
+        prior4[: self.model_classes] = prior
+        self.class_prior: np.ndarray = prior4 / prior4.sum()
+
+    @property
+    def supported_classes(self) -> tuple[str, ...]:
+        """Names of the classes this model distinguishes (fixed models: none, fixed)."""
+        return JOINT_NAMES[: self.model_classes]
+
+    # ----------------------------------------------------------------- construction
+    @classmethod
+    def untrained(cls, joints: str = "mixed", seed: int = 0, device: str = "cpu") -> BRDPN:
+        """Randomly initialised nets of the session architecture (for tests and wiring)."""
+        n_model_classes(joints)
+        gen_state = torch.random.get_rng_state()
+        try:
+            torch.manual_seed(seed)
+            physics = PhysicsNet(session_physics_config(joints))
+            belief = BeliefNet(session_belief_config(joints))
+        finally:
+            torch.random.set_rng_state(gen_state)
+        return cls(physics, belief, {"version": f"untrained-{joints}-seed{seed}"}, device)
+
+    @classmethod
+    def load(cls, name_or_path: str | os.PathLike = "default-mixed", device: str = "cpu") -> BRDPN:
+        """Load a shipped model by name (``default-mixed``, ``default-fixed``) or a path stem.
+
+        Raises:
+            FileNotFoundError: if no such checkpoint exists.
+            ValueError: if the checkpoint does not hold both nets.
+        """
+        p = Path(name_or_path)
+        if p.parent == Path(".") and not p.suffix and not p.exists():
+            p = MODELS_DIR / p.name
+        tensors, meta = checkpoint.load(p)
+        return cls.from_checkpoint(tensors, meta, device)
+
+    @classmethod
+    def from_checkpoint(
+        cls, tensors: dict[str, torch.Tensor], meta: dict[str, Any], device: str = "cpu"
+    ) -> BRDPN:
+        """Build from checkpoint tensors (``physics.*``, ``belief.*``) and metadata."""
+        for key in ("physics_config", "belief_config"):
+            if key not in meta:
+                raise ValueError(f"checkpoint metadata lacks {key!r}")
+        physics = PhysicsNet(PhysicsConfig.from_dict(meta["physics_config"]))
+        belief = BeliefNet(BeliefConfig.from_dict(meta["belief_config"]))
+        physics.load_state_dict(checkpoint.unprefixed("physics", tensors))
+        belief.load_state_dict(checkpoint.unprefixed("belief", tensors))
+        return cls(physics, belief, meta, device)
+
+    def save(self, stem: str | os.PathLike, **extra: Any) -> Path:
+        """Write this model as ``stem.safetensors`` + ``stem.json``."""
+        tensors = {
+            **checkpoint.prefixed("physics", self.physics.state_dict()),
+            **checkpoint.prefixed("belief", self.belief_net.state_dict()),
+        }
+        meta = {
+            **self.meta,
+            **extra,
+            "physics_config": self.physics.config.to_dict(),
+            "belief_config": self.belief_net.config.to_dict(),
+            "class_prior": self.class_prior[: self.model_classes].tolist(),
+        }
+        return checkpoint.save(stem, tensors, meta)
+
+    # ----------------------------------------------------------------- belief
+    def new_belief(
+        self,
+        diameters: Any,
+        hand_diameter: float = 0.10,
+        allowed: Any | None = None,
+    ) -> BeliefState:
+        """A belief before any observation.
+
+        Shapes:
+            diameters (N,), allowed (N, N, C) bool or None -> BeliefState
+        """
+        d = _as_float_array("diameters", diameters, (None,))
+        N = d.shape[0]
+        if N < 1:
+            raise ValueError("diameters: need at least one object")
+        if np.any(d <= 0):
+            raise ValueError("diameters must be positive (metres)")
+        if not (np.isfinite(hand_diameter) and hand_diameter > 0):
+            raise ValueError(f"hand_diameter must be positive, got {hand_diameter!r}")
+        mask = np.zeros((N, N, NUM_JOINT_CLASSES), dtype=bool)
+        mask[..., : self.model_classes] = True
+        if allowed is not None:
+            a = np.asarray(allowed)
+            if a.shape != (N, N, NUM_JOINT_CLASSES) or a.dtype != np.bool_:
+                raise ValueError(
+                    f"allowed must be a bool array of shape {(N, N, 4)}, got {a.shape}"
+                )
+            mask &= a & a.transpose(1, 0, 2)
+        off = ~np.eye(N, dtype=bool)
+        if np.any(~mask[off].any(-1)):
+            raise ValueError("allowed leaves some pair with no class this model supports")
+        mask[~off] = False
+        mask[~off, 0] = True
+        return BeliefState(
+            diameters=_readonly(d),
+            hand_diameter=float(hand_diameter),
+            allowed=_readonly(mask),
+            last_disp=_readonly(np.zeros((N, 2))),
+        )
+
+    @torch.inference_mode()
+    def observe(self, state: BeliefState, pos: Any, hand: Any) -> BeliefState:
+        """Fold T newly observed frames into the belief and return the new state.
+
+        Cost is linear in T and independent of the frames observed before.
+
+        Shapes:
+            pos (T, N, 2) m, hand (T, 2) m -> BeliefState
+        """
+        N = state.n_objects
+        p = _as_float_array("pos", pos, (None, N, 2))
+        h = _as_float_array("hand", hand, (p.shape[0], 2))
+        if p.shape[0] == 0:
+            return state
+        if state.last_pos is not None:
+            p = np.concatenate([state.last_pos[None], p])
+            h = np.concatenate([state.last_hand[None], h])
+        raw, lstm = state.raw, state.lstm
+        if p.shape[0] >= 2:
+            dev = self.device
+            logits, lstm, graph = belief_logits(
+                self.belief_net,
+                torch.tensor(p[None], dtype=torch.float32, device=dev),
+                torch.tensor(h[None], dtype=torch.float32, device=dev),
+                torch.tensor(state.diameters[None], dtype=torch.float32, device=dev),
+                torch.tensor([state.hand_diameter], dtype=torch.float32, device=dev),
+                None,
+                state.lstm,
+            )
+            probs = torch.softmax(logits[:, -1], dim=-1)
+            m = pair_matrix(graph, probs, N)[0].double().cpu().numpy()  # (N, N, Cm)
+            m = 0.5 * (m + m.transpose(1, 0, 2))
+            raw4 = np.zeros((N, N, NUM_JOINT_CLASSES))
+            raw4[..., : self.model_classes] = m
+            raw = _readonly(raw4)
+        disp = p[-1] - p[-2] if p.shape[0] >= 2 else state.last_disp
+        return BeliefState(
+            diameters=state.diameters,
+            hand_diameter=state.hand_diameter,
+            allowed=state.allowed,
+            n_frames=state.n_frames + int(np.asarray(pos).shape[0]),
+            last_pos=_readonly(p[-1]),
+            last_hand=_readonly(h[-1]),
+            last_disp=_readonly(disp),
+            raw=raw,
+            lstm=lstm,
+        )
+
+    def belief(self, state: BeliefState) -> np.ndarray:
+        """Joint-class probabilities per object pair, prior (``allowed``) applied.
+
+        Symmetric in the pair; the diagonal is "none" with probability 1.
+
+        Shapes:
+            -> (N, N, C)
+        """
+        N = state.n_objects
+        raw = state.raw if state.raw is not None else np.broadcast_to(self.class_prior, (N, N, 4))
+        b = raw * state.allowed
+        total = b.sum(-1, keepdims=True)
+        # a pair whose net belief lies entirely on disallowed classes falls back to the prior
+        fallback = self.class_prior * state.allowed
+        b = np.where(total > _PROB_TOL, b, fallback)
+        b = b / b.sum(-1, keepdims=True)
+        return b
+
+    # ----------------------------------------------------------------- physics
+    def _relations_to_model(self, relations: np.ndarray) -> np.ndarray:
+        extra = relations[..., self.model_classes :]
+        if extra.size and np.any(extra > _PROB_TOL):
+            raise ValueError(
+                f"relations put mass on classes {self.joint_classes[self.model_classes :]} "
+                f"that this {self.joints}-joint model does not support"
+            )
+        return relations[..., : self.model_classes]
+
+    @torch.inference_mode()
+    def rollout(
+        self,
+        pos0: Any,
+        vel0: Any,
+        hand_paths: Any,
+        diameters: Any,
+        relations: Any,
+        hand_diameter: float = 0.10,
+    ) -> np.ndarray:
+        """Predict object positions along K hand paths under given joint relations.
+
+        Args:
+            pos0: object positions at the current frame (m).
+            vel0: objects' current velocity (pos[t] - pos[t-1]) / frame_dt in m/s.
+            hand_paths: ``hand_paths[:, 0]`` is the pusher's current position; frame t+1
+                is predicted with the displacement ``hand_paths[:, t+1] - hand_paths[:, t]``.
+            relations: joint class distribution per pair (one-hot or probabilities), for
+                each candidate or one shared by all.
+
+        Shapes:
+            pos0 (N, 2), vel0 (N, 2), hand_paths (K, T+1, 2), diameters (N,),
+            relations (K or 1, N, N, C) -> (K, T, N, 2)
+        """
+        p0 = _as_float_array("pos0", pos0, (None, 2))
+        N = p0.shape[0]
+        v0 = _as_float_array("vel0", vel0, (N, 2))
+        hp = _as_float_array("hand_paths", hand_paths, (None, None, 2))
+        d = _as_float_array("diameters", diameters, (N,))
+        r = _as_float_array("relations", relations, (None, N, N, NUM_JOINT_CLASSES))
+        K = hp.shape[0]
+        if r.shape[0] not in (1, K):
+            raise ValueError(f"relations must have 1 or K={K} rows, got {r.shape[0]}")
+        return self._rollout(
+            p0, v0 * self.frame_dt, hp, d, self._relations_to_model(r), hand_diameter
+        )
+
+    def _rollout(
+        self,
+        p0: np.ndarray,
+        disp0: np.ndarray,
+        hp: np.ndarray,
+        d: np.ndarray,
+        rel: np.ndarray,
+        hand_diameter: float,
+    ) -> np.ndarray:
+        """Batched rollout; ``rel`` in the model's classes, 1 or K rows.
+
+        Shapes:
+            p0 (N, 2), disp0 (N, 2), hp (K, T+1, 2), d (N,), rel (1 or K, N, N, Cm)
+            -> (K, T, N, 2)
+        """
+        K, T1, _ = hp.shape
+        N = p0.shape[0]
+        if T1 < 2:
+            raise ValueError(f"hand_paths needs at least 2 points per path, got {T1}")
+        dev, f32 = self.device, torch.float32
+        rel_t = torch.tensor(rel, dtype=f32, device=dev)
+        if rel_t.shape[0] == 1 and K > 1:
+            rel_t = rel_t.expand(K, -1, -1, -1)
+        out = rollout(
+            self.physics,
+            torch.tensor(p0, dtype=f32, device=dev).expand(K, N, 2),
+            torch.tensor(disp0, dtype=f32, device=dev).expand(K, N, 2),
+            torch.tensor(hp, dtype=f32, device=dev),
+            torch.tensor(d, dtype=f32, device=dev).expand(K, N),
+            torch.full((K,), float(hand_diameter), dtype=f32, device=dev),
+            rel_t,
+        )
+        return out.double().cpu().numpy()
+
+    @torch.inference_mode()
+    def predict(
+        self,
+        state: BeliefState,
+        hand_paths: Any,
+        n_hypotheses: int,
+        rng: np.random.Generator,
+    ) -> Prediction:
+        """Roll K candidate pushes out under H joint hypotheses sampled from the belief.
+
+        Hypotheses are drawn independently per unordered pair from ``belief(state)``;
+        identical hypotheses are rolled out once. ``most_likely`` uses the per-pair argmax.
+
+        Shapes:
+            hand_paths (K, T+1, 2) -> Prediction (see its attributes)
+        """
+        if state.last_pos is None:
+            raise ValueError("state: observe at least one frame before predicting")
+        if not isinstance(n_hypotheses, (int, np.integer)) or n_hypotheses < 1:
+            raise ValueError(f"n_hypotheses must be a positive integer, got {n_hypotheses!r}")
+        N = state.n_objects
+        hp = _as_float_array("hand_paths", hand_paths, (None, None, 2))
+        K, T1, _ = hp.shape
+        b = self.belief(state)
+        iu, ju = np.triu_indices(N, 1)
+        pu = b[iu, ju]  # (U, C)
+        cdf = np.cumsum(pu, -1)
+        u = rng.random((int(n_hypotheses), len(iu), 1))
+        cls_u = np.minimum((u > cdf[None]).sum(-1), NUM_JOINT_CLASSES - 1)  # (H, U)
+        hyps = np.zeros((int(n_hypotheses), N, N), dtype=np.int64)
+        hyps[:, iu, ju] = cls_u
+        hyps[:, ju, iu] = cls_u
+        ml = np.zeros((N, N), dtype=np.int64)
+        ml[iu, ju] = pu.argmax(-1)
+        ml[ju, iu] = ml[iu, ju]
+        uniq, inverse = np.unique(np.concatenate([ml[None], hyps]), axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        U = uniq.shape[0]
+        onehot = np.eye(self.model_classes)[
+            np.minimum(uniq, self.model_classes - 1)
+        ]  # (U, N, N, Cm)
+        hp_rep = np.repeat(hp[None], U, axis=0).reshape(U * K, T1, 2)  # (U*K, T+1, 2), u-major
+        rel_rep = np.repeat(onehot, K, axis=0)  # (U*K, N, N, Cm)
+        traj = self._rollout(
+            state.last_pos, state.last_disp, hp_rep, state.diameters, rel_rep, state.hand_diameter
+        ).reshape(U, K, T1 - 1, N, 2)
+        samples = traj[inverse[1:]].transpose(1, 0, 2, 3, 4)  # (K, H, T, N, 2)
+        w = np.full(int(n_hypotheses), 1.0 / n_hypotheses)
+        mean = np.einsum("h,khtnd->ktnd", w, samples)
+        var = np.einsum("h,khtnd->ktnd", w, (samples - mean[:, None]) ** 2)
+        return Prediction(
+            mean=mean,
+            std=np.sqrt(var),
+            most_likely=traj[inverse[0]],
+            hypotheses=hyps,
+            weights=w,
+            samples=samples,
+            most_likely_joints=ml,
+        )

@@ -1,0 +1,190 @@
+"""The two nets around their physics: batched rollouts and belief updates over scene batches.
+
+Everything here works on padded batches of B scenes with up to N objects (``counts``
+gives the real number per scene) and flattens them into graphs (``brdpn.graph``).
+The hand is node 0 of every scene: its positions are imposed from the given path and
+its displacement ``hand[t+1] - hand[t]`` is the action at frame t. Objects carry their
+previous displacement (the release's convention); rollouts feed back their own
+predictions.
+
+Shapes: B scenes, N objects (padded), T frames, P ordered pairs, C joint classes of the model.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from brdpn.belief_net import BeliefNet
+from brdpn.features import displacement_from_output, edge_features, object_features
+from brdpn.graph import (
+    SceneGraph,
+    active_pairs,
+    build_scene_graph,
+    pair_relations,
+    reverse_pairs,
+)
+from brdpn.physics import PhysicsNet
+
+
+def _counts(counts: torch.Tensor | None, B: int, N: int, device: torch.device) -> torch.Tensor:
+    if counts is None:
+        return torch.full((B,), N, dtype=torch.long, device=device)
+    return counts.to(device=device, dtype=torch.long)
+
+
+def _node_statics(
+    graph: SceneGraph, diameters: torch.Tensor, hand_diameter: torch.Tensor, N: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-node diameter and is_hand, plus the padded object-node index and mask."""
+    idx, mask = graph.object_nodes(N)
+    V = graph.n_nodes
+    diameter = diameters.new_zeros(V)
+    diameter[idx[mask]] = diameters[mask]
+    diameter[graph.hand_nodes] = hand_diameter
+    is_hand = diameters.new_zeros(V)
+    is_hand[graph.hand_nodes] = 1.0
+    return diameter, is_hand, idx, mask
+
+
+def _scatter_nodes(
+    graph: SceneGraph, idx: torch.Tensor, mask: torch.Tensor, obj: torch.Tensor, hand: torch.Tensor
+) -> torch.Tensor:
+    """Padded object values (B, N, F) and hand values (B, F) -> node values (V, F)."""
+    out = obj.new_zeros(graph.n_nodes, obj.shape[-1])
+    out = out.index_put((idx[mask],), obj[mask])
+    return out.index_put((graph.hand_nodes,), hand)
+
+
+def physics_step(
+    net: PhysicsNet,
+    graph: SceneGraph,
+    diameter: torch.Tensor,
+    is_hand: torch.Tensor,
+    pos: torch.Tensor,
+    disp: torch.Tensor,
+    rel: torch.Tensor,
+) -> torch.Tensor:
+    """One physics-net step on a flattened graph: gate edges, build features, predict.
+
+    Returns the predicted displacement (m/frame) of every node (the hand's is meaningless).
+
+    Shapes:
+        diameter (V,), is_hand (V,), pos (V, 2), disp (V, 2), rel (P, C) -> (V, 2)
+    """
+    c = net.config
+    act = active_pairs(pos, graph.senders, graph.receivers, c.cutoff)
+    e = torch.nonzero(act, as_tuple=True)[0]
+    s, r = graph.senders[e], graph.receivers[e]
+    obj_in = object_features(diameter, is_hand, disp, c.scaler)
+    edge_in = edge_features(diameter, is_hand, pos, disp, s, r, c.scaler, rel[e], c.edge_extra)
+    out = net.denormalise_output(net(obj_in, edge_in, s, r))
+    return displacement_from_output(out, c.scaler)
+
+
+def rollout(
+    net: PhysicsNet,
+    pos0: torch.Tensor,
+    disp0: torch.Tensor,
+    hand: torch.Tensor,
+    diameters: torch.Tensor,
+    hand_diameter: torch.Tensor,
+    relations: torch.Tensor,
+    counts: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Roll the physics net out along given hand paths (differentiable; no grad mode set).
+
+    Args:
+        pos0: object positions at the start frame (m).
+        disp0: objects' previous displacement pos[t0] - pos[t0 - 1] (m/frame).
+        hand: hand path; ``hand[:, 0]`` is its position at the start frame.
+        diameters: object diameters (m); hand_diameter: per-scene hand diameter (m).
+        relations: joint distribution per object pair (one-hot or probabilities) in the
+            model's classes.
+        counts: objects per scene (None: all N).
+
+    Shapes:
+        pos0 (B, N, 2), disp0 (B, N, 2), hand (B, T+1, 2), diameters (B, N), hand_diameter (B,),
+        relations (B, N, N, C), counts (B,) -> positions (B, T, N, 2) (padding is 0)
+    """
+    B, N, _ = pos0.shape
+    T = hand.shape[1] - 1
+    graph = build_scene_graph(_counts(counts, B, N, pos0.device))
+    diameter, is_hand, idx, mask = _node_statics(graph, diameters, hand_diameter, N)
+    rel = pair_relations(graph, relations)
+    hand_node = is_hand.bool().unsqueeze(-1)
+    hand_nodes = graph.hand_nodes
+    pos = _scatter_nodes(graph, idx, mask, pos0, hand[:, 0])
+    prev = _scatter_nodes(graph, idx, mask, disp0, hand[:, 1] - hand[:, 0])
+    out = []
+    for t in range(T):
+        hand_step = pos.new_zeros(pos.shape).index_put((hand_nodes,), hand[:, t + 1] - hand[:, t])
+        disp = torch.where(hand_node, hand_step, prev)
+        pred = physics_step(net, graph, diameter, is_hand, pos, disp, rel)
+        step = torch.where(hand_node, hand_step, pred)
+        pos = pos + step
+        prev = step
+        out.append(torch.where(mask.unsqueeze(-1), pos[idx], 0.0))
+    return torch.stack(out, dim=1)
+
+
+def belief_logits(
+    net: BeliefNet,
+    pos: torch.Tensor,
+    hand: torch.Tensor,
+    diameters: torch.Tensor,
+    hand_diameter: torch.Tensor,
+    counts: torch.Tensor | None = None,
+    state: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor], SceneGraph]:
+    """Run the belief net over W steps made of W + 1 consecutive frames.
+
+    Step t sees positions ``pos[:, t]`` and displacements ``pos[:, t+1] - pos[:, t]`` (hand
+    included), the release's convention. All frames are encoded as one batch; the LSTM
+    then runs over time per ordered pair, continuing from ``state``.
+
+    Shapes:
+        pos (B, W+1, N, 2), hand (B, W+1, 2), diameters (B, N), hand_diameter (B,), counts (B,),
+        state ((1, P, S), (1, P, S)) -> logits (P, W, C), new state, graph (one frame's pairs)
+    """
+    c = net.config
+    B, W1, N, _ = pos.shape
+    W = W1 - 1
+    if W < 1:
+        raise ValueError(f"pos needs at least 2 frames, got {W1}")
+    counts = _counts(counts, B, N, pos.device)
+    graph = build_scene_graph(counts)
+    big = build_scene_graph(counts.repeat(W))  # frame-major: all scenes at step 0, then 1, ...
+    d1, h1, _, _ = _node_statics(graph, diameters, hand_diameter, N)
+    idx, mask = big.object_nodes(N)
+    pos_t = pos[:, :-1].transpose(0, 1).reshape(W * B, N, 2)
+    disp_t = (pos[:, 1:] - pos[:, :-1]).transpose(0, 1).reshape(W * B, N, 2)
+    hand_t = hand[:, :-1].transpose(0, 1).reshape(W * B, 2)
+    hand_d = (hand[:, 1:] - hand[:, :-1]).transpose(0, 1).reshape(W * B, 2)
+    p = _scatter_nodes(big, idx, mask, pos_t, hand_t)
+    d = _scatter_nodes(big, idx, mask, disp_t, hand_d)
+    diameter, is_hand = d1.repeat(W), h1.repeat(W)
+    act = active_pairs(p, big.senders, big.receivers, c.cutoff)
+    obj_in = object_features(diameter, is_hand, d, c.scaler)
+    edge_in = edge_features(
+        diameter, is_hand, p, d, big.senders, big.receivers, c.scaler, None, c.edge_extra
+    )
+    x = net.frame_effects(obj_in, edge_in, big.senders, big.receivers, act)
+    P = graph.senders.shape[0]
+    x = x.reshape(W, P, -1).transpose(0, 1)  # (P, W, F)
+    logits, new_state = net.temporal(x, state)
+    if c.symmetric_logits:
+        logits = net.symmetrise(logits, reverse_pairs(graph))
+    return logits, new_state, graph
+
+
+def pair_matrix(graph: SceneGraph, values: torch.Tensor, N: int) -> torch.Tensor:
+    """Scatter per-pair values of object pairs into a padded (B, N, N, F) matrix.
+
+    Shapes:
+        values (P, F) -> (B, N, N, F) (hand pairs dropped, diagonal and padding 0)
+    """
+    keep = (graph.pair_i >= 0) & (graph.pair_j >= 0)
+    out = values.new_zeros(graph.n_scenes, N, N, values.shape[-1])
+    return out.index_put(
+        (graph.pair_scene[keep], graph.pair_i[keep], graph.pair_j[keep]), values[keep]
+    )

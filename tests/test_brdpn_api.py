@@ -1,0 +1,121 @@
+"""The public model interface: shapes, purity and incrementality of the belief, predict."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from brdpn.api import BRDPN, BeliefState
+from brdpn.joints import JointType
+
+N = 4
+
+
+def _scene(seed: int = 0, T: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A literal push: the hand drives along x into a row of objects that drift with it."""
+    rng = np.random.default_rng(seed)
+    d = np.array([0.08, 0.10, 0.12, 0.16])
+    start = np.array([[0.0, 0.0], [0.11, 0.0], [0.25, 0.05], [0.6, -0.3]])
+    t = np.arange(T)[:, None, None]
+    pos = start[None] + np.where(np.arange(N)[None, :, None] < 2, 1, 0) * t * [0.01, 0.0]
+    pos = pos + rng.normal(0, 1e-4, pos.shape)
+    hand = np.stack([-0.1 + 0.01 * np.arange(T), np.zeros(T)], 1)
+    return d, pos, hand
+
+
+@pytest.fixture(scope="module", params=["mixed", "fixed"])
+def model(request: pytest.FixtureRequest) -> BRDPN:
+    torch.set_num_threads(1)
+    return BRDPN.untrained(joints=request.param, seed=0)
+
+
+def test_incremental_observe_equals_batch(model: BRDPN) -> None:
+    d, pos, hand = _scene()
+    s0 = model.new_belief(d)
+    batch = model.observe(s0, pos, hand)
+    inc = s0
+    for t in range(0, len(pos), 3):  # uneven chunks: 3 frames at a time
+        inc = model.observe(inc, pos[t : t + 3], hand[t : t + 3])
+    assert inc.n_frames == batch.n_frames == len(pos)
+    np.testing.assert_allclose(model.belief(inc), model.belief(batch), atol=1e-5)
+    np.testing.assert_allclose(inc.last_disp, pos[-1] - pos[-2])
+
+
+def test_observe_is_pure_and_belief_is_a_distribution(model: BRDPN) -> None:
+    d, pos, hand = _scene()
+    s0 = model.new_belief(d)
+    prior = model.belief(s0).copy()
+    s1 = model.observe(s0, pos, hand)
+    assert isinstance(s1, BeliefState) and s1 is not s0
+    assert s0.n_frames == 0 and s0.last_pos is None
+    np.testing.assert_array_equal(model.belief(s0), prior)
+    b = model.belief(s1)
+    assert b.shape == (N, N, 4)
+    np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(b, b.transpose(1, 0, 2), atol=1e-12)
+    np.testing.assert_array_equal(b[np.arange(N), np.arange(N), JointType.NONE], 1.0)
+    if model.joints == "fixed":
+        assert np.all(b[..., JointType.PRISMATIC :] == 0)
+    with pytest.raises(ValueError):
+        s1.last_pos[0, 0] = 1.0  # read-only arrays
+
+
+def test_allowed_mask_is_applied(model: BRDPN) -> None:
+    d, pos, hand = _scene()
+    allowed = np.ones((N, N, 4), dtype=bool)
+    allowed[0, 1, JointType.NONE] = allowed[1, 0, JointType.NONE] = False
+    s = model.observe(model.new_belief(d, allowed=allowed), pos, hand)
+    b = model.belief(s)
+    assert b[0, 1, JointType.NONE] == 0.0 and b[1, 0, JointType.NONE] == 0.0
+    assert b[0, 1].sum() == pytest.approx(1.0)
+
+
+def test_bad_inputs_raise_value_errors_naming_the_field(model: BRDPN) -> None:
+    d, pos, hand = _scene()
+    s = model.new_belief(d)
+    with pytest.raises(ValueError, match="pos"):
+        model.observe(s, pos[:, :3], hand)
+    with pytest.raises(ValueError, match="hand"):
+        model.observe(s, pos, hand[:-1])
+    with pytest.raises(ValueError, match="diameters"):
+        model.new_belief([0.1, -0.1])
+    with pytest.raises(ValueError, match="non-finite"):
+        model.observe(s, np.full_like(pos, np.nan), hand)
+    with pytest.raises(ValueError, match="observe"):
+        model.predict(s, np.zeros((1, 5, 2)), 4, np.random.default_rng(0))
+
+
+def test_rollout_shapes_and_shared_relations(model: BRDPN) -> None:
+    d, pos, hand = _scene()
+    K, T = 3, 6
+    paths = np.stack(
+        [np.linspace(hand[-1], hand[-1] + [0.05 * (k + 1), 0.0], T + 1) for k in range(K)]
+    )
+    none = np.zeros((1, N, N, 4))
+    none[..., JointType.NONE] = 1.0
+    out1 = model.rollout(pos[-1], np.zeros((N, 2)), paths, d, none)
+    outk = model.rollout(pos[-1], np.zeros((N, 2)), paths, d, np.repeat(none, K, 0))
+    assert out1.shape == (K, T, N, 2)
+    np.testing.assert_allclose(out1, outk, atol=1e-6)
+    with pytest.raises(ValueError, match="relations"):
+        model.rollout(pos[-1], np.zeros((N, 2)), paths, d, np.repeat(none, 2, 0))
+
+
+def test_predict_shapes_weights_and_determinism(model: BRDPN) -> None:
+    d, pos, hand = _scene()
+    s = model.observe(model.new_belief(d), pos, hand)
+    K, T, H = 2, 5, 6
+    paths = np.stack([np.linspace(hand[-1], hand[-1] + [0.05, 0.01 * k], T + 1) for k in range(K)])
+    p1 = model.predict(s, paths, H, np.random.default_rng(3))
+    p2 = model.predict(s, paths, H, np.random.default_rng(3))
+    assert p1.mean.shape == p1.std.shape == p1.most_likely.shape == (K, T, N, 2)
+    assert p1.hypotheses.shape == (H, N, N) and p1.weights.shape == (H,)
+    assert p1.samples.shape == (K, H, T, N, 2)
+    assert p1.weights.sum() == pytest.approx(1.0)
+    np.testing.assert_array_equal(p1.hypotheses, p1.hypotheses.transpose(0, 2, 1))
+    np.testing.assert_array_equal(p1.hypotheses, p2.hypotheses)
+    np.testing.assert_allclose(p1.mean, p2.mean)
+    np.testing.assert_allclose(p1.mean, p1.samples.mean(1), atol=1e-9)
+    assert np.all(p1.std >= 0)
+    assert p1.hypotheses.max() < model.model_classes
