@@ -22,14 +22,16 @@ def n_model_classes(joints: str) -> int:
     return 2 if joints == "fixed" else 4
 
 
-def release_physics_config(joints: str) -> PhysicsConfig:
+def release_physics_config(joints: str, scaler: Scaler | None = None) -> PhysicsConfig:
     """The released PN_fixed / PN_mixed architecture."""
-    return PhysicsConfig(n_classes=n_model_classes(joints), scaler=RELEASE_SCALERS[joints])
+    return PhysicsConfig(
+        n_classes=n_model_classes(joints), scaler=scaler or RELEASE_SCALERS[joints]
+    )
 
 
-def release_belief_config(joints: str) -> BeliefConfig:
+def release_belief_config(joints: str, scaler: Scaler | None = None) -> BeliefConfig:
     """The released TPN_fixed / TPN_mixed architecture."""
-    return BeliefConfig(n_classes=n_model_classes(joints), scaler=RELEASE_SCALERS[joints])
+    return BeliefConfig(n_classes=n_model_classes(joints), scaler=scaler or RELEASE_SCALERS[joints])
 
 
 def session_physics_config(joints: str, scaler: Scaler | None = None) -> PhysicsConfig:
