@@ -27,7 +27,6 @@ import numpy as np
 
 if TYPE_CHECKING:
     from brdpn.api import BRDPN, BeliefState
-
     from planner.timing import JointTrajectory
 
 __all__ = [

@@ -1,0 +1,214 @@
+"""Candidate pushes: parametrisation, prior sampling, contact paths, cheap feasibility, timing.
+
+A push is a vector ``u = (x0, y0, heading, length, via_1..via_V)`` (see `PushSpace`). The
+pure pipeline, vectorised over K candidates:
+
+    prior_sample(rng, K)   -> U (K, P)          object-centred samples
+    project(U)             -> U (K, P)          wrap heading, clip length and vias
+    polylines(U)           -> (K, V+2, 2)       start, via points, end
+    smooth(polylines)      -> (K, M, 2)         rounded corners, resampled by arc length
+    feasible(paths)        -> (K,) reason code  table, reach, start inside an object
+    hand_frames(paths)     -> (K, T+1, 2)       pusher positions at the model's frame rate,
+                                                timed by a 1-DoF Ruckig profile along the path
+
+Shapes: K candidates, P parameters, V via points, M path samples, T frames, N objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import InputParameter, Result, Ruckig, Trajectory
+
+from planner.config import PushSpace
+
+__all__ = [
+    "FEASIBLE",
+    "HEADING",
+    "LENGTH",
+    "REASONS",
+    "VIA",
+    "X0",
+    "Y0",
+    "Layout",
+    "arc_profile",
+    "contact_paths",
+    "feasible",
+    "hand_frames",
+    "n_params",
+    "polylines",
+    "prior_sample",
+    "project",
+    "smooth",
+]
+
+X0, Y0, HEADING, LENGTH = 0, 1, 2, 3
+VIA = slice(4, None)
+
+FEASIBLE = 0
+REASONS = ("ok", "off_table", "out_of_reach", "start_in_object")
+
+
+def n_params(space: PushSpace) -> int:
+    """P = 4 + V."""
+    return 4 + space.n_via
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where the objects are, as the prior and the feasibility check need it.
+
+    Shapes: centres (N, 2), radii (N,); focus (N,) sampling weights of the objects to push;
+    targets (N, 2) per-object target (NaN where the object has none). base_xy: UR10 base.
+    """
+
+    centres: np.ndarray
+    radii: np.ndarray
+    hand_radius: float
+    focus: np.ndarray
+    targets: np.ndarray
+    base_xy: tuple[float, float]
+
+
+def prior_sample(rng: np.random.Generator, n: int, layout: Layout, space: PushSpace) -> np.ndarray:
+    """Object-centred pushes: pick an object, a heading (towards its target if it has one),
+    a contact offset across it, and start ``standoff`` behind it.
+
+    Shapes: -> (n, P).
+    """
+    P = n_params(space)
+    U = np.zeros((n, P))
+    if n == 0:
+        return U
+    p = layout.focus / layout.focus.sum()
+    obj = rng.choice(len(p), size=n, p=p)
+    c, r = layout.centres[obj], layout.radii[obj] + layout.hand_radius
+    tgt = layout.targets[obj]
+    has_t = np.isfinite(tgt[:, 0])
+    to_t = np.where(has_t[:, None], tgt - c, 0.0)
+    heading_t = np.arctan2(to_t[:, 1], to_t[:, 0]) + rng.normal(0.0, 0.3, n)
+    heading = np.where(has_t, heading_t, rng.uniform(-np.pi, np.pi, n))
+    lateral = np.where(has_t, rng.normal(0.0, 0.3, n), rng.uniform(-0.9, 0.9, n)) * r
+    d = np.stack([np.cos(heading), np.sin(heading)], -1)
+    nrm = np.stack([-d[:, 1], d[:, 0]], -1)
+    start = c - (r + space.standoff)[:, None] * d + lateral[:, None] * nrm
+    dist_t = np.linalg.norm(to_t, axis=-1) + space.standoff
+    length = np.where(
+        has_t,
+        dist_t * rng.uniform(0.85, 1.1, n),
+        rng.uniform(space.length_min, space.length_max, n),
+    )
+    U[:, X0], U[:, Y0], U[:, HEADING], U[:, LENGTH] = start[:, 0], start[:, 1], heading, length
+    bent = rng.random(n) < 0.4
+    U[:, VIA] = np.where(bent[:, None], rng.uniform(-1, 1, (n, space.n_via)) * space.via_max, 0.0)
+    return project(U, space)
+
+
+def project(U: np.ndarray, space: PushSpace) -> np.ndarray:
+    """Wrap headings to [-pi, pi), clip lengths and via offsets. Shapes: (K, P) -> (K, P)."""
+    U = np.array(U, dtype=float, copy=True)
+    U[:, HEADING] = (U[:, HEADING] + np.pi) % (2 * np.pi) - np.pi
+    U[:, LENGTH] = np.clip(U[:, LENGTH], space.length_min, space.length_max)
+    U[:, VIA] = np.clip(U[:, VIA], -space.via_max, space.via_max)
+    return U
+
+
+def polylines(U: np.ndarray) -> np.ndarray:
+    """Control points of each push: start, V via points at even fractions, end.
+
+    Shapes: U (K, P) -> (K, V+2, 2).
+    """
+    U = np.asarray(U, dtype=float)
+    V = U.shape[1] - 4
+    d = np.stack([np.cos(U[:, HEADING]), np.sin(U[:, HEADING])], -1)  # (K, 2)
+    nrm = np.stack([-d[:, 1], d[:, 0]], -1)
+    frac = np.linspace(0.0, 1.0, V + 2)  # (V+2,)
+    offset = np.concatenate([np.zeros((len(U), 1)), U[:, VIA], np.zeros((len(U), 1))], 1)
+    start = U[:, [X0, Y0]]
+    along = frac[None, :, None] * U[:, LENGTH, None, None] * d[:, None]
+    return start[:, None] + along + offset[..., None] * nrm[:, None]
+
+
+def smooth(points: np.ndarray, n_out: int, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Round the corners (Chaikin corner cutting, ends kept) and resample by arc length.
+
+    Shapes: points (K, Q, 2) -> path (K, n_out, 2), length (K,).
+    """
+    p = np.asarray(points, dtype=float)
+    for _ in range(iterations):
+        q = 0.75 * p[:, :-1] + 0.25 * p[:, 1:]
+        r = 0.25 * p[:, :-1] + 0.75 * p[:, 1:]
+        mid = np.stack([q, r], 2).reshape(len(p), -1, 2)[:, 1:-1]
+        p = np.concatenate([p[:, :1], mid, p[:, -1:]], 1)
+    seg = np.linalg.norm(np.diff(p, axis=1), axis=-1)  # (K, Q'-1)
+    s = np.concatenate([np.zeros((len(p), 1)), np.cumsum(seg, 1)], 1)
+    length = s[:, -1]
+    target = np.linspace(0.0, 1.0, n_out)[None] * length[:, None]  # (K, n_out)
+    out = np.empty((len(p), n_out, 2))
+    for k in range(len(p)):  # np.interp is 1-D; K is small
+        out[k, :, 0] = np.interp(target[k], s[k], p[k, :, 0])
+        out[k, :, 1] = np.interp(target[k], s[k], p[k, :, 1])
+    return out, length
+
+
+def contact_paths(U: np.ndarray, space: PushSpace) -> tuple[np.ndarray, np.ndarray]:
+    """The pusher's contact path of each push. Shapes: U (K, P) -> (K, M, 2), length (K,)."""
+    return smooth(polylines(U), space.path_points, space.smooth_iterations)
+
+
+def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
+    """Cheap geometric checks before any model or IK work: index into `REASONS` (0 = ok).
+
+    Off the table, out of the arm's planar reach annulus, or a descent onto an object.
+    Shapes: paths (K, M, 2) -> (K,) int.
+    """
+    lo, hi = np.asarray(space.table_lo), np.asarray(space.table_hi)
+    reason = np.zeros(len(paths), dtype=int)
+    start_d = np.linalg.norm(paths[:, None, 0] - layout.centres[None], axis=-1)  # (K, N)
+    blocked = (start_d < layout.radii[None] + layout.hand_radius + 0.5 * space.standoff).any(-1)
+    reason[blocked] = REASONS.index("start_in_object")
+    rho = np.linalg.norm(paths - np.asarray(layout.base_xy), axis=-1)
+    reason[((rho < space.reach_min) | (rho > space.reach_max)).any(-1)] = REASONS.index(
+        "out_of_reach"
+    )
+    reason[((paths < lo) | (paths > hi)).any(-1).any(-1)] = REASONS.index("off_table")
+    return reason
+
+
+def arc_profile(length: float, speed: float, accel: float, jerk: float, dt: float) -> np.ndarray:
+    """Arc length along a path, sampled every dt, of a rest-to-rest 1-DoF Ruckig motion.
+
+    Shapes: -> (S,) from 0 to ``length`` (the last sample is the end, at rest).
+    """
+    otg = Ruckig(1)
+    inp = InputParameter(1)
+    inp.current_position, inp.target_position = [0.0], [float(length)]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [speed], [accel], [jerk]
+    traj = Trajectory(1)
+    res = otg.calculate(inp, traj)
+    if res not in (Result.Working, Result.Finished):
+        raise ValueError(f"length: Ruckig could not time a push of {length} m ({res})")
+    n = int(np.ceil(traj.duration / dt))
+    s = [traj.at_time(i * dt)[0][0] for i in range(n)]
+    return np.asarray([*s, float(length)])
+
+
+def hand_frames(
+    paths: np.ndarray, length: np.ndarray, speed: float, space: PushSpace, dt: float
+) -> np.ndarray:
+    """Pusher positions at the model's frame rate: the path timed by `arc_profile`, held at
+    its end for ``space.settle_frames``, all padded to the longest push.
+
+    Shapes: paths (K, M, 2), length (K,) -> (K, T+1, 2) with frame 0 = the contact start.
+    """
+    prof = [arc_profile(L, speed, space.accel, space.jerk, dt) for L in length]
+    T1 = max(len(p) for p in prof) + space.settle_frames
+    out = np.empty((len(paths), T1, 2))
+    M = paths.shape[1]
+    for k, s in enumerate(prof):
+        u = np.concatenate([s, np.full(T1 - len(s), s[-1])]) / max(length[k], 1e-12) * (M - 1)
+        i0 = np.clip(np.floor(u).astype(int), 0, M - 2)
+        f = (u - i0)[:, None]
+        out[k] = (1 - f) * paths[k, i0] + f * paths[k, i0 + 1]
+    return out

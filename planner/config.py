@@ -1,0 +1,79 @@
+"""Frozen configuration of the push planner (one dataclass per part, all SI units)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+__all__ = ["OptimiserConfig", "PlannerConfig", "PushSpace", "ScoreConfig"]
+
+
+@dataclass(frozen=True)
+class PushSpace:
+    """How pushes are parametrised, where they may go and how they are timed.
+
+    A push is the vector ``(x0, y0, heading, length, via_1..via_V)``: the pusher descends at
+    (x0, y0), pushes ``length`` metres along ``heading`` (radians, table frame) and bends
+    through V via points, offset sideways by ``via_j`` metres at even fractions of the
+    length; the corners are rounded. Before the push it descends from ``approach_height``
+    above the table, after it lifts back up.
+    """
+
+    n_via: int = 2
+    length_min: float = 0.04
+    length_max: float = 0.30
+    via_max: float = 0.06
+    standoff: float = 0.01  # gap between pusher and object where a sampled push starts
+    table_lo: tuple[float, float] = (-0.55, -0.45)  # bounds of every pusher sample
+    table_hi: tuple[float, float] = (0.55, 0.45)
+    reach_min: float = 0.40  # pusher distance from the UR10 base axis, metres
+    reach_max: float = 1.02
+    path_points: int = 48  # samples of the smoothed contact path
+    smooth_iterations: int = 3  # Chaikin corner cutting passes
+    push_z: float = 0.03  # pusher tip height while pushing, metres above the table top
+    approach_height: float = 0.10  # descent / lift height above push_z
+    accel: float = 0.5  # Cartesian push profile along the path: m/s^2
+    jerk: float = 5.0  # m/s^3
+    settle_frames: int = 2  # model frames predicted after the pusher stops
+
+
+@dataclass(frozen=True)
+class OptimiserConfig:
+    """Cross-entropy method over push vectors, with elites kept and a seeded generator."""
+
+    n_candidates: int = 48  # K per iteration
+    n_elites: int = 6
+    max_iterations: int = 8
+    fresh_fraction: float = 0.2  # share of each population drawn from the prior again
+    smoothing: float = 0.3  # std <- smoothing * old + (1 - smoothing) * elite std
+    init_std: tuple[float, float, float, float, float] = (0.02, 0.02, 0.35, 0.05, 0.02)
+    min_std: tuple[float, float, float, float, float] = (0.003, 0.003, 0.03, 0.005, 0.003)
+    # (x0, y0, heading, length, every via offset)
+    patience: int = 2  # stop after this many iterations without improvement
+    search_hypotheses: int = 4  # hypotheses (most likely first) scored during the search
+    rescore: int = 8  # best distinct candidates re-scored under all hypotheses at the end
+
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    """Weights of the task cost, the information gain and the explore/exploit switch."""
+
+    keep_out_weight: float = 10.0  # per metre of penetration
+    still_weight: float = 10.0  # per metre of unwanted motion
+    effort_weight: float = 0.02  # per metre of push length
+    info_sigma: float = 0.01  # metres: observation noise of the information-gain estimate
+    info_frames: int = 4  # frames (evenly spaced, last included) the estimate compares
+    explore_entropy: float = 0.4  # nats: auto explores above this goal-relevant entropy
+    explore_task_weight: float = 1.0  # task cost weight inside auto's exploration objective
+    min_info_gain: float = 0.02  # nats: below this, auto falls back to the task
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Everything the planner needs besides the request."""
+
+    push: PushSpace = field(default_factory=PushSpace)
+    opt: OptimiserConfig = field(default_factory=OptimiserConfig)
+    score: ScoreConfig = field(default_factory=ScoreConfig)
+    traj_dt: float = 0.008  # fixed step of the returned joint trajectory (UR CB3: 125 Hz)
+    max_verify: int = 24  # candidates tried through IK + Ruckig, best first
+    rollout_chunk: int = 1024  # rollouts per model call

@@ -1,0 +1,169 @@
+"""Scores of predicted push outcomes: the task cost, its risk, and the information gain.
+
+Pure functions of predicted trajectories. ``traj[h, k, t]`` is the predicted object
+positions at frame t (frame 0: the state before the push) when candidate k is executed
+and hypothesis h holds; ``weights[h]`` is the belief's weight of hypothesis h.
+
+Shapes: H hypotheses, K candidates, T frames, N objects, G targets, R regions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.api import Goal
+from planner.config import ScoreConfig
+
+__all__ = ["GoalArrays", "goal_arrays", "goal_met_now", "info_gain", "risk", "task_cost"]
+
+
+@dataclass(frozen=True)
+class GoalArrays:
+    """A `Goal` as arrays: G targets, groups as (object, region) rows, R keep-out boxes."""
+
+    target_idx: np.ndarray  # (G,) int
+    target_pos: np.ndarray  # (G, 2)
+    target_tol: np.ndarray  # (G,)
+    group_idx: np.ndarray  # (Q,) int: object of each (object, region) row
+    group_lo: np.ndarray  # (Q, 2)
+    group_hi: np.ndarray  # (Q, 2)
+    keep_lo: np.ndarray  # (R, 2)
+    keep_hi: np.ndarray  # (R, 2)
+    still_idx: np.ndarray  # (S,) int
+    still_tol: float
+
+
+def goal_arrays(goal: Goal | None) -> GoalArrays:
+    """Flatten a goal (None: the empty goal) into arrays for the vectorised cost."""
+    goal = goal or Goal()
+    rows = [(i, g.region.lo, g.region.hi) for g in goal.groups for i in g.indices]
+    return GoalArrays(
+        target_idx=np.array([t.index for t in goal.targets], dtype=int),
+        target_pos=np.array([t.position for t in goal.targets], dtype=float).reshape(-1, 2),
+        target_tol=np.array([t.tolerance for t in goal.targets], dtype=float),
+        group_idx=np.array([r[0] for r in rows], dtype=int),
+        group_lo=np.array([r[1] for r in rows], dtype=float).reshape(-1, 2),
+        group_hi=np.array([r[2] for r in rows], dtype=float).reshape(-1, 2),
+        keep_lo=np.array([r.lo for r in goal.keep_out], dtype=float).reshape(-1, 2),
+        keep_hi=np.array([r.hi for r in goal.keep_out], dtype=float).reshape(-1, 2),
+        still_idx=np.array(goal.still, dtype=int),
+        still_tol=float(goal.still_tolerance),
+    )
+
+
+def _box_distance(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance from points to boxes, 0 inside. Shapes: p (..., 2), lo/hi (2,) -> (...)."""
+    d = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+    return np.sqrt((d * d).sum(-1))
+
+
+def _box_depth(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Penetration depth of points into boxes, 0 outside. Shapes: p (..., 2) -> (...)."""
+    inside = np.minimum(p - lo, hi - p).min(-1)
+    return np.maximum(inside, 0.0)
+
+
+def _goal_terms(final: np.ndarray, g: GoalArrays) -> tuple[np.ndarray, np.ndarray]:
+    """Target + group distance beyond tolerance and whether both are met.
+
+    Shapes: final (..., N, 2) -> cost (...), met (...) bool.
+    """
+    cost = np.zeros(final.shape[:-2])
+    met = np.ones(final.shape[:-2], dtype=bool)
+    if len(g.target_idx):
+        d = np.linalg.norm(final[..., g.target_idx, :] - g.target_pos, axis=-1)  # (..., G)
+        cost = cost + np.maximum(d - g.target_tol, 0.0).sum(-1)
+        met &= (d <= g.target_tol).all(-1)
+    if len(g.group_idx):
+        d = _box_distance(final[..., g.group_idx, :], g.group_lo, g.group_hi)  # (..., Q)
+        cost = cost + d.sum(-1)
+        met &= (d <= 0.0).all(-1)
+    return cost, met
+
+
+def goal_met_now(pos: np.ndarray, goal: Goal | None) -> bool:
+    """Whether positions already meet the goal's targets and regions (False without any).
+
+    Shapes: pos (N, 2).
+    """
+    if goal is None or not goal.has_target:
+        return False
+    return bool(_goal_terms(np.asarray(pos, dtype=float), goal_arrays(goal))[1])
+
+
+def task_cost(
+    traj: np.ndarray,
+    hand: np.ndarray,
+    lengths: np.ndarray,
+    goal: GoalArrays,
+    cfg: ScoreConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Task cost (metres, weighted) of each predicted outcome and whether it meets the goal.
+
+    cost = sum over targets of max(0, |p_T - target| - tol)
+         + sum over group members of the distance of p_T to the region
+         + keep_out_weight * max over frames of penetration (objects and pusher) into keep-out
+         + still_weight * sum over still objects of max(0, max_t |p_t - p_0| - tol)
+         + effort_weight * push length
+
+    Shapes: traj (H, K, T+1, N, 2), hand (K, T+1, 2), lengths (K,) -> cost (H, K),
+    met (H, K) bool.
+    """
+    traj = np.asarray(traj, dtype=float)
+    cost, met = _goal_terms(traj[:, :, -1], goal)
+    for lo, hi in zip(goal.keep_lo, goal.keep_hi, strict=True):
+        obj = _box_depth(traj, lo, hi).max(2).sum(-1)  # (H, K)
+        pusher = _box_depth(np.asarray(hand, dtype=float), lo, hi).max(-1)  # (K,)
+        pen = obj + pusher[None]
+        cost = cost + cfg.keep_out_weight * pen
+        met &= pen <= 0.0
+    if len(goal.still_idx):
+        s = traj[:, :, :, goal.still_idx]  # (H, K, T+1, S, 2)
+        moved = np.linalg.norm(s - s[:, :, :1], axis=-1).max(2)  # (H, K, S)
+        excess = np.maximum(moved - goal.still_tol, 0.0).sum(-1)
+        cost = cost + cfg.still_weight * excess
+        met &= excess <= 0.0
+    cost = cost + cfg.effort_weight * np.asarray(lengths, dtype=float)[None]
+    return cost, met
+
+
+def risk(
+    cost: np.ndarray, weights: np.ndarray, aversion: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Expected cost over hypotheses, its spread, and the risk-aware score mean + aversion*std.
+
+    Shapes: cost (H, K), weights (H,) -> mean (K,), std (K,), score (K,).
+    """
+    w = np.asarray(weights, dtype=float)[:, None]
+    mean = (w * cost).sum(0)
+    std = np.sqrt(np.maximum((w * (cost - mean) ** 2).sum(0), 0.0))
+    return mean, std, mean + aversion * std
+
+
+def info_gain(traj: np.ndarray, weights: np.ndarray, sigma: float, n_frames: int) -> np.ndarray:
+    """Expected information (nats) a push gives about which hypothesis holds.
+
+    The outcome under hypothesis h is modelled as the predicted positions of every object at
+    ``n_frames`` evenly spaced frames (the last included) plus isotropic Gaussian noise of
+    std ``sigma``; the mutual information between the hypothesis and that observation is
+    estimated with the pairwise Bhattacharyya bound of Kolchinsky & Tracey (2017):
+
+        I_k = -sum_h w_h log sum_h' w_h' exp(-|y_kh - y_kh'|^2 / (8 sigma^2))
+
+    It is 0 when every hypothesis predicts the same outcome (a certain belief), and reaches
+    the hypotheses' entropy -sum w log w when every pair of outcomes is well separated.
+
+    Shapes: traj (H, K, T+1, N, 2), weights (H,) -> (K,).
+    """
+    traj = np.asarray(traj, dtype=float)
+    H, K, T1 = traj.shape[:3]
+    if H == 1:
+        return np.zeros(K)
+    frames = np.unique(np.linspace(0, T1 - 1, n_frames + 1).round().astype(int)[1:])
+    y = traj[:, :, frames].transpose(1, 0, 2, 3, 4).reshape(K, H, -1)  # (K, H, F*N*2)
+    d2 = ((y[:, :, None] - y[:, None, :]) ** 2).sum(-1)  # (K, H, H), exact zeros kept
+    w = np.asarray(weights, dtype=float)
+    kernel = (w[None, None, :] * np.exp(-d2 / (8.0 * sigma**2))).sum(-1)  # (K, H)
+    return np.maximum(-(w[None] * np.log(kernel)).sum(-1), 0.0)

@@ -1,0 +1,687 @@
+"""The planner's shell: BRDPN as injected dynamics, one search per push, the PlanResult.
+
+`run_plan` (behind `planner.api.plan`) does, for each push of the sequence:
+
+    hypotheses  H joint assignments sampled from the belief (planner.hypotheses)
+    search      elite-mixture CEM over push vectors (planner.optimizer), each candidate
+                -> contact path -> cheap feasibility -> 20 Hz pusher frames
+                -> rollout under the first ``search_hypotheses`` hypotheses
+                -> objective of the mode (planner.scoring)
+    rescore     the best few distinct candidates again under all H hypotheses
+    verify      best first, through IK + Ruckig (planner.trajectory) until one passes
+
+Later pushes of a sequence start from the previous push's predicted outcome under each
+hypothesis; only the first push gets its full trajectory returned. `PushPlanner` is the
+thin stateful shell that keeps the last sequence to warm-start the next call with.
+
+Dynamics contract (K candidates, H hypotheses, T frames, N objects):
+    dynamics(pos0 (H, N, 2), vel0 (H, N, 2) m/s, hand (K, T+1, 2), hypotheses (H, N, N))
+        -> (H, K, T+1, N, 2) positions, frame 0 = pos0
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from planner import candidates as cand
+from planner.api import (
+    Alternative,
+    Goal,
+    LimitsApplied,
+    PlanMode,
+    PlanRequest,
+    PlanRequestError,
+    PlanResult,
+    PlanStatus,
+    PushSpec,
+    validate_request,
+)
+from planner.config import PlannerConfig
+from planner.hypotheses import one_hot, relevant_entropy, sample_hypotheses
+from planner.optimizer import Search, minimise
+from planner.scoring import GoalArrays, goal_arrays, goal_met_now, info_gain, risk, task_cost
+from planner.trajectory import FRAME_DT, RobotPlan, UnreachableError, build_trajectory
+from planner.ur10 import BASE_XY, JOINT_NAMES, LIMITS
+
+__all__ = ["Dynamics", "PushPlanner", "Scene", "model_dynamics", "run_plan", "scene_from_state"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONFIG = PlannerConfig()
+
+Dynamics = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the planner needs from a belief state.
+
+    Shapes: pos (N, 2) m, vel (N, 2) m/s, diameters (N,), belief (N, N, C).
+    """
+
+    pos: np.ndarray
+    vel: np.ndarray
+    diameters: np.ndarray
+    hand_diameter: float
+    belief: np.ndarray
+
+
+def scene_from_state(model: object, state: object) -> Scene:
+    """Read positions, velocities and the belief off a BRDPN belief state.
+
+    Raises:
+        PlanRequestError: when nothing has been observed yet (no positions to plan from).
+    """
+    if getattr(state, "last_pos", None) is None:
+        raise PlanRequestError("state", "observe at least one frame before planning")
+    return Scene(
+        pos=np.asarray(state.last_pos, dtype=float),
+        vel=np.asarray(state.last_disp, dtype=float) / model.frame_dt,
+        diameters=np.asarray(state.diameters, dtype=float),
+        hand_diameter=float(state.hand_diameter),
+        belief=np.asarray(model.belief(state), dtype=float),
+    )
+
+
+def model_dynamics(
+    model: object, diameters: np.ndarray, hand_diameter: float, chunk: int
+) -> Dynamics:
+    """BRDPN's batched rollout behind the planner's dynamics contract.
+
+    Hypotheses that share a start state go into one batch of H*K rollouts (in chunks of at
+    most ``chunk``); otherwise one call per hypothesis.
+    """
+    d = np.asarray(diameters, dtype=float)
+
+    def dynamics(
+        pos0: np.ndarray, vel0: np.ndarray, hand: np.ndarray, hypotheses: np.ndarray
+    ) -> np.ndarray:
+        """Shapes: pos0 (H, N, 2), vel0 (H, N, 2), hand (K, T+1, 2), hypotheses (H, N, N)
+        -> (H, K, T+1, N, 2)."""
+        H, N = pos0.shape[:2]
+        K, T1 = hand.shape[:2]
+        rel = one_hot(hypotheses, model.n_classes)  # (H, N, N, C)
+        out = np.empty((H, K, T1, N, 2))
+        out[:, :, 0] = pos0[:, None]
+        shared = np.allclose(pos0, pos0[:1]) and np.allclose(vel0, vel0[:1])
+        if shared:
+            hp = np.broadcast_to(hand[None], (H, K, T1, 2)).reshape(H * K, T1, 2)
+            rr = np.repeat(rel, K, axis=0)  # (H*K, N, N, C), hypothesis-major
+            flat = out.reshape(H * K, T1, N, 2)
+            for s in range(0, H * K, chunk):
+                flat[s : s + chunk, 1:] = model.rollout(
+                    pos0[0], vel0[0], hp[s : s + chunk], d, rr[s : s + chunk], hand_diameter
+                )
+        else:
+            for h in range(H):
+                for s in range(0, K, chunk):
+                    out[h, s : s + chunk, 1:] = model.rollout(
+                        pos0[h], vel0[h], hand[s : s + chunk], d, rel[h : h + 1], hand_diameter
+                    )
+        return out
+
+    return dynamics
+
+
+# --------------------------------------------------------------------------- one push
+
+
+@dataclass
+class _Clock:
+    """Wall-clock accounting of one call (internal, mutable)."""
+
+    start: float
+    deadline: float
+    t: dict[str, float] = field(
+        default_factory=lambda: dict.fromkeys(
+            ("sample", "model", "score", "ik", "ruckig", "other"), 0.0
+        )
+    )
+    scored: int = 0
+
+    def add(self, name: str, since: float) -> float:
+        now = time.perf_counter()
+        self.t[name] += now - since
+        return now
+
+
+@dataclass(frozen=True)
+class _Stage:
+    """The inputs of one push's search (start state per hypothesis, the belief's hypotheses).
+
+    Shapes: pos0 (H, N, 2), vel0 (H, N, 2), hyps (H, N, N), weights (H,).
+    """
+
+    pos0: np.ndarray
+    vel0: np.ndarray
+    hyps: np.ndarray
+    weights: np.ndarray
+    q_start: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Choice:
+    """The chosen push of one stage and its prediction under all hypotheses.
+
+    Shapes: hand (T+1, 2), traj (H, T+1, N, 2).
+    """
+
+    params: np.ndarray
+    path: np.ndarray
+    hand: np.ndarray
+    traj: np.ndarray
+    values: dict[str, float]
+    robot: RobotPlan
+    alternatives: tuple[Alternative, ...]
+
+
+_VALUE_KEYS = ("score", "cost", "cost_std", "info", "goal_p")
+
+
+class _Objective:
+    """Turns predicted outcomes into the minimised score of the mode (resolved once)."""
+
+    def __init__(self, mode: PlanMode, goal: Goal | None, cfg: PlannerConfig, aversion: float):
+        self.mode, self.cfg, self.aversion = mode, cfg, aversion
+        self.goal: GoalArrays = goal_arrays(goal)
+        g = goal or Goal()
+        self.constraints = goal_arrays(Goal(keep_out=g.keep_out, still=g.still))
+        self.task_weight = cfg.score.explore_task_weight
+
+    def __call__(
+        self, traj: np.ndarray, hand: np.ndarray, length: np.ndarray, w: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """Shapes: traj (H, K, T+1, N, 2), hand (K, T+1, 2), length (K,), w (H,) -> (K,) each."""
+        sc = self.cfg.score
+        cost, met = task_cost(traj, hand, length, self.goal, sc)
+        mean, std, risky = risk(cost, w, self.aversion)
+        info = info_gain(traj, w, sc.info_sigma, sc.info_frames)
+        if self.mode is PlanMode.TASK:
+            score = risky
+        elif self.mode is PlanMode.EXPLORE:
+            c_cost, _ = task_cost(traj, hand, length, self.constraints, sc)
+            score = -info + risk(c_cost, w, self.aversion)[2]
+        else:  # exploration inside "auto": information first, the task as a tie-breaker
+            score = -info + self.task_weight * risky
+        return {
+            "score": score,
+            "cost": mean,
+            "cost_std": std,
+            "info": info,
+            "goal_p": (w[:, None] * met).sum(0),
+        }
+
+
+def _score_fn(
+    dynamics: Dynamics,
+    stage: _Stage,
+    n_hyp: int,
+    layout: cand.Layout,
+    objective: _Objective,
+    cfg: PlannerConfig,
+    speed: float,
+    clock: _Clock,
+) -> Callable[[np.ndarray], dict[str, np.ndarray]]:
+    """The optimiser's ``score(U)``: cheap checks, then the model under n_hyp hypotheses."""
+    w = stage.weights[:n_hyp] / stage.weights[:n_hyp].sum()
+    space = cfg.push
+
+    def score(U: np.ndarray) -> dict[str, np.ndarray]:
+        t0 = time.perf_counter()
+        K = len(U)
+        paths, length = cand.contact_paths(U, space)
+        reason = cand.feasible(paths, layout, space)
+        ok = np.flatnonzero(reason == cand.FEASIBLE)
+        out = {k: np.full(K, np.inf if k == "score" else np.nan) for k in _VALUE_KEYS}
+        out["reason"] = reason.astype(float)
+        t0 = clock.add("sample", t0)
+        if len(ok):
+            hand = cand.hand_frames(paths[ok], length[ok], speed, space, FRAME_DT)
+            t0 = clock.add("sample", t0)
+            traj = dynamics(stage.pos0[:n_hyp], stage.vel0[:n_hyp], hand, stage.hyps[:n_hyp])
+            t0 = clock.add("model", t0)
+            vals = objective(traj, hand, length[ok], w)
+            for k, v in vals.items():
+                out[k][ok] = v
+            out["score"][ok] = np.where(np.isfinite(vals["score"]), vals["score"], np.inf)
+            clock.add("score", t0)
+        clock.scored += K
+        return out
+
+    return score
+
+
+def _allowance(
+    clock: _Clock, deadline: float, budget: int | None, per: list[float]
+) -> Callable[[int], int]:
+    """How many of the next n candidates fit the time and sample budgets."""
+    used0 = clock.scored
+
+    def allowance(n: int) -> int:
+        if budget is not None:
+            n = min(n, budget - (clock.scored - used0))
+        if per and np.isfinite(deadline):  # seconds per candidate, from the last iteration
+            left = deadline - time.perf_counter()
+            fit = int(left / max(per[-1], 1e-6))
+            n = min(n, fit) if fit >= max(4, n // 4) else 0
+        return max(n, 0)
+
+    return allowance
+
+
+def _search_push(
+    dynamics: Dynamics,
+    stage: _Stage,
+    layout: cand.Layout,
+    objective: _Objective,
+    cfg: PlannerConfig,
+    req: PlanRequest,
+    rng: np.random.Generator,
+    clock: _Clock,
+    deadline: float,
+    sample_budget: int | None,
+    warm: np.ndarray | None,
+) -> Search:
+    """CEM under the first ``search_hypotheses`` hypotheses, then the best few re-scored."""
+    space = cfg.push
+    n_search = min(cfg.opt.search_hypotheses, len(stage.weights))
+    base = _score_fn(dynamics, stage, n_search, layout, objective, cfg, req.speed, clock)
+    per: list[float] = []
+
+    def timed(U: np.ndarray) -> dict[str, np.ndarray]:
+        t0 = time.perf_counter()
+        vals = base(U)
+        per.append((time.perf_counter() - t0) / max(len(U), 1))
+        return vals
+
+    search = minimise(
+        score=timed,
+        prior=lambda g, n: cand.prior_sample(g, n, layout, space),
+        project=lambda U: cand.project(U, space),
+        n_params=cand.n_params(space),
+        cfg=cfg.opt,
+        rng=rng,
+        allowance=_allowance(clock, deadline, sample_budget, per),
+        warm=warm,
+    )
+    if n_search == len(stage.weights) or search.best < 0:
+        return search
+    top = _ranked(search, cfg.opt.rescore, space)
+    full = _score_fn(dynamics, stage, len(stage.weights), layout, objective, cfg, req.speed, clock)
+    vals = full(search.params[top])
+    values = {k: v.copy() for k, v in search.values.items()}
+    for k, v in vals.items():
+        values[k][top] = v
+    rest = np.setdiff1d(np.arange(len(search.params)), top)
+    values["score"][rest] = np.inf  # only candidates scored under every hypothesis compete
+    finite = np.flatnonzero(np.isfinite(values["score"]))
+    best = int(finite[np.argmin(values["score"][finite])]) if len(finite) else -1
+    return replace(search, values=values, best=best)
+
+
+def _ranked(search: Search, n: int, space: object) -> np.ndarray:
+    """Indices of up to n finite-scored candidates, best first, skipping near-duplicates
+    (start within 2 cm, heading within 0.2 rad, length within 2 cm of a kept one)."""
+    order = np.argsort(search.scores, kind="stable")
+    order = order[np.isfinite(search.scores[order])]
+    kept: list[int] = []
+    for i in order:
+        u = search.params[i]
+        dup = False
+        for j in kept:
+            v = search.params[j]
+            dh = abs((u[cand.HEADING] - v[cand.HEADING] + np.pi) % (2 * np.pi) - np.pi)
+            close = np.hypot(u[cand.X0] - v[cand.X0], u[cand.Y0] - v[cand.Y0]) < 0.02
+            if close and dh < 0.2 and abs(u[cand.LENGTH] - v[cand.LENGTH]) < 0.02:
+                dup = True
+                break
+        if not dup:
+            kept.append(int(i))
+        if len(kept) >= n:
+            break
+    return np.asarray(kept, dtype=int)
+
+
+def _verify(
+    search: Search,
+    stage: _Stage,
+    dynamics: Dynamics,
+    cfg: PlannerConfig,
+    req: PlanRequest,
+    clock: _Clock,
+    hard_deadline: float,
+) -> tuple[_Choice | None, PlanStatus, str]:
+    """Best first through IK + Ruckig; the first that passes is the plan, the next few that
+    pass are its ranked alternatives."""
+    space = cfg.push
+    order = _ranked(search, cfg.max_verify, space)
+    if len(order) == 0:
+        reasons = search.values.get("reason", np.zeros(0)).astype(int)
+        counts = {cand.REASONS[r]: int((reasons == r).sum()) for r in np.unique(reasons)}
+        return None, PlanStatus.NO_REACHABLE_CANDIDATE, f"no feasible candidate ({counts})"
+    paths, _ = cand.contact_paths(search.params[order], space)
+    chosen: list[tuple[int, RobotPlan]] = []
+    failures: list[str] = []
+    timed_out = False
+    for r in range(len(order)):
+        if chosen and len(chosen) > req.n_alternatives:
+            break
+        if time.perf_counter() > hard_deadline and (chosen or r > 0):
+            timed_out = not chosen
+            break
+        t0 = time.perf_counter()
+        try:
+            robot = build_trajectory(paths[r], stage.q_start, req.speed, space, cfg.traj_dt)
+        except UnreachableError as err:
+            failures.append(str(err))
+            clock.add("ik", t0)  # a rejection is (almost all) IK time
+            continue
+        for k, v in robot.timings.items():
+            clock.t[k] += v
+        chosen.append((r, robot))
+    if not chosen:
+        status = PlanStatus.TIMED_OUT if timed_out else PlanStatus.NO_REACHABLE_CANDIDATE
+        why = "; ".join(failures[:3])
+        return None, status, f"{len(failures)} candidates failed IK/timing ({why})"
+    r0, robot = chosen[0]
+    i0 = int(order[r0])
+    t0 = time.perf_counter()
+    path = paths[r0]
+    length = np.array([np.linalg.norm(np.diff(path, axis=0), axis=1).sum()])
+    hand = cand.hand_frames(path[None], length, req.speed, space, FRAME_DT)
+    traj = dynamics(stage.pos0, stage.vel0, hand, stage.hyps)[:, 0]  # (H, T+1, N, 2)
+    clock.add("model", t0)
+    alts = tuple(
+        Alternative(
+            push=PushSpec(tuple(map(float, search.params[order[r]])), paths[r], req.speed),
+            score=float(search.scores[order[r]]),
+            expected_cost=float(search.values["cost"][order[r]]),
+            cost_std=float(search.values["cost_std"][order[r]]),
+            info_gain=float(search.values["info"][order[r]]),
+            reachable=True,
+        )
+        for r, _ in chosen
+    )
+    values = {k: float(v[i0]) for k, v in search.values.items()}
+    return (
+        _Choice(search.params[i0], path, hand[0], traj, values, robot, alts),
+        PlanStatus.SUCCESS,
+        "",
+    )
+
+
+# --------------------------------------------------------------------------- the call
+
+
+def _choose_mode(req: PlanRequest, belief: np.ndarray, cfg: PlannerConfig) -> tuple[PlanMode, str]:
+    mode = PlanMode(req.mode)
+    goal = req.goal
+    objects = goal.relevant_objects() if goal is not None and goal.has_target else None
+    ent = relevant_entropy(belief, objects)
+    where = "goal-relevant" if objects is not None else "any"
+    if mode is PlanMode.TASK:
+        return mode, f"requested task ({where} pair entropy {ent:.2f} nats)"
+    if mode is PlanMode.EXPLORE:
+        return mode, f"requested exploration ({where} pair entropy {ent:.2f} nats)"
+    if goal is None or not goal.has_target:
+        return PlanMode.EXPLORE, "auto: the goal has no target, explore"
+    if ent > cfg.score.explore_entropy:
+        return PlanMode.AUTO, (
+            f"auto: explore, {where} pair entropy {ent:.2f} > {cfg.score.explore_entropy} nats"
+        )
+    return PlanMode.TASK, (
+        f"auto: task, {where} pair entropy {ent:.2f} <= {cfg.score.explore_entropy} nats"
+    )
+
+
+def _limits_applied(req: PlanRequest, cfg: PlannerConfig) -> LimitsApplied:
+    L = LIMITS
+    return LimitsApplied(
+        L.q_min, L.q_max, L.qd_max, L.qdd_max, L.qddd_max, req.speed, cfg.push.accel, cfg.push.jerk
+    )
+
+
+def _layout(scene: Scene, pos: np.ndarray, goal: Goal | None, mode: PlanMode) -> cand.Layout:
+    N = len(scene.diameters)
+    targets = np.full((N, 2), np.nan)
+    focus = np.ones(N)
+    if goal is not None:
+        rel = list(goal.relevant_objects())
+        for t in goal.targets:
+            targets[t.index] = t.position
+        for g in goal.groups:
+            centre = 0.5 * (np.asarray(g.region.lo) + np.asarray(g.region.hi))
+            for i in g.indices:
+                targets[i] = centre
+        moving = [i for i in rel if i not in goal.still]
+        if moving and mode is not PlanMode.EXPLORE:
+            focus = np.full(N, 0.15)
+            focus[moving] = 1.0
+        for i in goal.still:
+            focus[i] = 0.05
+    if mode is PlanMode.EXPLORE:
+        targets[:] = np.nan  # exploration: any heading
+    return cand.Layout(pos, scene.diameters / 2, scene.hand_diameter / 2, focus, targets, BASE_XY)
+
+
+def _empty_result(
+    status: PlanStatus,
+    message: str,
+    mode: PlanMode,
+    reason: str,
+    req: PlanRequest,
+    cfg: PlannerConfig,
+    scene: Scene,
+    clock: _Clock,
+    version: str,
+) -> PlanResult:
+    N = len(scene.diameters)
+    return PlanResult(
+        status=status,
+        message=message,
+        mode=mode,
+        mode_reason=reason,
+        joint_names=JOINT_NAMES,
+        q_start=np.asarray(req.q_start, dtype=float),
+        trajectory=None,
+        phases=(),
+        pusher_xyz=np.zeros((0, 3)),
+        frame="table",
+        push=None,
+        sequence=(),
+        limits=_limits_applied(req, cfg),
+        pred_t=np.zeros(1),
+        pred_hand=np.zeros((1, 2)),
+        pred_mean=scene.pos[None].copy(),
+        pred_std=np.zeros((1, N, 2)),
+        expected_cost=float("nan"),
+        cost_std=float("nan"),
+        info_gain=0.0,
+        goal_probability=float(goal_met_now(scene.pos, req.goal)),
+        hypotheses=np.zeros((0, N, N), dtype=np.int64),
+        hypothesis_weights=np.zeros(0),
+        alternatives=(),
+        planning_time_s=time.perf_counter() - clock.start,
+        timings=dict(clock.t),
+        n_scored=clock.scored,
+        model_version=version,
+        seed=req.seed,
+    )
+
+
+def plan_scene(
+    dynamics: Dynamics,
+    scene: Scene,
+    req: PlanRequest,
+    cfg: PlannerConfig = DEFAULT_CONFIG,
+    model_version: str = "",
+) -> PlanResult:
+    """Plan on a scene with injected dynamics (the pure entry point; `run_plan` wraps it).
+
+    Raises:
+        PlanRequestError: invalid request or goal (the field is named).
+    """
+    start = time.perf_counter()
+    validate_request(req, len(scene.diameters), len(JOINT_NAMES))
+    budget = req.time_budget_s
+    clock = _Clock(start, start + (budget if budget is not None else np.inf))
+    rng = np.random.default_rng(req.seed)
+    mode, reason = _choose_mode(req, scene.belief, cfg)
+    if mode is not PlanMode.EXPLORE and goal_met_now(scene.pos, req.goal):
+        return _empty_result(
+            PlanStatus.GOAL_ALREADY_MET, "the current state already meets the goal",
+            PlanMode.TASK, reason, req, cfg, scene, clock, model_version,
+        )  # fmt: skip
+    t0 = time.perf_counter()
+    hyps, weights = sample_hypotheses(scene.belief, req.n_hypotheses, rng)
+    H = len(weights)
+    stage = _Stage(
+        pos0=np.broadcast_to(scene.pos, (H, *scene.pos.shape)).copy(),
+        vel0=np.broadcast_to(scene.vel, (H, *scene.vel.shape)).copy(),
+        hyps=hyps,
+        weights=weights,
+        q_start=np.asarray(req.q_start, dtype=float),
+    )
+    clock.add("other", t0)
+    objective = _Objective(mode, req.goal, cfg, req.risk_aversion)
+    warm = np.asarray(req.warm_start, dtype=float) if req.warm_start else None
+    n_p = cand.n_params(cfg.push)
+    if warm is not None and warm.shape[-1] != n_p:
+        raise PlanRequestError("warm_start", f"rows must have {n_p} values, got {warm.shape}")
+    shares = np.array([0.6] + [0.4 / max(req.n_pushes - 1, 1)] * (req.n_pushes - 1))
+    shares = shares / shares.sum()
+    reserve = 0.08 * (1 + req.n_alternatives)  # seconds kept for IK + Ruckig of the winners
+    choices: list[_Choice] = []
+    status, message = PlanStatus.SUCCESS, ""
+    first_stage = stage
+    for p in range(req.n_pushes):
+        now = time.perf_counter()
+        if budget is None:
+            stage_deadline = np.inf
+        else:
+            left = clock.deadline - now - reserve * (req.n_pushes - p)
+            stage_deadline = now + max(left, 0.0) * shares[p] / shares[p:].sum()
+        sample_budget = None
+        if req.sample_budget is not None:
+            sample_budget = max(int(req.sample_budget * shares[p]), 1)
+        layout = _layout(scene, stage.pos0[0], req.goal, mode)
+        stage_warm = None if warm is None or p >= len(warm) else warm[p:]
+        search = _search_push(
+            dynamics, stage, layout, objective, cfg, req, rng, clock, stage_deadline,
+            sample_budget, stage_warm,
+        )  # fmt: skip
+        hard = clock.deadline + 0.5 if budget is not None else np.inf
+        choice, st, msg = _verify(search, stage, dynamics, cfg, req, clock, hard)
+        if choice is None:
+            if p == 0:
+                status, message = st, msg
+            break
+        choices.append(choice)
+        end = choice.traj[:, -1]  # (H, N, 2): the next push starts from this outcome
+        stage = replace(
+            stage,
+            pos0=end,
+            vel0=(choice.traj[:, -1] - choice.traj[:, -2]) / FRAME_DT,
+            q_start=choice.robot.trajectory.q[-1],
+        )
+    if not choices:
+        return _empty_result(status, message, _result_mode(mode), reason, req, cfg, scene, clock,
+                             model_version)  # fmt: skip
+    return _result(choices, mode, reason, req, cfg, scene, clock, model_version, first_stage)
+
+
+def _result_mode(mode: PlanMode) -> PlanMode:
+    return PlanMode.EXPLORE if mode is PlanMode.AUTO else mode
+
+
+def _result(
+    choices: list[_Choice],
+    mode: PlanMode,
+    reason: str,
+    req: PlanRequest,
+    cfg: PlannerConfig,
+    scene: Scene,
+    clock: _Clock,
+    version: str,
+    first_stage: _Stage,
+) -> PlanResult:
+    first = choices[0]
+    t0 = time.perf_counter()
+    hyps, weights = first_stage.hyps, first_stage.weights
+    w = weights[:, None, None, None]
+    mean = (w * first.traj).sum(0)
+    std = np.sqrt(np.maximum((w * (first.traj - mean) ** 2).sum(0), 0.0))
+    out_mode = _result_mode(mode)
+    info = first.values["info"]
+    if mode is PlanMode.AUTO and info < cfg.score.min_info_gain:
+        out_mode = PlanMode.TASK
+        reason += f"; no informative push (best gain {info:.3f} nats), task instead"
+    robot = first.robot
+    T1 = len(first.hand)
+    clock.add("other", t0)
+    msg = f"{len(choices)} push(es) planned; first push {robot.trajectory.duration:.2f} s"
+    return PlanResult(
+        status=PlanStatus.SUCCESS,
+        message=msg,
+        mode=out_mode,
+        mode_reason=reason,
+        joint_names=JOINT_NAMES,
+        q_start=np.asarray(req.q_start, dtype=float),
+        trajectory=robot.trajectory,
+        phases=robot.phases,
+        pusher_xyz=robot.pusher_xyz,
+        frame="table",
+        push=PushSpec(tuple(map(float, first.params)), first.path, req.speed),
+        sequence=tuple(PushSpec(tuple(map(float, c.params)), c.path, req.speed) for c in choices),
+        limits=_limits_applied(req, cfg),
+        pred_t=robot.contact_t0 + FRAME_DT * np.arange(T1),
+        pred_hand=first.hand,
+        pred_mean=mean,
+        pred_std=std,
+        expected_cost=first.values["cost"],
+        cost_std=first.values["cost_std"],
+        info_gain=info,
+        goal_probability=first.values["goal_p"],
+        hypotheses=hyps,
+        hypothesis_weights=weights,
+        alternatives=first.alternatives,
+        planning_time_s=time.perf_counter() - clock.start,
+        timings=dict(clock.t),
+        n_scored=clock.scored,
+        model_version=version,
+        seed=req.seed,
+    )
+
+
+def run_plan(
+    model: object, state: object, req: PlanRequest, cfg: PlannerConfig = DEFAULT_CONFIG
+) -> PlanResult:
+    """`planner.api.plan`: BRDPN's rollout as the dynamics, the belief state as the scene."""
+    scene = scene_from_state(model, state)
+    dyn = model_dynamics(model, scene.diameters, scene.hand_diameter, cfg.rollout_chunk)
+    return plan_scene(dyn, scene, req, cfg, str(getattr(model, "version", "")))
+
+
+class PushPlanner:
+    """The thin stateful shell: plans, and warm-starts each call with the rest of the last
+    sequence (the caller executes the first push, observes, and calls again)."""
+
+    def __init__(self, model: object, cfg: PlannerConfig = DEFAULT_CONFIG) -> None:
+        self.model, self.cfg = model, cfg
+        self._rest: tuple[tuple[float, ...], ...] = ()
+
+    def plan(self, state: object, req: PlanRequest) -> PlanResult:
+        """Plan with ``req``; uses the previous sequence's remaining pushes as warm start."""
+        if not req.warm_start and self._rest:
+            req = replace(req, warm_start=self._rest)
+        res = run_plan(self.model, state, req, self.cfg)
+        self._rest = tuple(p.params for p in res.sequence[1:]) if res.ok else ()
+        return res

@@ -1,0 +1,181 @@
+"""From a contact path to the UR10 joint trajectory a robot controller runs.
+
+    contact path (M, 2) at table height
+      -> 1-DoF Ruckig profile along it (timing.time_cartesian_path), sampled at 20 Hz
+      -> UR10 IK of those points, of a vertical descent before and a lift after (ur10.ik_path)
+      -> chained Ruckig state-to-state segments under the joint limits (timing.chain_segments):
+         approach  q_start -> above the start -> down to the start      (time-optimal)
+         contact   the timed IK points, each segment at least its Cartesian duration
+         retreat   lift straight up                                      (time-optimal)
+      -> one JointTrajectory at a fixed step, with phase markers and the pusher's path (FK)
+
+Each part starts and ends at rest; a part's end state is held to the next step of the
+common clock, so the parts join continuously on one fixed-step grid.
+
+Shapes: M path points, S trajectory samples, D arm joints (6).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.api import Phase
+from planner.config import PushSpace
+from planner.timing import JointTrajectory, chain_segments, time_cartesian_path
+from planner.ur10 import LIMITS, REST_Q, ArmLimits, fk, ik_path
+
+__all__ = ["FRAME_DT", "RobotPlan", "UnreachableError", "build_trajectory", "concat_at_rest"]
+
+FRAME_DT: float = 0.05
+"""Model frame period (s): the contact path is solved at this rate (about 1 cm apart)."""
+
+_DESCENT_STEPS = 3
+_MAX_PATH_ERROR_M = 0.004
+
+
+class UnreachableError(ValueError):
+    """A push the arm cannot execute (IK, joint limits or timing); the message says why."""
+
+
+@dataclass(frozen=True, eq=False)
+class RobotPlan:
+    """A push as the arm executes it.
+
+    Shapes: pusher_xyz (S, 3) tool point along ``trajectory`` (table frame).
+    """
+
+    trajectory: JointTrajectory
+    phases: tuple[Phase, ...]
+    pusher_xyz: np.ndarray
+    contact_t0: float  # trajectory time at which the contact phase (and the model) starts
+    path_error_m: float  # largest distance of the contact phase's pusher from the path
+    timings: dict[str, float]
+
+
+def concat_at_rest(parts: list[JointTrajectory], dt: float) -> tuple[JointTrajectory, list[int]]:
+    """Join trajectories that each start and end at rest on one clock of step ``dt``.
+
+    The end state of each part (at rest) is moved to the next multiple of dt, and the next
+    part's first sample (the same state) is dropped.
+
+    Shapes: -> JointTrajectory with q (S, D), and the sample index where each part starts.
+    """
+    t_all, q_all, qd_all, qdd_all, starts = [], [], [], [], []
+    offset, n = 0, 0
+    for k, p in enumerate(parts):
+        steps = np.round(p.t / dt).astype(int)
+        if abs(p.t[-1] - steps[-1] * dt) > 1e-9:  # end off the grid: hold it to the next step
+            steps[-1] = int(np.floor(p.t[-1] / dt + 1e-9)) + 1
+        first = 0 if k == 0 else 1  # a later part's first sample repeats the previous end
+        starts.append(max(n - first, 0))
+        t_all.append((offset + steps[first:]) * dt)
+        q_all.append(p.q[first:])
+        qd_all.append(p.qd[first:])
+        qdd_all.append(p.qdd[first:])
+        n += len(p.t) - first
+        offset += steps[-1]
+    traj = JointTrajectory(
+        t=np.concatenate(t_all),
+        q=np.concatenate(q_all),
+        qd=np.concatenate(qd_all),
+        qdd=np.concatenate(qdd_all),
+        dt=dt,
+    )
+    return traj, starts
+
+
+def _ik(xy: np.ndarray, z: float, seed: np.ndarray, what: str, limits: ArmLimits) -> np.ndarray:
+    res = ik_path(xy, z, seed, limits=limits)
+    if not res.ok:
+        raise UnreachableError(f"{what}: {res.reason}")
+    return res.q
+
+
+def _distance_to_path(p: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Distance of points to a polyline. Shapes: p (S, 2), path (M, 2) -> (S,)."""
+    a, b = path[:-1], path[1:]  # (M-1, 2)
+    ab = b - a
+    u = np.clip(((p[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
+    closest = a + u[..., None] * ab  # (S, M-1, 2)
+    return np.linalg.norm(p[:, None] - closest, axis=-1).min(-1)
+
+
+def build_trajectory(
+    path_xy: np.ndarray,
+    q_start: np.ndarray,
+    speed: float,
+    space: PushSpace,
+    dt: float,
+    limits: ArmLimits = LIMITS,
+) -> RobotPlan:
+    """The full joint trajectory of one push, from ``q_start`` (at rest) back to rest.
+
+    Raises:
+        UnreachableError: an IK point fails (unreachable, joint limits, branch flip), Ruckig
+            cannot time a segment, the contact phase leaves the path by more than 4 mm, or
+            the approach or retreat dips low away from the push's start or end point.
+
+    Shapes: path_xy (M, 2), q_start (D,) -> RobotPlan.
+    """
+    timings = {"ik": 0.0, "ruckig": 0.0}
+    q_start = np.asarray(q_start, dtype=float)
+    path_xy = np.asarray(path_xy, dtype=float)
+    t0 = time.perf_counter()
+    t_c, xy_c = time_cartesian_path(path_xy, speed, space.accel, space.jerk, FRAME_DT)
+    z_top = space.push_z + space.approach_height
+    levels = np.linspace(z_top, space.push_z, _DESCENT_STEPS + 1)
+    timings["ruckig"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    try:
+        q_top = _ik(xy_c[:1], z_top, q_start, "approach", limits)
+    except UnreachableError:
+        q_top = _ik(xy_c[:1], z_top, REST_Q, "approach", limits)  # q_start far from the branch
+    down = [q_top[0]]
+    for z in levels[1:]:
+        down.append(_ik(xy_c[:1], float(z), down[-1], "descent", limits)[0])
+    q_contact = _ik(xy_c, space.push_z, down[-1], "contact", limits)
+    q_contact[0] = down[-1]
+    up = [q_contact[-1]]
+    for z in levels[::-1][1:]:
+        up.append(_ik(xy_c[-1:], float(z), up[-1], "retreat", limits)[0])
+    timings["ik"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    try:
+        approach = chain_segments(np.asarray(down), limits, dt, q0=q_start)
+        contact = chain_segments(q_contact, limits, dt, durations=np.diff(t_c))
+        retreat = chain_segments(np.asarray(up), limits, dt)
+    except ValueError as err:
+        raise UnreachableError(f"timing: {err}") from err
+    traj, starts = concat_at_rest([approach, contact, retreat], dt)
+    timings["ruckig"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    xyz = fk(traj.q)[:, :3, 3]
+    i_c0, i_c1 = starts[1], starts[2]
+    err = _distance_to_path(xyz[i_c0 : i_c1 + 1, :2], xy_c)
+    err = np.maximum(err, np.abs(xyz[i_c0 : i_c1 + 1, 2] - space.push_z))
+    path_error = float(err.max())
+    if path_error > _MAX_PATH_ERROR_M:
+        raise UnreachableError(f"contact: pusher leaves the path by {path_error * 1000:.1f} mm")
+    low = xyz[:, 2] < space.push_z + 0.5 * space.approach_height
+    near = np.minimum(
+        np.linalg.norm(xyz[:, :2] - xy_c[0], axis=-1),
+        np.linalg.norm(xyz[:, :2] - xy_c[-1], axis=-1),
+    )
+    outside = low & (near > 0.01)
+    outside[i_c0 : i_c1 + 1] = False
+    if outside.any():
+        raise UnreachableError("approach/retreat: the pusher dips low away from the push")
+    timings["ik"] += time.perf_counter() - t0
+    t = traj.t
+    phases = (
+        Phase("approach", 0.0, float(t[i_c0]), 0, i_c0),
+        Phase("contact", float(t[i_c0]), float(t[i_c1]), i_c0, i_c1),
+        Phase("retreat", float(t[i_c1]), float(t[-1]), i_c1, len(t)),
+    )
+    return RobotPlan(traj, phases, xyz, float(t[i_c0]), path_error, timings)
