@@ -1,0 +1,124 @@
+"""The model as the service sees it: a small adapter over `brdpn.api.BRDPN`.
+
+The server talks only to `Backend`; `load_backend` picks the model by name and falls
+back, with a loud warning, to an untrained model when no shipped weights exist (so the
+demo and the tests run while the default weights are being trained).
+
+Shapes (dims legend in docs/ARCHITECTURE.md): N objects, T frames, K candidates,
+H hypotheses, C joint classes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from brdpn.joints import JOINT_NAMES
+from service import wire
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Rollouts of K candidate paths.
+
+    Shapes: mean, std, most_likely (K, T, N, 2); hypotheses (H, N, N) int; weights (H,).
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+    most_likely: np.ndarray
+    hypotheses: np.ndarray
+    weights: np.ndarray
+
+
+class Backend:
+    """One loaded model and the operations the service needs from it."""
+
+    def __init__(self, model: Any, name: str, trained: bool) -> None:
+        self.model = model
+        self.name = name
+        self.trained = trained
+        self.frame_dt = float(model.frame_dt)
+        self.joint_classes: tuple[str, ...] = tuple(model.joint_classes)
+        self.supported: tuple[str, ...] = tuple(
+            getattr(model, "supported_classes", self.joint_classes)
+        )
+        unknown = set(self.joint_classes) - set(JOINT_NAMES)
+        if unknown:
+            raise ValueError(f"model.joint_classes: unknown names {sorted(unknown)}")
+
+    @property
+    def info(self) -> wire.ModelInfo:
+        return wire.ModelInfo(
+            self.name, str(self.model.version), self.supported, self.frame_dt, self.trained
+        )
+
+    def new_state(self, scene: wire.Scene) -> Any:
+        """A fresh belief for ``scene`` with its priors applied."""
+        return self.model.new_belief(
+            np.asarray(scene.diameters, dtype=np.float64),
+            hand_diameter=float(scene.pusher_diameter),
+            allowed=scene.allowed(self.joint_classes),
+        )
+
+    def observe(self, state: Any, pos: np.ndarray, hand: np.ndarray) -> Any:
+        """Shapes: pos (T, N, 2), hand (T, 2) on the frame grid -> new state (pure)."""
+        return self.model.observe(state, pos, hand)
+
+    def belief(self, state: Any) -> np.ndarray:
+        """Shapes: -> (N, N, C) probabilities."""
+        return np.asarray(self.model.belief(state), dtype=np.float64)
+
+    def predict(
+        self, state: Any, hand_paths: np.ndarray, n_hypotheses: int, seed: int, pos0: np.ndarray
+    ) -> Prediction:
+        """Roll out from the last observed frame, or from ``pos0`` at rest before any frame.
+
+        Shapes: hand_paths (K, T+1, 2), pos0 (N, 2) -> `Prediction` with (K, T, N, 2) rollouts.
+        """
+        if getattr(state, "last_pos", None) is None:
+            state = replace(state, last_pos=np.asarray(pos0, dtype=np.float64))
+        p = self.model.predict(state, hand_paths, n_hypotheses, np.random.default_rng(seed))
+        return Prediction(
+            np.asarray(p.mean, dtype=np.float64),
+            np.asarray(p.std, dtype=np.float64),
+            np.asarray(p.most_likely, dtype=np.float64),
+            np.asarray(p.hypotheses, dtype=np.int64),
+            np.asarray(p.weights, dtype=np.float64),
+        )
+
+
+def load_backend(name: str, *, allow_untrained: bool = True, seed: int = 0) -> Backend:
+    """Load model ``name`` (a shipped name or a path) or ``"untrained[:joints]"``.
+
+    When ``name`` cannot be loaded and ``allow_untrained`` is set, an untrained model
+    (same joint set) is served instead and a warning is logged; `Backend.trained` and
+    ``info``/``health`` say so.
+
+    Raises:
+        ValueError: (field ``model``) when the model cannot be loaded and no fallback is allowed.
+    """
+    from brdpn.api import BRDPN
+
+    if name.startswith("untrained"):
+        joints = name.partition(":")[2] or "mixed"
+        return Backend(BRDPN.untrained(joints=joints, seed=seed), name, trained=False)
+    try:
+        return Backend(BRDPN.load(name), name, trained=True)
+    except Exception as e:
+        if not allow_untrained:
+            raise ValueError(f"model: cannot load {name!r}: {e}") from e
+        joints = "fixed" if "fixed" in name else "mixed"
+        log.warning(
+            "model %r could not be loaded (%s); SERVING AN UNTRAINED %s MODEL: beliefs and "
+            "predictions are meaningless until trained weights exist",
+            name,
+            e,
+            joints,
+        )
+        return Backend(BRDPN.untrained(joints=joints, seed=seed), f"untrained:{joints}", False)

@@ -1,0 +1,637 @@
+"""The BRDPN belief service over Zenoh: a thin shell (decode -> validate -> call -> encode).
+
+Keys (``P`` = prefix, default ``brdpn/v1``; docs/PROTOCOL.md has every field):
+
+    P/info, P/health, P/sessions/create, P/sessions/list      any instance
+    P/instance/<iid>/{info,health,create,list}                one given instance
+    P/session/<sid>/{observe,belief,predict,close}            the session's owner only
+    P/session/<sid>/frames                                    put: stream frames
+    P/instances/<iid>                                         liveliness token
+
+Each session's keys are declared by the instance that owns it, so Zenoh routes them to
+their owner (also across routers and machines). The Zenoh callbacks only route: health
+and info are answered on the spot, everything else runs on the worker pool (updates of
+one session through its ordered lane). Every failure is answered with ``reply_err``
+carrying an `service.wire.ErrorReply`; nothing stored changes on a failed request.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import secrets
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, replace
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from service import wire
+from service.lanes import Pool
+from service.model import Backend, load_backend
+from service.resample import n_straight_frames, n_timed_frames, straight_path, timed_path
+from service.sessions import Session
+from service.settings import ServiceConfig, load_settings, settings_from_dict
+from service.store import Store
+from service.zconf import zenoh_config
+
+log = logging.getLogger("brdpn.service")
+
+SERVICE_VERSION = "0.1.0"
+SESSION_OPS = ("observe", "belief", "predict", "close")
+GLOBAL_OPS = ("info", "health", "create", "list")
+
+# Replayed logs were validated when written; do not refuse them if limits were lowered since.
+_REPLAY_LIMITS = wire.Limits(max_frames_per_call=2**62, max_coordinate_m=math.inf)
+
+
+class _Reply:
+    """Answers one query exactly once (ok or err) and finalises it."""
+
+    def __init__(self, query: zenoh.Query) -> None:
+        self.query = query
+
+    def ok(self, msg: Any) -> None:
+        self.query.reply(
+            self.query.key_expr, wire.packb(msg.to_wire()), encoding=zenoh.Encoding(wire.ENCODING)
+        )
+
+    def err(self, code: wire.ErrorCode, message: str, field: str = "") -> None:
+        body = wire.ErrorReply(code.value, message, field).to_wire()
+        self.query.reply_err(wire.packb(body), encoding=zenoh.Encoding(wire.ERROR_ENCODING))
+
+
+class Service:
+    """One service instance. Use as a context manager or call `start` / `close`."""
+
+    def __init__(self, config: ServiceConfig, backend: Backend | None = None) -> None:
+        self.config = config
+        self.limits = config.limits
+        self.keys = wire.Keys(config.prefix)
+        self.instance_id = config.instance_id or secrets.token_hex(8)
+        self.backend = backend or load_backend(
+            config.model, allow_untrained=config.allow_untrained_fallback
+        )
+        self.store = Store(config.state_dir)
+        self.pool = Pool(config.workers, config.limits.max_queued)
+        self.sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()  # guards self.sessions and session creation
+        self._declared: list[Any] = []
+        self._stop = threading.Event()
+        self._reaper: threading.Thread | None = None
+        self.zsession: zenoh.Session | None = None
+        self.started_at = time.monotonic()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> Service:
+        """Open Zenoh, rebuild stored sessions, declare keys and the liveliness token."""
+        import torch
+
+        torch.set_num_threads(self.config.torch_threads)
+        conf = zenoh_config(
+            self.config.zenoh_config,
+            mode=self.config.mode,
+            listen=self.config.listen,
+            connect=self.config.connect,
+        )
+        self.zsession = zenoh.open(conf)
+        self._recover()
+        z, k = self.zsession, self.keys
+        for key, op in (
+            (k.info(), "info"),
+            (k.health(), "health"),
+            (k.create(), "create"),
+            (k.list(), "list"),
+        ):
+            self._declared.append(z.declare_queryable(key, self._global_handler(op), complete=True))
+        self._declared.append(
+            z.declare_queryable(
+                f"{k.prefix}/instance/{self.instance_id}/*", self._on_instance_query, complete=True
+            )
+        )
+        self._declared.append(z.liveliness().declare_token(k.liveliness(self.instance_id)))
+        self._reaper = threading.Thread(target=self._reap_loop, name="brdpn-reaper", daemon=True)
+        self._reaper.start()
+        log.info(
+            "brdpn-service ready: instance %s, prefix %s, model %s (trained=%s), %d sessions",
+            self.instance_id,
+            k.prefix,
+            self.backend.name,
+            self.backend.trained,
+            len(self.sessions),
+        )
+        return self
+
+    def close(self) -> None:
+        """Stop answering, let running work finish, close Zenoh (sessions stay on disk)."""
+        self._stop.set()
+        for d in self._declared:
+            _undeclare(d)
+        with self._lock:
+            for s in self.sessions.values():
+                for d in s.declarations:
+                    _undeclare(d)
+        self.pool.shutdown()
+        with self._lock:
+            for s in self.sessions.values():
+                s.log.close()
+        if self.zsession is not None:
+            self.zsession.close()
+            self.zsession = None
+
+    def __enter__(self) -> Service:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _recover(self) -> None:
+        for rec in self.store.recover():
+            try:
+                first = rec.records[0]
+                scene = wire.Scene.from_wire(
+                    first["scene"], _replay_limits(self.limits), self.backend.supported
+                )
+                sess = Session(
+                    rec.session_id,
+                    scene,
+                    self.backend,
+                    float(first["created_at"]),
+                    self.store.open_log(rec.session_id),
+                    self.pool,
+                )
+                sess.replay(rec.records[1:], _REPLAY_LIMITS)
+            except Exception:
+                log.exception("session %s could not be rebuilt; left on disk", rec.session_id)
+                continue
+            self._declare_session(sess)
+            self.sessions[sess.id] = sess
+            log.info("recovered session %s (%d frames)", sess.id, sess.snapshot.n_frames)
+
+    def _declare_session(self, sess: Session) -> None:
+        assert self.zsession is not None
+        z, k = self.zsession, self.keys
+        sess.declarations = [
+            z.declare_queryable(
+                k.session(sess.id, "*"), self._session_handler(sess), complete=True
+            ),
+            z.declare_subscriber(k.session(sess.id, "frames"), self._frames_handler(sess)),
+        ]
+
+    # ------------------------------------------------------------------ routing (zenoh threads)
+
+    def _global_handler(self, op: str) -> Callable[[zenoh.Query], None]:
+        return lambda q: self._route_global(op, q)
+
+    def _on_instance_query(self, query: zenoh.Query) -> None:
+        op = str(query.key_expr).rsplit("/", 1)[-1]
+        if op not in GLOBAL_OPS:
+            _safe(
+                lambda: _Reply(query).err(
+                    wire.ErrorCode.UNKNOWN_OPERATION,
+                    f"unknown operation {op!r} (one of {GLOBAL_OPS})",
+                    "key",
+                )
+            )
+            return
+        self._route_global(op, query)
+
+    def _route_global(self, op: str, query: zenoh.Query) -> None:
+        if op in ("info", "health"):  # cheap: answered here so a busy pool never delays them
+            self._serve(query, self._op_info if op == "info" else self._op_health, empty=True)
+        elif op == "create":
+            self._submit(query, lambda: self._serve(query, self._op_create))
+        else:
+            self._submit(query, lambda: self._serve(query, self._op_list, empty=True))
+
+    def _session_handler(self, sess: Session) -> Callable[[zenoh.Query], None]:
+        def handler(query: zenoh.Query) -> None:
+            op = str(query.key_expr).rsplit("/", 1)[-1]
+            if op == "observe":
+                self._submit(
+                    query,
+                    lambda: self._serve(query, lambda o: self._op_observe(sess, o)),
+                    lane=sess,
+                )
+            elif op == "close":
+                self._submit(
+                    query,
+                    lambda: self._serve(query, lambda o: self._op_close(sess, o), empty=True),
+                    lane=sess,
+                )
+            elif op == "belief":
+                self._submit(
+                    query,
+                    lambda: self._serve(query, lambda o: self._op_belief(sess, o), empty=True),
+                )
+            elif op == "predict":
+                self._submit(query, lambda: self._serve(query, lambda o: self._op_predict(sess, o)))
+            else:
+                msg = (
+                    f"{op!r} is put-only: publish frames there"
+                    if op == "frames"
+                    else f"unknown operation {op!r} (one of {SESSION_OPS})"
+                )
+                _safe(lambda: _Reply(query).err(wire.ErrorCode.UNKNOWN_OPERATION, msg, "key"))
+
+        return handler
+
+    def _frames_handler(self, sess: Session) -> Callable[[zenoh.Sample], None]:
+        def handler(sample: zenoh.Sample) -> None:
+            data = sample.payload.to_bytes()
+            if self.pool.full():
+                self._put_failed(sess, wire.WireError(wire.ErrorCode.OVERLOADED, "queue full"))
+                return
+            sess.lane.submit(lambda: self._put_frames(sess, data))
+
+        return handler
+
+    def _submit(
+        self, query: zenoh.Query, task: Callable[[], None], lane: Session | None = None
+    ) -> None:
+        if self.pool.full():
+            _safe(
+                lambda: _Reply(query).err(
+                    wire.ErrorCode.OVERLOADED, f"{self.pool.queued} queries queued; retry later"
+                )
+            )
+            return
+        (lane.lane.submit if lane is not None else self.pool.submit)(task)
+
+    # ------------------------------------------------------------------ serving (workers)
+
+    def _serve(
+        self, query: zenoh.Query, fn: Callable[[dict[str, Any]], Any], empty: bool = False
+    ) -> None:
+        """Decode, run ``fn``, reply; every failure becomes a structured ``reply_err``."""
+        r = _Reply(query)
+        try:
+            with query:
+                try:
+                    data = query.payload.to_bytes() if query.payload is not None else b""
+                    if not data and empty:
+                        obj: Any = {"schema_version": wire.SCHEMA_VERSION}
+                    else:
+                        obj = wire.unpackb(data, self.limits.max_payload_bytes)
+                    wire.check_schema_version(obj)
+                    r.ok(fn(obj))
+                except wire.WireError as e:
+                    r.err(e.code, e.message, e.field)
+                except Exception as e:  # a bug: answer, log, keep serving
+                    log.exception("internal error serving %s", query.key_expr)
+                    r.err(wire.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}")
+        except Exception:
+            log.exception("could not answer a query on %s", query.key_expr)
+
+    def _op_info(self, obj: dict[str, Any]) -> wire.InfoReply:
+        wire.EmptyRequest.from_wire(obj)
+        return wire.InfoReply(
+            service_version=SERVICE_VERSION,
+            protocol=wire.PROTOCOL,
+            instance_id=self.instance_id,
+            models=(self.backend.info,),
+            limits=self.limits.to_wire(),
+            load=self._load(),
+            operations=GLOBAL_OPS + SESSION_OPS + ("frames",),
+        )
+
+    def _load(self) -> dict[str, Any]:
+        return {
+            "sessions": len(self.sessions),
+            "in_flight": self.pool.running,
+            "queued": self.pool.queued,
+            "served": self.pool.served,
+            "uptime_s": round(time.monotonic() - self.started_at, 3),
+            "idle_timeout_s": self.config.idle_timeout_s,
+            "workers": self.config.workers,
+        }
+
+    def _op_health(self, obj: dict[str, Any]) -> wire.HealthReply:
+        wire.EmptyRequest.from_wire(obj)
+        status = (
+            "stopping" if self._stop.is_set() else ("ok" if self.backend.trained else "degraded")
+        )
+        return wire.HealthReply(
+            status,
+            self.instance_id,
+            round(time.monotonic() - self.started_at, 3),
+            len(self.sessions),
+            self.pool.running,
+            self.pool.queued,
+        )
+
+    def _op_create(self, obj: dict[str, Any]) -> wire.CreateReply:
+        req = wire.CreateRequest.from_wire(obj, self.limits, self.backend.supported)
+        with self._lock:
+            if len(self.sessions) >= self.limits.max_sessions:
+                raise wire.WireError(
+                    wire.ErrorCode.LIMIT_REACHED,
+                    f"this instance holds its maximum of {self.limits.max_sessions} sessions",
+                )
+            sid = secrets.token_hex(16)
+            created_at = time.time()
+            first = {
+                "op": "create",
+                "scene": req.scene.to_wire(),
+                "created_at": created_at,
+                "model": self.backend.name,
+            }
+            sess_log = self.store.create(sid, first)
+            try:
+                sess = Session(sid, req.scene, self.backend, created_at, sess_log, self.pool)
+                self._declare_session(sess)
+            except Exception:
+                sess_log.close()
+                self.store.delete(sid)
+                raise
+            self.sessions[sid] = sess
+        log.info("created session %s (%d objects)", sid, sess.n_objects)
+        keys = {op: self.keys.session(sid, op) for op in (*SESSION_OPS, "frames")}
+        return wire.CreateReply(sess.info(self.instance_id), keys)
+
+    def _op_list(self, obj: dict[str, Any]) -> wire.ListReply:
+        wire.EmptyRequest.from_wire(obj)
+        with self._lock:
+            sessions = list(self.sessions.values())
+        return wire.ListReply(self.instance_id, tuple(s.info(self.instance_id) for s in sessions))
+
+    def _live(self, sess: Session) -> None:
+        if sess.closed:
+            raise wire.WireError(
+                wire.ErrorCode.NOT_FOUND, f"session {sess.id} is closed", "session"
+            )
+
+    def _op_observe(self, sess: Session, obj: dict[str, Any]) -> wire.BeliefReply:
+        self._live(sess)
+        req = wire.ObserveRequest.from_wire(obj, sess.n_objects, self.limits)
+        snap = sess.observe(req.frames)
+        return sess.belief_reply(snap)
+
+    def _put_frames(self, sess: Session, data: bytes) -> None:
+        try:
+            self._live(sess)
+            obj = wire.unpackb(data, self.limits.max_payload_bytes)
+            wire.check_schema_version(obj)
+            req = wire.ObserveRequest.from_wire(obj, sess.n_objects, self.limits)
+            sess.observe(req.frames)
+        except wire.WireError as e:
+            self._put_failed(sess, e)
+        except Exception as e:
+            log.exception("internal error on frames put for session %s", sess.id)
+            self._put_failed(sess, wire.WireError(wire.ErrorCode.INTERNAL, str(e)))
+
+    def _put_failed(self, sess: Session, e: wire.WireError) -> None:
+        sess.put_errors += 1
+        sess.last_put_error = str(e)
+        log.warning("session %s: frames put refused: %s", sess.id, e)
+
+    def _op_belief(self, sess: Session, obj: dict[str, Any]) -> wire.BeliefReply:
+        self._live(sess)
+        wire.EmptyRequest.from_wire(obj)
+        sess.touch()
+        return sess.belief_reply()
+
+    def _op_predict(self, sess: Session, obj: dict[str, Any]) -> wire.PredictReply:
+        self._live(sess)
+        req = wire.PredictRequest.from_wire(obj, self.limits)
+        snap = sess.snapshot
+        dt, limit = self.backend.frame_dt, self.limits.max_predict_frames
+        paths = []
+        for k, c in enumerate(req.candidates):
+            if isinstance(c, wire.StraightPush):
+                n = n_straight_frames(c.start, c.end, c.speed, dt)
+            else:
+                n = n_timed_frames(c.t, dt)
+            if n > limit:
+                raise wire.WireError(
+                    wire.ErrorCode.TOO_LARGE,
+                    f"{n} model frames exceed max_predict_frames {limit}",
+                    f"candidates[{k}]",
+                )
+            paths.append(
+                straight_path(c.start, c.end, c.speed, dt)
+                if isinstance(c, wire.StraightPush)
+                else timed_path(c.t, c.xy, dt)
+            )
+        T = max(len(p) for p in paths) - 1
+        batch = np.stack(
+            [np.concatenate([p, np.repeat(p[-1:], T + 1 - len(p), axis=0)]) for p in paths]
+        )
+        pred = self.backend.predict(
+            snap.model_state, batch, req.n_hypotheses, req.seed, sess.scene.positions
+        )
+        sess.touch()
+        # rollouts are causal: frames 1..T_k of a padded path equal those of the path alone
+        cands = tuple(
+            wire.CandidatePrediction(
+                p,
+                pred.mean[k, : len(p) - 1],
+                pred.std[k, : len(p) - 1],
+                pred.most_likely[k, : len(p) - 1],
+            )
+            for k, p in enumerate(paths)
+        )
+        t0 = snap.grid.grid_time(snap.n_frames - 1, dt) if snap.n_frames else None
+        return wire.PredictReply(
+            sess.id,
+            dt,
+            t0,
+            sess.scene.object_ids,
+            self.backend.joint_classes,
+            cands,
+            pred.hypotheses,
+            pred.weights,
+            req.seed,
+        )
+
+    def _op_close(self, sess: Session, obj: dict[str, Any]) -> wire.CloseReply:
+        self._live(sess)
+        wire.EmptyRequest.from_wire(obj)
+        self._drop(sess, "closed")
+        return wire.CloseReply(sess.id, True)
+
+    def _drop(self, sess: Session, why: str) -> None:
+        """Delete a session durably, then stop routing its keys (call from its lane)."""
+        sess.closed = True
+        with self._lock:
+            self.sessions.pop(sess.id, None)
+        sess.log.close()
+        self.store.delete(sess.id)
+        # undeclare off this thread: the reply of a close must still go out first
+        threading.Thread(
+            target=lambda: [_undeclare(d) for d in sess.declarations], daemon=True
+        ).start()
+        log.info("session %s %s", sess.id, why)
+
+    # ------------------------------------------------------------------ expiry
+
+    def _reap_loop(self) -> None:
+        period = min(5.0, self.config.idle_timeout_s / 4)
+        while not self._stop.wait(period):
+            now = time.monotonic()
+            with self._lock:
+                idle = [
+                    s
+                    for s in self.sessions.values()
+                    if now - s.last_used > self.config.idle_timeout_s and not s.lane.pending()
+                ]
+            for s in idle:
+                s.lane.submit(lambda s=s: self._expire(s))
+
+    def _expire(self, sess: Session) -> None:
+        if sess.closed or time.monotonic() - sess.last_used <= self.config.idle_timeout_s:
+            return
+        self._drop(sess, f"expired after {self.config.idle_timeout_s} s idle")
+
+
+def _replay_limits(limits: wire.Limits) -> wire.Limits:
+    return replace(limits, max_objects=max(limits.max_objects, 10_000), max_coordinate_m=math.inf)
+
+
+def _undeclare(d: Any) -> None:
+    try:
+        d.undeclare()
+    except Exception:  # already undeclared or session closed
+        log.debug("undeclare failed", exc_info=True)
+
+
+def _safe(fn: Callable[[], None]) -> None:
+    try:
+        fn()
+    except Exception:
+        log.exception("could not send an error reply")
+
+
+# ---------------------------------------------------------------------- command line
+
+
+def build_config(args: argparse.Namespace) -> ServiceConfig:
+    """Turn parsed flags (and an optional settings file, and env) into a `ServiceConfig`."""
+    cfg = load_settings(args.settings) if args.settings else ServiceConfig()
+    over: dict[str, Any] = {}
+    env = os.environ
+    for flag, key, envname in (
+        ("state_dir", "state_dir", "BRDPN_STATE_DIR"),
+        ("zenoh_config", "zenoh_config", "BRDPN_ZENOH_CONFIG"),
+        ("model", "model", "BRDPN_MODEL"),
+        ("prefix", "prefix", "BRDPN_PREFIX"),
+    ):
+        v = getattr(args, flag) or env.get(envname)
+        if v:
+            over[key] = v
+    for flag in ("idle_timeout_s", "workers", "torch_threads", "mode", "instance_id"):
+        if getattr(args, flag) is not None:
+            over[flag] = getattr(args, flag)
+    if args.listen is not None:
+        over["listen"] = args.listen
+    if args.connect is not None:
+        over["connect"] = args.connect
+    if args.no_untrained_fallback:
+        over["allow_untrained_fallback"] = False
+    limits = {
+        k: v
+        for k, v in (
+            ("max_sessions", args.max_sessions),
+            ("max_objects", args.max_objects),
+            ("max_frames_per_call", args.max_frames_per_call),
+            ("max_candidates", args.max_candidates),
+            ("max_payload_bytes", args.max_payload_bytes),
+        )
+        if v is not None
+    }
+    if limits:
+        over["limits"] = limits
+    return settings_from_dict(over, cfg)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="brdpn-service", description=__doc__.splitlines()[0])
+    p.add_argument("--settings", help="JSON file of ServiceConfig fields")
+    p.add_argument(
+        "--state-dir", dest="state_dir", help="session store (env BRDPN_STATE_DIR; default ./state)"
+    )
+    p.add_argument(
+        "--zenoh-config",
+        dest="zenoh_config",
+        help="Zenoh JSON5 config passed through (env BRDPN_ZENOH_CONFIG)",
+    )
+    p.add_argument("--model", help="model name or path (env BRDPN_MODEL; default default-mixed)")
+    p.add_argument(
+        "--no-untrained-fallback",
+        action="store_true",
+        help="fail instead of serving an untrained model when --model is missing",
+    )
+    p.add_argument("--prefix", help="key prefix (default brdpn/v1)")
+    p.add_argument("--mode", choices=("peer", "client", "router"), help="override the Zenoh mode")
+    p.add_argument("--listen", action="append", help="Zenoh listen endpoint (repeatable)")
+    p.add_argument("--connect", action="append", help="Zenoh connect endpoint (repeatable)")
+    p.add_argument("--idle-timeout-s", dest="idle_timeout_s", type=float)
+    p.add_argument("--workers", type=int)
+    p.add_argument("--torch-threads", dest="torch_threads", type=int)
+    p.add_argument("--instance-id", dest="instance_id")
+    p.add_argument("--max-sessions", dest="max_sessions", type=int)
+    p.add_argument("--max-objects", dest="max_objects", type=int)
+    p.add_argument("--max-frames-per-call", dest="max_frames_per_call", type=int)
+    p.add_argument("--max-candidates", dest="max_candidates", type=int)
+    p.add_argument("--max-payload-bytes", dest="max_payload_bytes", type=int)
+    p.add_argument(
+        "--router-only",
+        action="store_true",
+        help="run a plain Zenoh router session from --zenoh-config (no model, no keys)",
+    )
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="validate the settings and the Zenoh config, print them as JSON, exit",
+    )
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``brdpn-service``."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(),
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        cfg = build_config(args)
+        zenoh_config(cfg.zenoh_config, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect)
+    except ValueError as e:
+        log.error("%s", e)
+        return 2
+    if args.check:
+        d = asdict(cfg)
+        print(json.dumps(d, default=str, indent=2))
+        return 0
+    stop = threading.Event()
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    if args.router_only:
+        conf = zenoh_config(
+            cfg.zenoh_config, mode=cfg.mode or "router", listen=cfg.listen, connect=cfg.connect
+        )
+        with zenoh.open(conf):
+            log.info("zenoh router running")
+            stop.wait()
+        return 0
+    with Service(cfg):
+        stop.wait()
+    log.info("stopped")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

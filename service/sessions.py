@@ -1,0 +1,150 @@
+"""Belief sessions: the in-memory state of one scene and the rules for changing it.
+
+A `Session` holds an immutable snapshot (model belief state + observation grid state);
+an update computes a new snapshot purely, makes it durable in the session's log, and
+only then swaps it in. So a request that fails (bad input, model error, full disk)
+changes nothing, and readers (belief, predict) always see one consistent snapshot.
+
+Shapes: N objects, T frames, G grid frames, C joint classes.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from service import wire
+from service.lanes import Lane, Pool
+from service.model import Backend
+from service.resample import GridState, resample_frames
+from service.store import SessionLog
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What a session knows at one instant (never mutated, replaced whole)."""
+
+    model_state: Any
+    grid: GridState
+    n_frames: int  # grid frames fed to the model
+    frames_received: int
+    last_grid_pos: np.ndarray  # (N, 2) positions at the last grid frame (or the scene's)
+    last_grid_hand: np.ndarray | None  # (2,) pusher at the last grid frame
+
+
+class Session:
+    """One belief session: scene, snapshot, log, ordered lane for its updates."""
+
+    def __init__(
+        self,
+        session_id: str,
+        scene: wire.Scene,
+        backend: Backend,
+        created_at: float,
+        log_: SessionLog,
+        pool: Pool,
+    ) -> None:
+        self.id = session_id
+        self.scene = scene
+        self.backend = backend
+        self.created_at = created_at
+        self.log = log_
+        self.lane = Lane(pool)
+        self.snapshot = Snapshot(
+            model_state=backend.new_state(scene),
+            grid=GridState(),
+            n_frames=0,
+            frames_received=0,
+            last_grid_pos=np.asarray(scene.positions, dtype=np.float64),
+            last_grid_hand=None,
+        )
+        self.closed = False
+        self.last_used = time.monotonic()
+        self.put_errors = 0
+        self.last_put_error = ""
+        self.declarations: list[Any] = []  # zenoh queryable/subscriber of this session
+        self._lock = threading.Lock()
+
+    @property
+    def n_objects(self) -> int:
+        return len(self.scene.object_ids)
+
+    def touch(self) -> None:
+        self.last_used = time.monotonic()
+
+    def advance(self, frames: wire.Frames) -> Snapshot:
+        """The snapshot after ``frames`` (pure: nothing in the session changes).
+
+        Raises:
+            WireError: STALE_FRAMES when ``frames.t[0]`` is not after the last frame.
+        """
+        snap = self.snapshot
+        last_t = snap.grid.last_t
+        if last_t is not None and not frames.t[0] > last_t:
+            raise wire.WireError(
+                wire.ErrorCode.STALE_FRAMES,
+                f"t = {float(frames.t[0])} is not after the last accepted frame's t = {last_t}",
+                "frames.t[0]",
+            )
+        grid, gt, gp, gh = resample_frames(
+            snap.grid, frames.t, frames.positions, frames.pusher, self.backend.frame_dt
+        )
+        if len(gt) == 0:
+            state, pos, hand = snap.model_state, snap.last_grid_pos, snap.last_grid_hand
+        else:
+            state = self.backend.observe(snap.model_state, gp, gh)
+            pos, hand = gp[-1], gh[-1]
+        return Snapshot(
+            state, grid, snap.n_frames + len(gt), snap.frames_received + len(frames.t), pos, hand
+        )
+
+    def observe(self, frames: wire.Frames) -> Snapshot:
+        """Advance, persist (fsync) and swap in; call only from this session's lane."""
+        new = self.advance(frames)
+        self.log.append({"op": "observe", "frames": frames.to_wire()})
+        self.snapshot = new
+        self.touch()
+        return new
+
+    def belief_reply(self, snap: Snapshot | None = None) -> wire.BeliefReply:
+        snap = snap or self.snapshot
+        p = self.backend.belief(snap.model_state)
+        return wire.BeliefReply.from_probabilities(
+            self.id,
+            self.backend.joint_classes,
+            self.scene.object_ids,
+            p,
+            snap.n_frames,
+            snap.frames_received,
+            snap.grid.last_t,
+        )
+
+    def info(self, instance_id: str) -> wire.SessionInfo:
+        snap = self.snapshot
+        return wire.SessionInfo(
+            session_id=self.id,
+            instance_id=instance_id,
+            object_ids=self.scene.object_ids,
+            n_frames=snap.n_frames,
+            frames_received=snap.frames_received,
+            last_t=snap.grid.last_t,
+            created_at=self.created_at,
+            idle_s=round(time.monotonic() - self.last_used, 3),
+            put_errors=self.put_errors,
+            last_put_error=self.last_put_error,
+        )
+
+    def replay(self, records: tuple[dict[str, Any], ...], limits: wire.Limits) -> None:
+        """Rebuild the snapshot from a recovered log (records after the create record)."""
+        for k, rec in enumerate(records):
+            if rec.get("op") != "observe":
+                raise ValueError(f"record {k}: unknown op {rec.get('op')!r}")
+            frames = wire.Frames.from_wire(rec["frames"], self.n_objects, limits)
+            self.snapshot = self.advance(frames)

@@ -1,0 +1,104 @@
+"""Service configuration: one frozen dataclass, built at the edge (CLI or a JSON file).
+
+A JSON settings file (``--settings FILE``) may hold any `ServiceConfig` field, with
+``limits`` as a map of `service.wire.Limits` fields; command-line flags override it.
+The Zenoh side (mode, endpoints, authentication, TLS, access control) is a separate
+Zenoh JSON5 file passed through unchanged (``zenoh_config``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from service.wire import PROTOCOL, Limits
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Settings of one service instance.
+
+    Attributes:
+        prefix: key prefix of every key (default ``brdpn/v1``).
+        state_dir: where sessions are persisted.
+        model: model name or path served (``default-mixed``; ``untrained[:joints]``).
+        allow_untrained_fallback: serve an untrained model (logged) if ``model`` is missing.
+        idle_timeout_s: a session untouched this long is closed and deleted.
+        workers: worker threads serving queries.
+        torch_threads: torch intra-op threads (per process).
+        limits: request limits (reported by ``info``).
+        zenoh_config: Zenoh JSON5 file; None for a loopback peer on ``listen``.
+        mode, listen, connect: override the Zenoh file's values when set.
+        instance_id: fixed instance id; None for a random one per start.
+    """
+
+    prefix: str = PROTOCOL
+    state_dir: Path = Path("state")
+    model: str = "default-mixed"
+    allow_untrained_fallback: bool = True
+    idle_timeout_s: float = 3600.0
+    workers: int = 4
+    torch_threads: int = 1
+    limits: Limits = field(default_factory=Limits)
+    zenoh_config: Path | None = None
+    mode: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] | None = None
+    instance_id: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/"):
+            raise ValueError(
+                f"prefix: must be a key without leading/trailing '/', got {self.prefix!r}"
+            )
+        if any(c in self.prefix for c in "*$#?"):
+            raise ValueError(f"prefix: must not contain wildcards, got {self.prefix!r}")
+        if not (math.isfinite(self.idle_timeout_s) and self.idle_timeout_s > 0):
+            raise ValueError(f"idle_timeout_s: must be > 0, got {self.idle_timeout_s}")
+        if self.workers < 1:
+            raise ValueError(f"workers: must be >= 1, got {self.workers}")
+        if self.torch_threads < 1:
+            raise ValueError(f"torch_threads: must be >= 1, got {self.torch_threads}")
+        for f in fields(self.limits):
+            if getattr(self.limits, f.name) <= 0:
+                raise ValueError(f"limits.{f.name}: must be > 0")
+
+
+def load_settings(path: str | Path) -> ServiceConfig:
+    """Read a JSON settings file into a `ServiceConfig`.
+
+    Raises:
+        ValueError: naming the offending field.
+    """
+    try:
+        raw: Any = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"settings: cannot read {path}: {e}") from None
+    if not isinstance(raw, dict):
+        raise ValueError("settings: must be a JSON object")
+    return settings_from_dict(raw)
+
+
+def settings_from_dict(raw: dict[str, Any], base: ServiceConfig | None = None) -> ServiceConfig:
+    """Apply a dict of settings (JSON types) onto ``base`` (default settings)."""
+    base = base or ServiceConfig()
+    known = {f.name for f in fields(ServiceConfig)}
+    kw: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k not in known:
+            raise ValueError(f"{k}: unknown setting (known: {', '.join(sorted(known))})")
+        if k == "limits":
+            lk = {f.name for f in fields(Limits)}
+            if not isinstance(v, dict) or set(v) - lk:
+                raise ValueError(f"limits: must be a map of {sorted(lk)}")
+            kw[k] = replace(base.limits, **v)
+        elif k in ("state_dir", "zenoh_config"):
+            kw[k] = None if v is None else Path(v)
+        elif k in ("listen", "connect"):
+            kw[k] = None if v is None else tuple(v)
+        else:
+            kw[k] = v
+    return replace(base, **kw)
