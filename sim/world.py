@@ -138,8 +138,9 @@ class World:
         if self.config.arm:
             self.arm = Arm(c)
             self.arm.reset(ur10.REST_Q)
-            p.changeDynamics(self.arm.body, Arm.PUSHER_LINK,
-                             lateralFriction=scene.physics.pusher_friction, physicsClientId=c)  # fmt: skip
+            friction = scene.physics.pusher_friction
+            p.changeDynamics(self.arm.body, Arm.PUSHER_LINK, lateralFriction=friction,
+                             physicsClientId=c)  # fmt: skip
             self._pusher = None
         else:
             self.arm = None
@@ -182,10 +183,7 @@ class World:
             col = [self._cyl(r[root], (0, 0, 0))]
             masses, cols, pos, inert, parents, types, axes = [], [], [], [], [], [], []
             for b, parent_link, js in order:
-                if js.type == JointType.REVOLUTE:
-                    frame = js.pivot
-                else:
-                    frame = x0[b]
+                frame = js.pivot if js.type == JointType.REVOLUTE else x0[b]
                 parent_obj = next(k for k, v in link_of.items() if v == parent_link)
                 rel = frame - frame_of[parent_obj]
                 off = x0[b] - frame
