@@ -65,8 +65,18 @@ class InputNorm(nn.Module):
         return (x - self.mean) / self.std
 
     @torch.no_grad()
-    def fit(self, x: torch.Tensor, min_std: float = 1e-3, keep: torch.Tensor | None = None) -> None:
+    def fit(
+        self,
+        x: torch.Tensor,
+        min_std: float = 0.05,
+        keep: torch.Tensor | None = None,
+        isotropic: bool = False,
+    ) -> None:
         """Set mean and std from samples; columns in ``keep`` (bool (F,)) stay unnormalised.
+
+        Inputs are already scaled to O(1) by the multiply-only scaler, so ``min_std`` is an
+        absolute floor. ``isotropic``: zero mean and one shared std for all columns (for
+        vector targets, which keeps the net's outputs free of a preferred direction).
 
         Shapes:
             x (M, F), keep (F,) bool or None
@@ -74,7 +84,11 @@ class InputNorm(nn.Module):
         if x.dim() != 2 or x.shape[1] != self.mean.shape[0]:
             raise ValueError(f"x must be (M, {self.mean.shape[0]}), got {tuple(x.shape)}")
         mean = x.mean(0)
-        std = x.std(0).clamp(min=min_std)
+        std = x.std(0)
+        if isotropic:
+            mean = torch.zeros_like(mean)
+            std = torch.full_like(std, float(x.square().mean().sqrt()))
+        std = std.clamp(min=min_std)
         if keep is not None:
             mean = torch.where(keep, torch.zeros_like(mean), mean)
             std = torch.where(keep, torch.ones_like(std), std)

@@ -55,6 +55,30 @@ def _scatter_nodes(
     return out.index_put((graph.hand_nodes,), hand)
 
 
+def physics_features(
+    net: PhysicsNet,
+    graph: SceneGraph,
+    diameter: torch.Tensor,
+    is_hand: torch.Tensor,
+    pos: torch.Tensor,
+    disp: torch.Tensor,
+    rel: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gate the pairs by distance and build the physics net's inputs.
+
+    Shapes:
+        diameter (V,), is_hand (V,), pos (V, 2), disp (V, 2), rel (P, C)
+        -> object_in (V, 4), edge_in (E, C + 8 [+ 2]), senders (E,), receivers (E,)
+    """
+    c = net.config
+    act = active_pairs(pos, graph.senders, graph.receivers, c.cutoff)
+    e = torch.nonzero(act, as_tuple=True)[0]
+    s, r = graph.senders[e], graph.receivers[e]
+    obj_in = object_features(diameter, is_hand, disp, c.scaler)
+    edge_in = edge_features(diameter, is_hand, pos, disp, s, r, c.scaler, rel[e], c.edge_extra)
+    return obj_in, edge_in, s, r
+
+
 def physics_step(
     net: PhysicsNet,
     graph: SceneGraph,
@@ -71,14 +95,39 @@ def physics_step(
     Shapes:
         diameter (V,), is_hand (V,), pos (V, 2), disp (V, 2), rel (P, C) -> (V, 2)
     """
-    c = net.config
-    act = active_pairs(pos, graph.senders, graph.receivers, c.cutoff)
-    e = torch.nonzero(act, as_tuple=True)[0]
-    s, r = graph.senders[e], graph.receivers[e]
-    obj_in = object_features(diameter, is_hand, disp, c.scaler)
-    edge_in = edge_features(diameter, is_hand, pos, disp, s, r, c.scaler, rel[e], c.edge_extra)
+    obj_in, edge_in, s, r = physics_features(net, graph, diameter, is_hand, pos, disp, rel)
     out = net.denormalise_output(net(obj_in, edge_in, s, r))
-    return displacement_from_output(out, c.scaler)
+    return displacement_from_output(out, net.config.scaler)
+
+
+def prepare_nodes(
+    pos0: torch.Tensor,
+    disp0: torch.Tensor,
+    hand: torch.Tensor,
+    diameters: torch.Tensor,
+    hand_diameter: torch.Tensor,
+    relations: torch.Tensor,
+    counts: torch.Tensor | None,
+) -> tuple[SceneGraph, dict[str, torch.Tensor]]:
+    """Flatten padded scenes into a graph and node tensors at the start frame.
+
+    Shapes:
+        pos0 (B, N, 2), disp0 (B, N, 2), hand (B, T+1, 2), diameters (B, N), hand_diameter (B,),
+        relations (B, N, N, C) -> graph, {diameter (V,), is_hand (V,), pos (V, 2),
+        disp (V, 2), rel (P, C), index (B, N), mask (B, N)}
+    """
+    B, N, _ = pos0.shape
+    graph = build_scene_graph(_counts(counts, B, N, pos0.device))
+    diameter, is_hand, idx, mask = _node_statics(graph, diameters, hand_diameter, N)
+    return graph, {
+        "diameter": diameter,
+        "is_hand": is_hand,
+        "pos": _scatter_nodes(graph, idx, mask, pos0, hand[:, 0]),
+        "disp": _scatter_nodes(graph, idx, mask, disp0, hand[:, 1] - hand[:, 0]),
+        "rel": pair_relations(graph, relations),
+        "index": idx,
+        "mask": mask,
+    }
 
 
 def rollout(
@@ -106,18 +155,17 @@ def rollout(
         pos0 (B, N, 2), disp0 (B, N, 2), hand (B, T+1, 2), diameters (B, N), hand_diameter (B,),
         relations (B, N, N, C), counts (B,) -> positions (B, T, N, 2) (padding is 0)
     """
-    B, N, _ = pos0.shape
     T = hand.shape[1] - 1
-    graph = build_scene_graph(_counts(counts, B, N, pos0.device))
-    diameter, is_hand, idx, mask = _node_statics(graph, diameters, hand_diameter, N)
-    rel = pair_relations(graph, relations)
+    graph, nodes = prepare_nodes(pos0, disp0, hand, diameters, hand_diameter, relations, counts)
+    diameter, is_hand, rel = nodes["diameter"], nodes["is_hand"], nodes["rel"]
+    idx, mask = nodes["index"], nodes["mask"]
     hand_node = is_hand.bool().unsqueeze(-1)
-    hand_nodes = graph.hand_nodes
-    pos = _scatter_nodes(graph, idx, mask, pos0, hand[:, 0])
-    prev = _scatter_nodes(graph, idx, mask, disp0, hand[:, 1] - hand[:, 0])
+    pos, prev = nodes["pos"], nodes["disp"]
     out = []
     for t in range(T):
-        hand_step = pos.new_zeros(pos.shape).index_put((hand_nodes,), hand[:, t + 1] - hand[:, t])
+        hand_step = pos.new_zeros(pos.shape).index_put(
+            (graph.hand_nodes,), hand[:, t + 1] - hand[:, t]
+        )
         disp = torch.where(hand_node, hand_step, prev)
         pred = physics_step(net, graph, diameter, is_hand, pos, disp, rel)
         step = torch.where(hand_node, hand_step, pred)
@@ -127,24 +175,24 @@ def rollout(
     return torch.stack(out, dim=1)
 
 
-def belief_logits(
+def belief_features(
     net: BeliefNet,
     pos: torch.Tensor,
     hand: torch.Tensor,
     diameters: torch.Tensor,
     hand_diameter: torch.Tensor,
     counts: torch.Tensor | None = None,
-    state: tuple[torch.Tensor, torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor], SceneGraph]:
-    """Run the belief net over W steps made of W + 1 consecutive frames.
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, SceneGraph, SceneGraph]:
+    """Per-step belief-net inputs of W steps made of W + 1 consecutive frames.
 
     Step t sees positions ``pos[:, t]`` and displacements ``pos[:, t+1] - pos[:, t]`` (hand
-    included), the release's convention. All frames are encoded as one batch; the LSTM
-    then runs over time per ordered pair, continuing from ``state``.
+    included), the release's convention. The W x B frames are flattened frame-major (all
+    scenes at step 0, then step 1, ...) into one big graph.
 
     Shapes:
-        pos (B, W+1, N, 2), hand (B, W+1, 2), diameters (B, N), hand_diameter (B,), counts (B,),
-        state ((1, P, S), (1, P, S)) -> logits (P, W, C), new state, graph (one frame's pairs)
+        pos (B, W+1, N, 2), hand (B, W+1, 2), diameters (B, N), hand_diameter (B,), counts (B,)
+        -> object_in (W V, 4), edge_in (W P, 8 [+ 2]), active (W P,) bool,
+           big graph (all steps), graph (one step's scenes)
     """
     c = net.config
     B, W1, N, _ = pos.shape
@@ -153,7 +201,7 @@ def belief_logits(
         raise ValueError(f"pos needs at least 2 frames, got {W1}")
     counts = _counts(counts, B, N, pos.device)
     graph = build_scene_graph(counts)
-    big = build_scene_graph(counts.repeat(W))  # frame-major: all scenes at step 0, then 1, ...
+    big = build_scene_graph(counts.repeat(W))
     d1, h1, _, _ = _node_statics(graph, diameters, hand_diameter, N)
     idx, mask = big.object_nodes(N)
     pos_t = pos[:, :-1].transpose(0, 1).reshape(W * B, N, 2)
@@ -168,11 +216,35 @@ def belief_logits(
     edge_in = edge_features(
         diameter, is_hand, p, d, big.senders, big.receivers, c.scaler, None, c.edge_extra
     )
+    return obj_in, edge_in, act, big, graph
+
+
+def belief_logits(
+    net: BeliefNet,
+    pos: torch.Tensor,
+    hand: torch.Tensor,
+    diameters: torch.Tensor,
+    hand_diameter: torch.Tensor,
+    counts: torch.Tensor | None = None,
+    state: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor], SceneGraph]:
+    """Run the belief net over W steps made of W + 1 consecutive frames.
+
+    All frames are encoded as one batch (``belief_features``); the LSTM then runs over
+    time per ordered pair, continuing from ``state``.
+
+    Shapes:
+        pos (B, W+1, N, 2), hand (B, W+1, 2), diameters (B, N), hand_diameter (B,), counts (B,),
+        state ((1, P, S), (1, P, S)) -> logits (P, W, C), new state, graph (one step's pairs)
+    """
+    obj_in, edge_in, act, big, graph = belief_features(
+        net, pos, hand, diameters, hand_diameter, counts
+    )
     x = net.frame_effects(obj_in, edge_in, big.senders, big.receivers, act)
-    P = graph.senders.shape[0]
+    W, P = pos.shape[1] - 1, graph.senders.shape[0]
     x = x.reshape(W, P, -1).transpose(0, 1)  # (P, W, F)
     logits, new_state = net.temporal(x, state)
-    if c.symmetric_logits:
+    if net.config.symmetric_logits:
         logits = net.symmetrise(logits, reverse_pairs(graph))
     return logits, new_state, graph
 

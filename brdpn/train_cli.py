@@ -1,0 +1,168 @@
+"""``brdpn-train``: train the physics or belief net, or package two trained nets as a model.
+
+Examples::
+
+    brdpn-train physics --joints mixed --data data/train/sparse-mixed-9 \\
+        --val data/val/sparse-mixed-9 --out runs/physics-mixed --budget-min 20 --seed 0
+    brdpn-train belief --joints fixed ... --resume
+    brdpn-train physics ... --set rollout_steps=3 --override layernorm=false   # ablation
+    brdpn-train package --physics runs/physics-mixed/best --belief runs/belief-mixed/best \\
+        --out brdpn/models/default-mixed
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from brdpn.api import BRDPN
+from brdpn.belief_net import BeliefNet
+from brdpn.data import TrajectorySet, load_dataset
+from brdpn.physics import PhysicsNet
+from brdpn.toy import toy_set
+from brdpn.train import TrainConfig, load_trained_net, train
+
+log = logging.getLogger("brdpn.train_cli")
+
+
+def _parse_assignments(items: list[str], what: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"{what}: expected key=value, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+def _load_sets(paths: list[str], allow_partial: bool) -> TrajectorySet:
+    sets = [load_dataset(p, allow_partial=allow_partial) for p in paths]
+    if len(sets) == 1:
+        return sets[0]
+    trajs = []
+    for s in sets:  # re-pack to a common padding
+        for m in range(len(s)):
+            n, L = s.counts[m], s.lengths[m]
+            trajs.append(_row(s, m, n, L))
+    return TrajectorySet.from_trajectories(trajs)
+
+
+def _row(s: TrajectorySet, m: int, n: int, L: int) -> Any:
+    from brdpn.data import Record
+
+    return Record(
+        diameters=s.diameters[m, :n],
+        pos=s.pos[m, :L, :n],
+        hand=s.hand[m, :L],
+        joint_type=s.joint_type[m, :n, :n],
+        hand_diameter=float(s.hand_diameter[m]),
+    )
+
+
+def _train(args: argparse.Namespace) -> int:
+    fields = {
+        "net": args.net,
+        "joints": args.joints,
+        "arch": args.arch,
+        "seed": args.seed,
+        "budget_min": args.budget_min,
+        "max_steps": args.max_steps,
+        "overrides": _parse_assignments(args.override, "--override"),
+        **_parse_assignments(args.set, "--set"),
+    }
+    try:
+        tc = TrainConfig.from_dict(fields)
+    except (TypeError, ValueError) as e:
+        print(f"brdpn-train: invalid configuration: {e}", file=sys.stderr)
+        return 2
+    if args.toy:
+        train_set = TrajectorySet.from_trajectories(toy_set(args.toy, seed=args.seed))
+        val_set = TrajectorySet.from_trajectories(
+            toy_set(max(4, args.toy // 4), seed=args.seed + 1)
+        )
+        recipe: dict[str, Any] = {"toy": args.toy}
+    else:
+        if not args.data or not args.val:
+            print("brdpn-train: --data and --val are required (or --toy N)", file=sys.stderr)
+            return 2
+        train_set = _load_sets(args.data, args.allow_partial)
+        val_set = _load_sets([args.val], args.allow_partial)
+        recipe = {"train": args.data, "val": args.val, "allow_partial": args.allow_partial}
+    result = train(tc, train_set, val_set, args.out, resume=args.resume, data_recipe=recipe)
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+def _package(args: argparse.Namespace) -> int:
+    physics, pmeta = load_trained_net(args.physics)
+    belief, bmeta = load_trained_net(args.belief)
+    if not isinstance(physics, PhysicsNet) or not isinstance(belief, BeliefNet):
+        print(
+            "brdpn-train package: --physics/--belief checkpoints are of the wrong kind",
+            file=sys.stderr,
+        )
+        return 2
+    prior = bmeta.get("recipe", {}).get("class_prior")
+    keys = ("train_config", "recipe", "metrics", "step")
+    meta = {
+        "version": args.version or Path(args.out).name,
+        "class_prior": prior,
+        "physics_training": {k: pmeta.get(k) for k in keys},
+        "belief_training": {k: bmeta.get(k) for k in keys},
+        "note": args.note,
+    }
+    model = BRDPN(physics, belief, meta)
+    stem = model.save(args.out)
+    print(f"wrote {stem}.safetensors and {stem}.json")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="brdpn-train", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    for net in ("physics", "belief"):
+        s = sub.add_parser(net, help=f"train the {net} net")
+        s.set_defaults(net=net)
+        s.add_argument("--joints", choices=("fixed", "mixed"), default="mixed")
+        s.add_argument("--data", nargs="+", help="training set path(s)")
+        s.add_argument("--val", help="validation set path")
+        s.add_argument("--toy", type=int, default=0, help="train on N toy trajectories instead")
+        s.add_argument("--out", required=True, help="run directory (checkpoints, metrics)")
+        s.add_argument("--budget-min", type=float, default=10.0)
+        s.add_argument("--max-steps", type=int, default=None)
+        s.add_argument("--seed", type=int, default=0)
+        s.add_argument("--arch", choices=("session", "release"), default="session")
+        s.add_argument("--resume", action="store_true", help="continue from OUT/last")
+        s.add_argument("--allow-partial", action="store_true", help="use incomplete data sets")
+        s.add_argument("--threads", type=int, default=1, help="torch threads")
+        s.add_argument("--set", nargs="*", default=[], help="TrainConfig fields key=value")
+        s.add_argument("--override", nargs="*", default=[], help="net config fields key=value")
+    s = sub.add_parser("package", help="combine a physics and a belief checkpoint into a model")
+    s.add_argument("--physics", required=True)
+    s.add_argument("--belief", required=True)
+    s.add_argument("--out", required=True, help="model stem, e.g. brdpn/models/default-mixed")
+    s.add_argument("--version", default=None)
+    s.add_argument("--note", default="")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if args.command == "package":
+        return _package(args)
+    torch.set_num_threads(args.threads)
+    return _train(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
