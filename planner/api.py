@@ -178,7 +178,7 @@ class PlanRequest:
     n_pushes: int = 1
     n_alternatives: int = 3
     risk_aversion: float = 0.5
-    speed: float = 0.15
+    speed: float = 0.2
     warm_start: tuple[tuple[float, ...], ...] = ()
 
 

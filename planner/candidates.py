@@ -160,10 +160,10 @@ def contact_paths(U: np.ndarray, space: PushSpace) -> tuple[np.ndarray, np.ndarr
 def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
     """Cheap geometric checks before any model or IK work: index into `REASONS` (0 = ok).
 
-    Off the table, out of the arm's planar reach annulus, or a descent onto an object.
+    Off the workspace disc, out of the arm's planar reach annulus, or a descent onto an
+    object.
     Shapes: paths (K, M, 2) -> (K,) int.
     """
-    lo, hi = np.asarray(space.table_lo), np.asarray(space.table_hi)
     reason = np.zeros(len(paths), dtype=int)
     start_d = np.linalg.norm(paths[:, None, 0] - layout.centres[None], axis=-1)  # (K, N)
     blocked = (start_d < layout.radii[None] + layout.hand_radius + 0.5 * space.standoff).any(-1)
@@ -172,7 +172,8 @@ def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
     reason[((rho < space.reach_min) | (rho > space.reach_max)).any(-1)] = REASONS.index(
         "out_of_reach"
     )
-    reason[((paths < lo) | (paths > hi)).any(-1).any(-1)] = REASONS.index("off_table")
+    off = (np.linalg.norm(paths, axis=-1) > space.workspace_radius).any(-1)
+    reason[off] = REASONS.index("off_table")
     return reason
 
 

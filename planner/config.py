@@ -23,16 +23,16 @@ class PushSpace:
     length_max: float = 0.30
     via_max: float = 0.06
     standoff: float = 0.01  # gap between pusher and object where a sampled push starts
-    table_lo: tuple[float, float] = (-0.55, -0.45)  # bounds of every pusher sample
-    table_hi: tuple[float, float] = (0.55, 0.45)
-    reach_min: float = 0.40  # pusher distance from the UR10 base axis, metres
-    reach_max: float = 1.02
+    workspace_radius: float = 0.45  # every pusher sample within this disc about the table
+    # centre (sim.scenes.WORKSPACE_RADIUS)
+    reach_min: float = 0.35  # pusher distance from the UR10 base axis, metres
+    reach_max: float = 1.15
     path_points: int = 48  # samples of the smoothed contact path
     smooth_iterations: int = 3  # Chaikin corner cutting passes
-    push_z: float = 0.03  # pusher tip height while pushing, metres above the table top
-    approach_height: float = 0.10  # descent / lift height above push_z
-    accel: float = 0.5  # Cartesian push profile along the path: m/s^2
-    jerk: float = 5.0  # m/s^3
+    push_z: float = 0.005  # pusher tip height while pushing (sim.world.PUSH_Z)
+    approach_height: float = 0.195  # descent / lift height above push_z (to sim.world.SAFE_Z)
+    accel: float = 0.5  # Cartesian push profile along the path: m/s^2 (timing.time_push's)
+    jerk: float = 2.0  # m/s^3 (timing.time_push's default, so the simulator times it alike)
     settle_frames: int = 2  # model frames predicted after the pusher stops
 
 

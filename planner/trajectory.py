@@ -1,11 +1,14 @@
 """From a contact path to the UR10 joint trajectory a robot controller runs.
 
     contact path (M, 2) at table height
-      -> 1-DoF Ruckig profile along it (timing.time_cartesian_path), sampled at 20 Hz
-      -> UR10 IK of those points, of a vertical descent before and a lift after (ur10.ik_path)
+      -> UR10 IK above the start point and down a vertical descent (ur10.ik_path)
+      -> the push as the simulator times it (timing.time_push's steps): a 1-DoF Ruckig
+         profile along the path, IK at its waypoints every WAYPOINT_DT, chained segments
+         at the Cartesian durations
+      -> IK of a vertical lift at the end
       -> chained Ruckig state-to-state segments under the joint limits (timing.chain_segments):
          approach  q_start -> above the start -> down to the start      (time-optimal)
-         contact   the timed IK points, each segment at least its Cartesian duration
+         contact   the timed push                                        (Cartesian timing)
          retreat   lift straight up                                      (time-optimal)
       -> one JointTrajectory at a fixed step, with phase markers and the pusher's path (FK)
 
@@ -24,13 +27,13 @@ import numpy as np
 
 from planner.api import Phase
 from planner.config import PushSpace
-from planner.timing import JointTrajectory, chain_segments, time_cartesian_path
+from planner.timing import WAYPOINT_DT, JointTrajectory, chain_segments, time_cartesian_path
 from planner.ur10 import LIMITS, REST_Q, ArmLimits, fk, ik_path
 
 __all__ = ["FRAME_DT", "RobotPlan", "UnreachableError", "build_trajectory", "concat_at_rest"]
 
 FRAME_DT: float = 0.05
-"""Model frame period (s): the contact path is solved at this rate (about 1 cm apart)."""
+"""Model frame period (s), `brdpn.api.FRAME_DT`: predicted frames are this far apart."""
 
 _DESCENT_STEPS = 3
 _MAX_PATH_ERROR_M = 0.004
@@ -87,6 +90,12 @@ def concat_at_rest(parts: list[JointTrajectory], dt: float) -> tuple[JointTrajec
     return traj, starts
 
 
+def _lap(timings: dict[str, float], name: str, since: float) -> float:
+    now = time.perf_counter()
+    timings[name] += now - since
+    return now
+
+
 def _ik(xy: np.ndarray, z: float, seed: np.ndarray, what: str, limits: ArmLimits) -> np.ndarray:
     res = ik_path(xy, z, seed, limits=limits)
     if not res.ok:
@@ -124,35 +133,42 @@ def build_trajectory(
     q_start = np.asarray(q_start, dtype=float)
     path_xy = np.asarray(path_xy, dtype=float)
     t0 = time.perf_counter()
-    t_c, xy_c = time_cartesian_path(path_xy, speed, space.accel, space.jerk, FRAME_DT)
     z_top = space.push_z + space.approach_height
     levels = np.linspace(z_top, space.push_z, _DESCENT_STEPS + 1)
-    timings["ruckig"] += time.perf_counter() - t0
-
-    t0 = time.perf_counter()
+    start, end = path_xy[:1], path_xy[-1:]
     try:
-        q_top = _ik(xy_c[:1], z_top, q_start, "approach", limits)
+        q_top = _ik(start, z_top, q_start, "approach", limits)
     except UnreachableError:
-        q_top = _ik(xy_c[:1], z_top, REST_Q, "approach", limits)  # q_start far from the branch
+        q_top = _ik(start, z_top, REST_Q, "approach", limits)  # q_start far from the branch
     down = [q_top[0]]
     for z in levels[1:]:
-        down.append(_ik(xy_c[:1], float(z), down[-1], "descent", limits)[0])
-    q_contact = _ik(xy_c, space.push_z, down[-1], "contact", limits)
-    q_contact[0] = down[-1]
-    up = [q_contact[-1]]
-    for z in levels[::-1][1:]:
-        up.append(_ik(xy_c[-1:], float(z), up[-1], "retreat", limits)[0])
+        down.append(_ik(start, float(z), down[-1], "descent", limits)[0])
     timings["ik"] += time.perf_counter() - t0
 
+    # the push as timing.time_push times it (the simulator's way), IK and Ruckig timed apart
     t0 = time.perf_counter()
+    t_w, xy_w = time_cartesian_path(path_xy, speed, space.accel, space.jerk, WAYPOINT_DT)
+    t0 = _lap(timings, "ruckig", t0)
+    q_w = _ik(xy_w, space.push_z, down[-1], "contact", limits)
+    t0 = _lap(timings, "ik", t0)
+    try:
+        contact = chain_segments(q_w, limits, dt, durations=np.diff(t_w))
+    except ValueError as err:
+        raise UnreachableError(f"contact timing: {err}") from err
+    t0 = _lap(timings, "ruckig", t0)
+    down[-1] = contact.q[0]
+    up = [contact.q[-1]]
+    for z in levels[::-1][1:]:
+        up.append(_ik(end, float(z), up[-1], "retreat", limits)[0])
+    t0 = _lap(timings, "ik", t0)
     try:
         approach = chain_segments(np.asarray(down), limits, dt, q0=q_start)
-        contact = chain_segments(q_contact, limits, dt, durations=np.diff(t_c))
         retreat = chain_segments(np.asarray(up), limits, dt)
     except ValueError as err:
         raise UnreachableError(f"timing: {err}") from err
     traj, starts = concat_at_rest([approach, contact, retreat], dt)
     timings["ruckig"] += time.perf_counter() - t0
+    xy_c = path_xy
 
     t0 = time.perf_counter()
     xyz = fk(traj.q)[:, :3, 3]

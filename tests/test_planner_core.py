@@ -1,0 +1,294 @@
+"""The planner's pure core: hypotheses, costs, information gain, candidates, the optimiser.
+
+Small literal cases with hand-checked answers; the toy quasi-static push model
+(planner.toy) stands in for the physics where the optimiser needs a known answer.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner import candidates as cand
+from planner.api import Goal, GroupTarget, ObjectTarget, Region
+from planner.config import OptimiserConfig, PushSpace, ScoreConfig
+from planner.hypotheses import pair_entropy, relevant_entropy, sample_hypotheses
+from planner.optimizer import minimise
+from planner.scoring import goal_arrays, info_gain, risk, task_cost
+from planner.toy import components, toy_dynamics
+
+
+def _belief(N: int, uncertain: dict[tuple[int, int], list[float]]) -> np.ndarray:
+    b = np.zeros((N, N, 4))
+    b[..., 0] = 1.0
+    for (i, j), p in uncertain.items():
+        b[i, j] = b[j, i] = p
+    return b
+
+
+# --------------------------------------------------------------------------- hypotheses
+
+
+def test_certain_belief_gives_one_hypothesis_of_weight_one() -> None:
+    b = _belief(4, {(0, 1): [0.0, 1.0, 0.0, 0.0]})
+    hyps, w = sample_hypotheses(b, 16, np.random.default_rng(0))
+    assert hyps.shape == (1, 4, 4) and w.tolist() == [1.0]
+    assert hyps[0, 0, 1] == hyps[0, 1, 0] == 1 and hyps[0].sum() == 2
+
+
+def test_hypotheses_are_seeded_distinct_symmetric_and_most_likely_first() -> None:
+    b = _belief(
+        4, {(0, 1): [0.6, 0.4, 0, 0], (2, 3): [0.3, 0.0, 0.0, 0.7], (1, 2): [0.5, 0.5, 0, 0]}
+    )
+    h1, w1 = sample_hypotheses(b, 12, np.random.default_rng(3))
+    h2, w2 = sample_hypotheses(b, 12, np.random.default_rng(3))
+    np.testing.assert_array_equal(h1, h2)
+    np.testing.assert_array_equal(w1, w2)
+    assert len(np.unique(h1.reshape(len(h1), -1), axis=0)) == len(h1)
+    np.testing.assert_array_equal(h1, h1.transpose(0, 2, 1))
+    assert (np.diagonal(h1, axis1=1, axis2=2) == 0).all()
+    assert h1[0, 0, 1] == 0 and h1[0, 2, 3] == 3  # argmax per pair (the 0.5/0.5 tie: class 0)
+    assert abs(w1.sum() - 1) < 1e-12
+    # weight is the product of pair probabilities, normalised: check one ratio by hand
+    p = [np.prod([b[i, j, h[i, j]] for i, j in ((0, 1), (2, 3), (1, 2))]) for h in h1]
+    np.testing.assert_allclose(w1 / w1[0], np.asarray(p) / p[0])
+
+
+def test_relevant_entropy_only_counts_pairs_touching_goal_objects() -> None:
+    b = _belief(4, {(2, 3): [0.5, 0.5, 0, 0]})
+    assert relevant_entropy(b, (0,)) == 0.0
+    assert relevant_entropy(b, (3,)) == pytest.approx(np.log(2))
+    assert pair_entropy(b)[2, 3] == pytest.approx(np.log(2))
+
+
+# --------------------------------------------------------------------------- costs
+
+
+def test_task_cost_terms_by_hand() -> None:
+    # one hypothesis, one candidate, two frames, three objects
+    traj = np.zeros((1, 1, 2, 3, 2))
+    traj[0, 0, 0] = [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]
+    traj[0, 0, 1] = [[0.1, 0.0], [1.0, 0.5], [2.0, 0.03]]
+    hand = np.zeros((1, 2, 2))
+    goal = Goal(
+        targets=(ObjectTarget(0, (0.3, 0.0), 0.05),),  # 0.2 away, tolerance 0.05 -> 0.15
+        groups=(GroupTarget((1,), Region((0.9, -0.1), (1.1, 0.2))),),  # 0.3 above the box
+        still=(2,),  # moved 0.03, tolerance 0.01 -> 0.02 * still_weight
+        still_tolerance=0.01,
+    )
+    cfg = ScoreConfig(effort_weight=0.5, still_weight=10.0)
+    cost, met = task_cost(traj, hand, np.array([0.2]), goal_arrays(goal), cfg)
+    assert cost.shape == (1, 1)
+    assert cost[0, 0] == pytest.approx(0.15 + 0.3 + 10 * 0.02 + 0.5 * 0.2)
+    assert not met[0, 0]
+    traj[0, 0, 1] = [[0.29, 0.0], [1.0, 0.1], [2.0, 0.005]]
+    cost, met = task_cost(traj, hand, np.array([0.0]), goal_arrays(goal), cfg)
+    assert cost[0, 0] == pytest.approx(0.0) and met[0, 0]
+
+
+def test_keep_out_penalises_objects_and_the_pusher() -> None:
+    traj = np.zeros((1, 2, 3, 1, 2))
+    traj[0, 1, 1] = [0.5, 0.5]  # candidate 1: the object passes through the box centre
+    hand = np.full((2, 3, 2), -1.0)
+    hand[0, 2] = [0.45, 0.5]  # candidate 0: the pusher enters the box by 0.05
+    goal = goal_arrays(Goal(keep_out=(Region((0.4, 0.4), (0.6, 0.6)),)))
+    cost, met = task_cost(traj, hand, np.zeros(2), goal, ScoreConfig(keep_out_weight=1.0))
+    np.testing.assert_allclose(cost[0], [0.05, 0.1])
+    assert not met.any()
+
+
+def test_risk_is_weighted_mean_plus_spread() -> None:
+    cost = np.array([[1.0, 2.0], [3.0, 2.0]])
+    mean, std, score = risk(cost, np.array([0.5, 0.5]), aversion=2.0)
+    np.testing.assert_allclose(mean, [2.0, 2.0])
+    np.testing.assert_allclose(std, [1.0, 0.0])
+    np.testing.assert_allclose(score, [4.0, 2.0])
+
+
+# --------------------------------------------------------------------------- information gain
+
+
+def test_info_gain_is_zero_for_one_or_identical_hypotheses() -> None:
+    rng = np.random.default_rng(0)
+    one = rng.normal(size=(1, 5, 6, 3, 2))
+    assert (info_gain(one, np.ones(1), 0.01, 4) == 0).all()
+    same = np.repeat(one, 3, axis=0)
+    assert np.abs(info_gain(same, np.full(3, 1 / 3), 0.01, 4)).max() < 1e-12
+
+
+def test_info_gain_reaches_the_hypothesis_entropy_when_outcomes_separate() -> None:
+    traj = np.zeros((2, 1, 3, 1, 2))
+    traj[1, 0, 1:, 0, 0] = 0.5  # 50 sigma apart
+    w = np.array([0.3, 0.7])
+    gain = info_gain(traj, w, sigma=0.01, n_frames=2)
+    assert gain[0] == pytest.approx(-(w * np.log(w)).sum(), rel=1e-6)
+
+
+def test_two_object_literal_case_separating_push_is_most_informative() -> None:
+    """A and B touch; fixed or not, 50/50. Pushing A sideways, away from B's line, tells
+    (B follows or stays): the gain is the full log 2. Pushes that touch nothing tell
+    nothing, and once the belief is certain no push tells anything."""
+    pos = np.array([[0.0, 0.0], [0.1, 0.0]])  # diameters 0.1: touching
+    d = np.array([0.1, 0.1])
+    belief = _belief(2, {(0, 1): [0.5, 0.5, 0.0, 0.0]})
+    hyps, w = sample_hypotheses(belief, 8, np.random.default_rng(0))
+    assert len(w) == 2 and w == pytest.approx([0.5, 0.5])
+    dyn = toy_dynamics(d, 0.1)
+    T = 20
+    s = np.linspace(0, 0.15, T + 1)[:, None]
+    away = np.array([-0.1, 0.0]) + s * [-1.0, 0.0]  # starts at A's left, moves left: no contact
+    separate = np.array([-0.11, 0.0]) + s * [0.0, 0.0]  # does not move
+    graze = np.array([-0.3, 0.0]) + s * [1.0, 0.0]  # stops 5 cm short of A
+    side = np.array([0.0, -0.11]) + s * [0.0, 1.0]  # pushes A up, away from B's line
+    hand = np.stack([away, separate, graze, side])
+    traj = dyn(np.repeat(pos[None], len(w), 0), np.zeros((len(w), 2, 2)), hand, hyps)
+    gain = info_gain(traj, w, sigma=0.01, n_frames=4)
+    np.testing.assert_allclose(gain[:3], 0.0, atol=1e-9)
+    assert gain[3] == pytest.approx(np.log(2), rel=1e-3)  # B follows A up, or stays
+    assert gain[3] == gain.max()
+    certain = sample_hypotheses(_belief(2, {(0, 1): [0, 1, 0, 0]}), 8, np.random.default_rng(0))
+    traj_c = dyn(pos[None], np.zeros((1, 2, 2)), hand, certain[0])
+    assert (info_gain(traj_c, certain[1], 0.01, 4) == 0).all()
+
+
+def test_toy_components_are_the_transitive_closure() -> None:
+    hyp = np.zeros((1, 4, 4), dtype=int)
+    hyp[0, 0, 1] = hyp[0, 1, 0] = 1
+    hyp[0, 1, 2] = hyp[0, 2, 1] = 3
+    same = components(hyp)[0]
+    assert same[0, 2] and same[2, 0] and not same[0, 3] and same[3, 3]
+
+
+# --------------------------------------------------------------------------- candidates
+
+
+def _layout() -> cand.Layout:
+    return cand.Layout(
+        centres=np.array([[0.0, 0.0], [0.3, 0.0]]),
+        radii=np.array([0.05, 0.05]),
+        hand_radius=0.05,
+        focus=np.array([1.0, 0.0]),
+        targets=np.array([[0.0, 0.2], [np.nan, np.nan]]),
+        base_xy=(0.0, -0.75),
+    )
+
+
+def test_straight_push_path_and_timing_by_hand() -> None:
+    space = PushSpace(n_via=2)
+    U = np.array([[0.0, -0.11, np.pi / 2, 0.2, 0.0, 0.0]])
+    poly = cand.polylines(U)
+    np.testing.assert_allclose(poly[0, -1], [0.0, 0.09], atol=1e-12)
+    paths, length = cand.contact_paths(U, space)
+    assert paths.shape == (1, space.path_points, 2) and length[0] == pytest.approx(0.2)
+    hand = cand.hand_frames(paths, length, 0.2, space, 0.05)
+    np.testing.assert_allclose(hand[0, 0], [0.0, -0.11], atol=1e-12)
+    np.testing.assert_allclose(hand[0, -1], [0.0, 0.09], atol=1e-9)
+    step = np.linalg.norm(np.diff(hand[0], axis=0), axis=-1)
+    assert step.max() <= 0.2 * 0.05 + 1e-9  # never faster than the push speed
+    assert (step[-space.settle_frames :] == 0).all()  # the pusher rests at the end
+
+
+def test_bent_push_keeps_its_ends_and_is_longer() -> None:
+    space = PushSpace(n_via=2)
+    U = np.array([[0.0, 0.0, 0.0, 0.2, 0.04, -0.04]])
+    paths, length = cand.contact_paths(U, space)
+    np.testing.assert_allclose(paths[0, 0], [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(paths[0, -1], [0.2, 0.0], atol=1e-12)
+    assert length[0] > 0.2
+    assert paths[0, :, 1].max() > 0.01 and paths[0, :, 1].min() < -0.01  # a zig-zag
+
+
+def test_feasibility_reasons() -> None:
+    space = PushSpace()
+    lay = _layout()
+    U = np.array(
+        [
+            [0.0, -0.11, np.pi / 2, 0.1, 0, 0],  # fine
+            [0.0, 0.0, 0.0, 0.1, 0, 0],  # starts inside object 0
+            [0.9, 0.0, 0.0, 0.1, 0, 0],  # off the table
+            [0.0, -0.44, 0.0, 0.04, 0, 0],  # too close to the base
+        ]
+    )
+    reason = cand.feasible(cand.contact_paths(U, space)[0], lay, space)
+    assert [cand.REASONS[r] for r in reason] == [
+        "ok",
+        "start_in_object",
+        "off_table",
+        "out_of_reach",
+    ]
+
+
+def test_prior_samples_start_behind_the_focus_object_heading_to_its_target() -> None:
+    space = PushSpace()
+    U = cand.prior_sample(np.random.default_rng(0), 200, _layout(), space)
+    assert U.shape == (200, cand.n_params(space))
+    start = U[:, [cand.X0, cand.Y0]]
+    gap = np.linalg.norm(start, axis=-1)  # object 0 is the only focus object
+    assert (gap >= 0.1).all()
+    assert np.median(np.abs(U[:, cand.HEADING] - np.pi / 2)) < 0.4  # towards (0, 0.2)
+    assert (U[:, cand.LENGTH] >= space.length_min).all()
+    np.testing.assert_array_equal(
+        U, cand.prior_sample(np.random.default_rng(0), 200, _layout(), space)
+    )
+
+
+# --------------------------------------------------------------------------- optimiser
+
+
+def _quadratic(U: np.ndarray) -> dict[str, np.ndarray]:
+    target = np.array([0.3, -0.2, 1.0, 0.1, 0.02])
+    return {"score": ((U - target) ** 2).sum(-1)}
+
+
+def _run(seed: int, budget: int = 10_000) -> tuple[float, np.ndarray, np.ndarray]:
+    cfg = OptimiserConfig(
+        n_candidates=32, n_elites=4, max_iterations=12, patience=4,
+        init_std=(0.3,) * 5, min_std=(0.005,) * 5,
+    )  # fmt: skip
+    used = []
+
+    def allowance(n: int) -> int:
+        n = min(n, budget - sum(used))
+        used.append(n)
+        return n
+
+    s = minimise(
+        score=_quadratic,
+        prior=lambda g, n: g.uniform(-1, 1, (n, 5)),
+        project=lambda U: U,
+        n_params=5,
+        cfg=cfg,
+        rng=np.random.default_rng(seed),
+        allowance=allowance,
+    )
+    return float(s.scores[s.best]), s.params[s.best], s.history
+
+
+def test_optimiser_lowers_the_cost_on_a_toy_problem() -> None:
+    best, _, history = _run(0)
+    first = _quadratic(np.random.default_rng(0).uniform(-1, 1, (32, 5)))["score"].min()
+    assert best < 0.1 * first
+    assert (np.diff(history) <= 1e-12).all()  # elites are kept: the best never gets worse
+
+
+def test_optimiser_is_seeded_and_respects_the_sample_budget() -> None:
+    a, b = _run(7), _run(7)
+    assert a[0] == b[0]
+    np.testing.assert_array_equal(a[1], b[1])
+    assert _run(8)[0] != a[0]
+    cfg = OptimiserConfig(n_candidates=32)
+    s = minimise(
+        _quadratic, lambda g, n: g.uniform(-1, 1, (n, 5)), lambda U: U, 5, cfg,
+        np.random.default_rng(0), allowance=lambda n: min(n, 10),
+    )  # fmt: skip
+    assert len(s.params) == 10 * s.iterations
+
+
+def test_optimiser_warm_start_is_scored_first() -> None:
+    warm = np.array([[0.3, -0.2, 1.0, 0.1, 0.02]])  # the optimum
+    s = minimise(
+        _quadratic, lambda g, n: g.uniform(-1, 1, (n, 5)), lambda U: U, 5,
+        OptimiserConfig(n_candidates=8, max_iterations=1), np.random.default_rng(0),
+        allowance=lambda n: n, warm=warm,
+    )  # fmt: skip
+    assert s.best == 0 and s.scores[0] == 0.0

@@ -1,0 +1,223 @@
+"""Whole plans on the toy quasi-static dynamics: task, exploration, auto, errors, sequences.
+
+The dynamics are injected (planner.shell.plan_scene); IK, Ruckig and the scoring are real.
+Plans run on sample budgets, so every result is reproducible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from planner.api import (
+    Goal,
+    GroupTarget,
+    ObjectTarget,
+    PlanMode,
+    PlanRequest,
+    PlanRequestError,
+    PlanStatus,
+    Region,
+    validate_request,
+)
+from planner.shell import Scene, plan_scene
+from planner.toy import toy_dynamics
+from planner.ur10 import JOINT_NAMES, REST_Q
+
+POS = np.array([[0.0, 0.0], [0.2, 0.05], [-0.2, 0.1]])
+D = np.full(3, 0.1)
+DYN = toy_dynamics(D, 0.1)
+
+
+def _scene(p01: list[float] | None = None, pos: np.ndarray = POS) -> Scene:
+    b = np.zeros((3, 3, 4))
+    b[..., 0] = 1.0
+    if p01 is not None:
+        b[0, 1] = b[1, 0] = p01
+    return Scene(pos, np.zeros((3, 2)), D, 0.1, b)
+
+
+def _req(**kw: object) -> PlanRequest:
+    base = {
+        "q_start": tuple(REST_Q),
+        "goal": Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),)),
+        "mode": PlanMode.TASK,
+        "time_budget_s": None,
+        "sample_budget": 120,
+        "seed": 1,
+    }
+    base.update(kw)
+    return PlanRequest(**base)
+
+
+def test_task_plan_reaches_the_target_and_carries_what_a_controller_needs() -> None:
+    res = plan_scene(DYN, _scene(), _req())
+    assert res.status is PlanStatus.SUCCESS and res.ok, res.message
+    assert res.mode is PlanMode.TASK
+    assert res.joint_names == JOINT_NAMES
+    np.testing.assert_array_equal(res.trajectory.q[0], REST_Q)
+    np.testing.assert_array_equal(res.q_start, REST_Q)
+    assert [p.name for p in res.phases] == ["approach", "contact", "retreat"]
+    S = len(res.trajectory.t)
+    assert res.pusher_xyz.shape == (S, 3) and res.frame == "table"
+    # the predicted frames start where the contact phase starts, at the pusher
+    c = res.phases[1]
+    assert res.pred_t[0] == pytest.approx(c.t0)
+    np.testing.assert_allclose(res.pusher_xyz[c.i0, :2], res.pred_hand[0], atol=2e-3)
+    np.testing.assert_allclose(res.push.path_xy[0], res.pred_hand[0], atol=1e-9)
+    T1 = len(res.pred_t)
+    assert res.pred_mean.shape == (T1, 3, 2) == res.pred_std.shape
+    # object 0 is predicted to end within tolerance of its target; the others stay
+    assert np.linalg.norm(res.pred_mean[-1, 0] - [0.0, 0.15]) <= 0.02 + 1e-9
+    np.testing.assert_allclose(res.pred_mean[-1, 1:], POS[1:], atol=1e-9)
+    assert res.goal_probability == 1.0
+    assert res.expected_cost < 0.01  # effort only
+    assert res.n_scored >= 100 and res.planning_time_s > 0
+    assert set(res.timings) == {"sample", "model", "score", "ik", "ruckig", "other"}
+    assert res.limits.qd_max.shape == (6,) and res.limits.push_speed == 0.2
+    assert 1 <= len(res.alternatives) <= 4
+    assert res.alternatives[0].push.params == res.push.params
+    scores = [a.score for a in res.alternatives]
+    assert scores == sorted(scores) and all(a.reachable for a in res.alternatives)
+    assert res.seed == 1
+
+
+def test_same_seed_same_plan_and_another_seed_searches_differently() -> None:
+    a = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(n_hypotheses=4))
+    b = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(n_hypotheses=4))
+    assert a.push.params == b.push.params
+    np.testing.assert_array_equal(a.trajectory.q, b.trajectory.q)
+    np.testing.assert_array_equal(a.pred_mean, b.pred_mean)
+    np.testing.assert_array_equal(a.hypotheses, b.hypotheses)
+    c = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(n_hypotheses=4, seed=2))
+    assert c.push.params != a.push.params
+
+
+def test_task_is_risk_aware_under_an_uncertain_joint() -> None:
+    """Object 0 may be fixed to object 1 (50/50), and object 1 must stay still. Pushing 0
+    to its target would drag 1 along in one hypothesis out of two (expected still-penalty
+    0.75, spread 0.75); the risk-aware planner declines, while with the joint known to be
+    absent it pushes 0 to the target."""
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), still=(1,))
+    res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(goal=goal, risk_aversion=1.0))
+    assert res.ok and len(res.hypothesis_weights) == 2
+    assert res.expected_cost < 0.3 and res.cost_std < 0.05
+    assert res.pred_std[-1, 1].max() < 1e-9  # object 1 stays put under both hypotheses
+    np.testing.assert_allclose(res.pred_mean[-1, 1], POS[1], atol=1e-9)
+    for a in res.alternatives:
+        assert a.score == pytest.approx(a.expected_cost + 1.0 * a.cost_std)
+    known = plan_scene(DYN, _scene(), _req(goal=goal, risk_aversion=1.0))
+    assert known.goal_probability == 1.0
+    assert np.linalg.norm(known.pred_mean[-1, 0] - [0.0, 0.15]) <= 0.02 + 1e-9
+
+
+def test_explore_picks_the_push_that_separates_the_hypotheses() -> None:
+    res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.EXPLORE, goal=None))
+    assert res.ok and res.mode is PlanMode.EXPLORE
+    assert res.info_gain == pytest.approx(np.log(2), rel=0.02)
+    # the push moves object 0 or 1: whether the other follows tells the joint
+    moved = np.linalg.norm(res.pred_mean[-1] - POS, axis=-1)
+    assert moved[:2].max() > 0.01 and moved[2] < 1e-9
+
+
+def test_certain_belief_gives_zero_information() -> None:
+    res = plan_scene(DYN, _scene(), _req(mode=PlanMode.EXPLORE, goal=None))
+    assert res.ok and res.info_gain == 0.0
+    assert len(res.hypothesis_weights) == 1
+
+
+def test_auto_explores_while_the_goal_relevant_joint_is_uncertain() -> None:
+    unsure = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO))
+    assert unsure.mode is PlanMode.EXPLORE and "explore" in unsure.mode_reason
+    assert unsure.info_gain > 0.5
+    sure = plan_scene(DYN, _scene([0.02, 0.98, 0, 0]), _req(mode=PlanMode.AUTO))
+    assert sure.mode is PlanMode.TASK and "task" in sure.mode_reason
+    # an uncertain joint between objects the goal does not involve does not matter
+    goal = Goal(targets=(ObjectTarget(2, (-0.2, 0.25), 0.02),))
+    other = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO, goal=goal))
+    assert other.mode is PlanMode.TASK
+
+
+def test_group_region_goal() -> None:
+    goal = Goal(groups=(GroupTarget((0, 1), Region((-0.05, 0.1), (0.3, 0.3))),))
+    res = plan_scene(DYN, _scene([0.0, 1.0, 0, 0]), _req(goal=goal, sample_budget=240))
+    assert res.ok
+    final = res.pred_mean[-1]
+    inside = (final[:2] >= [-0.05, 0.1]).all(-1) & (final[:2] <= [0.3, 0.3]).all(-1)
+    assert inside.all(), final
+    assert res.goal_probability == 1.0
+
+
+def test_goal_already_met_plans_nothing() -> None:
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.01), 0.02),))
+    res = plan_scene(DYN, _scene(), _req(goal=goal))
+    assert res.status is PlanStatus.GOAL_ALREADY_MET and res.trajectory is None
+    assert res.goal_probability == 1.0
+
+
+def test_objects_out_of_reach_give_no_reachable_candidate() -> None:
+    far = np.array([[0.0, 0.6], [0.3, 0.6], [-0.3, 0.6]])  # beyond the workspace
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.7), 0.02),))
+    res = plan_scene(DYN, _scene(pos=far), _req(goal=goal, sample_budget=60))
+    assert res.status is PlanStatus.NO_REACHABLE_CANDIDATE and res.trajectory is None
+    assert "feasible" in res.message
+
+
+def test_two_push_sequence_starts_the_second_from_the_first_outcome() -> None:
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.38), 0.02),))  # more than one push away
+    res = plan_scene(DYN, _scene(), _req(goal=goal, n_pushes=2, sample_budget=240))
+    assert res.ok and len(res.sequence) == 2
+    assert res.sequence[0].params == res.push.params
+    first_end = res.pred_mean[-1, 0]
+    second = res.sequence[1].path_xy
+    assert np.linalg.norm(second[0] - first_end) < 0.2  # it pushes object 0 again
+
+
+def test_warm_start_seeds_the_search() -> None:
+    first = plan_scene(DYN, _scene(), _req())
+    again = plan_scene(DYN, _scene(), _req(sample_budget=8, warm_start=(first.push.params,)))
+    assert again.alternatives[0].score <= first.alternatives[0].score + 1e-12
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"goal": Goal(targets=(ObjectTarget(7, (0.0, 0.0)),))}, "goal.targets[0].index"),
+        ({"goal": Goal(targets=(ObjectTarget(0, (0.0, np.nan)),))}, "goal.targets[0].position"),
+        ({"goal": Goal(targets=(ObjectTarget(0, (0.0, 0.1), -1.0),))}, "goal.targets[0].tolerance"),
+        ({"goal": Goal(keep_out=(Region((0.1, 0.1), (0.0, 0.2)),))}, "goal.keep_out[0]"),
+        (
+            {"goal": Goal(groups=(GroupTarget((), Region((0, 0), (1, 1))),))},
+            "goal.groups[0].indices",
+        ),
+        (
+            {"goal": Goal(targets=(ObjectTarget(0, (0.0, 0.1)),), still=(0,))},
+            "goal.still[0]",
+        ),
+        ({"goal": Goal(still=(1,))}, "goal.targets"),  # a task needs a target
+        ({"goal": None}, "goal"),
+        ({"q_start": (0.0,) * 5}, "q_start"),
+        ({"time_budget_s": None, "sample_budget": None}, "time_budget_s"),
+        ({"time_budget_s": -1.0}, "time_budget_s"),
+        ({"n_hypotheses": 0}, "n_hypotheses"),
+        ({"mode": "dance"}, "mode"),
+        ({"speed": 3.0}, "speed"),
+    ],
+)
+def test_bad_requests_raise_naming_the_field(change: dict, field: str) -> None:
+    req = _req(**change)
+    with pytest.raises(PlanRequestError) as info:
+        plan_scene(DYN, _scene(), req)
+    assert info.value.field == field
+    assert str(info.value).startswith(field + ":")
+    assert info.value.status is (
+        PlanStatus.INVALID_GOAL if field.startswith("goal") else PlanStatus.INVALID_REQUEST
+    )
+    assert isinstance(info.value, ValueError)
+
+
+def test_validate_request_accepts_the_defaults() -> None:
+    validate_request(_req(), 3)
+    validate_request(replace(_req(), mode=PlanMode.EXPLORE, goal=None), 3)

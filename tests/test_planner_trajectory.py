@@ -1,0 +1,87 @@
+"""Candidate push -> UR10 IK -> chained Ruckig segments: limits, continuity, rejection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner import candidates as cand
+from planner.config import PushSpace
+from planner.timing import JointTrajectory
+from planner.trajectory import UnreachableError, build_trajectory, concat_at_rest
+from planner.ur10 import LIMITS, REST_Q, fk
+
+DT = 0.008
+SPACE = PushSpace()
+
+
+def _path(U: list[float]) -> np.ndarray:
+    return cand.contact_paths(np.asarray([U]), SPACE)[0][0]
+
+
+def _check_limits_and_continuity(traj: JointTrajectory) -> None:
+    tol = 1e-6
+    assert np.allclose(np.diff(traj.t), DT)  # one fixed step, across every join
+    assert (np.abs(traj.qd) <= LIMITS.qd_max + tol).all()
+    assert (np.abs(traj.qdd) <= LIMITS.qdd_max + tol).all()
+    assert (traj.q >= LIMITS.q_min).all() and (traj.q <= LIMITS.q_max).all()
+    # continuity: no sample-to-sample jump beyond what the velocity limit allows
+    assert (np.abs(np.diff(traj.q, axis=0)) <= LIMITS.qd_max * DT + 1e-6).all()
+    assert (np.abs(np.diff(traj.qd, axis=0)) <= LIMITS.qdd_max * DT + 1e-6).all()
+    jerk = np.abs(np.diff(traj.qdd, axis=0)) / DT
+    assert (jerk <= LIMITS.qddd_max * 1.01 + 1e-6).all()
+    assert np.abs(traj.qd[[0, -1]]).max() < 1e-9  # starts and ends at rest
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        [0.0, -0.15, np.pi / 2, 0.2, 0.0, 0.0],  # straight, away from the base
+        [0.2, 0.1, np.pi, 0.25, 0.05, -0.05],  # zig-zag, across the table
+    ],
+)
+def test_push_trajectory_starts_at_q_start_within_limits_and_follows_the_path(
+    params: list[float],
+) -> None:
+    path = _path(params)
+    q_start = REST_Q + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.2])
+    plan = build_trajectory(path, q_start, 0.2, SPACE, DT)
+    traj = plan.trajectory
+    np.testing.assert_array_equal(traj.q[0], q_start)
+    _check_limits_and_continuity(traj)
+    names = [p.name for p in plan.phases]
+    assert names == ["approach", "contact", "retreat"]
+    assert plan.phases[0].i0 == 0 and plan.phases[-1].i1 == len(traj.t)
+    for a, b in zip(plan.phases[:-1], plan.phases[1:], strict=True):
+        assert a.i1 == b.i0 and a.t1 == b.t0
+    c = plan.phases[1]
+    xyz = plan.pusher_xyz[c.i0 : c.i1 + 1]
+    np.testing.assert_allclose(xyz[:, 2], SPACE.push_z, atol=1e-3)
+    np.testing.assert_allclose(xyz[0, :2], path[0], atol=1e-3)
+    np.testing.assert_allclose(xyz[-1, :2], path[-1], atol=1e-3)
+    assert plan.path_error_m < 4e-3
+    np.testing.assert_allclose(plan.pusher_xyz, fk(traj.q)[:, :3, 3])
+    # before contact the pusher comes down from above; after it, it lifts
+    assert plan.pusher_xyz[c.i0 - 1, 2] > SPACE.push_z - 1e-4
+    assert plan.pusher_xyz[-1, 2] == pytest.approx(SPACE.push_z + SPACE.approach_height, abs=1e-3)
+    # the contact phase lasts as long as the Cartesian profile of the path
+    assert c.t1 - c.t0 >= np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / 0.2
+
+
+def test_unreachable_push_is_rejected_with_a_reason() -> None:
+    far = _path([0.0, 0.6, 0.0, 0.2, 0.0, 0.0])  # 1.35 m from the base: beyond the reach
+    with pytest.raises(UnreachableError, match="unreachable"):
+        build_trajectory(far, REST_Q, 0.2, SPACE, DT)
+    near = _path([0.0, -0.7, 0.0, 0.1, 0.0, 0.0])  # over the base itself
+    with pytest.raises(UnreachableError):
+        build_trajectory(near, REST_Q, 0.2, SPACE, DT)
+
+
+def test_concat_at_rest_holds_off_grid_ends_to_the_next_step() -> None:
+    q = np.zeros((3, 6))
+    a = JointTrajectory(np.array([0.0, 0.1, 0.15]), q, q * 0, q * 0, 0.1)
+    b = JointTrajectory(np.array([0.0, 0.1, 0.2]), q + 1, q * 0, q * 0, 0.1)
+    traj, starts = concat_at_rest([a, b], 0.1)
+    np.testing.assert_allclose(traj.t, [0.0, 0.1, 0.2, 0.3, 0.4])
+    assert starts == [0, 2]
+    assert len(traj.q) == 5
