@@ -144,10 +144,7 @@ def load_dataset(path: str | os.PathLike, allow_partial: bool = False) -> Trajec
     """Read a data set written by the simulator (``sim.dataset.load``) into arrays."""
     from sim import dataset as sim_dataset  # training-time only
 
-    try:
-        ds = sim_dataset.load(path, allow_partial=allow_partial)
-    except TypeError:  # a loader without the keyword
-        ds = sim_dataset.load(path)
+    ds = sim_dataset.load(path, allow_partial=allow_partial, load_arm=False)
     trajs = list(ds)
     log.info("loaded %d trajectories from %s", len(trajs), path)
     return TrajectorySet.from_trajectories(trajs)

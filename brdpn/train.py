@@ -571,7 +571,7 @@ def train(
         t_train += time.perf_counter() - t0
         samples_seen += tc.batch_size
         step += 1
-        v = float(loss)
+        v = float(loss.detach())
         running = v if running is None else 0.98 * running + 0.02 * v
         bar.update(1)
         if step % tc.eval_every == 0:

@@ -1,0 +1,127 @@
+"""Training on literal toy pushes: the loss falls, checkpoints round-trip, resume is exact."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from brdpn import checkpoint
+from brdpn.api import BRDPN
+from brdpn.data import Record, TrajectorySet, physics_batch
+from brdpn.joints import JointType
+from brdpn.toy import toy_push, toy_set
+from brdpn.train import TrainConfig, load_trained_net, train
+from brdpn.train_cli import main as train_main
+
+
+@pytest.fixture(scope="module")
+def toy() -> tuple[TrajectorySet, TrajectorySet]:
+    torch.set_num_threads(1)
+    return (
+        TrajectorySet.from_trajectories(toy_set(8, T=30, seed=0)),
+        TrajectorySet.from_trajectories(toy_set(4, T=30, seed=1)),
+    )
+
+
+def test_packing_pads_variable_object_counts_and_checks_fields() -> None:
+    a = toy_push(T=10)
+    b = Record(a.diameters[:2], a.pos[:, :2], a.hand, a.joint_type[:2, :2])
+    s = TrajectorySet.from_trajectories([a, b])
+    assert s.pos.shape == (2, 10, 3, 2) and s.counts.tolist() == [3, 2]
+    assert s.joint_type[0, 0, 1] == JointType.FIXED
+    freq = s.class_frequencies(4)
+    assert freq[JointType.FIXED] == pytest.approx(4 / 8)  # 2 of 6 + 2 of 2 ordered pairs
+    bad = Record(a.diameters, a.pos[:, :2], a.hand, a.joint_type)
+    with pytest.raises(ValueError, match="trajectory 0"):
+        TrajectorySet.from_trajectories([bad])
+    batch = physics_batch(s, np.random.default_rng(0), 5, 2, 2)
+    assert batch.target.shape == (5, 2, 3, 2) and batch.relations.shape == (5, 3, 3, 2)
+
+
+def _history(run: Path) -> list[dict]:
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_physics_training_overfits_toy_pushes(toy: tuple, tmp_path: Path) -> None:
+    tr, _ = toy
+    tc = TrainConfig(
+        net="physics", joints="fixed", max_steps=300, eval_every=100, batch_size=16,
+        noise_prob=0.0, val_horizon=20, budget_min=5,
+    )  # fmt: skip
+    result = train(tc, tr, tr, tmp_path, progress=False)
+    h = _history(tmp_path)
+    assert h[-1]["train_loss"] < 0.3 * h[0]["train_loss"]
+    assert result["best"]["rollout_cm"] < h[0]["rollout_cm"] or h[0]["rollout_cm"] < 1.0
+    _, meta = load_trained_net(tmp_path / "best")
+    assert (
+        meta["kind"] == "physics" and meta["metrics"]["rollout_cm"] == result["best"]["rollout_cm"]
+    )
+
+
+def test_belief_training_learns_jointed_vs_unjointed(toy: tuple, tmp_path: Path) -> None:
+    tr, va = toy
+    tc = TrainConfig(
+        net="belief", joints="fixed", max_steps=150, eval_every=50, batch_size=8, window=25,
+        loss_from=5, budget_min=5,
+    )  # fmt: skip
+    result = train(tc, tr, va, tmp_path, progress=False)
+    h = _history(tmp_path)
+    assert h[-1]["train_loss"] < 0.5 * h[0]["train_loss"]
+    assert result["best"]["acc_final"] > 0.9
+
+
+def test_resume_continues_exactly(toy: tuple, tmp_path: Path) -> None:
+    tr, va = toy
+    kw = dict(net="physics", joints="fixed", eval_every=10, batch_size=8, val_horizon=10)
+    train(TrainConfig(**kw, max_steps=20), tr, va, tmp_path / "a", progress=False)
+    train(TrainConfig(**kw, max_steps=10), tr, va, tmp_path / "b", progress=False)
+    train(TrainConfig(**kw, max_steps=20), tr, va, tmp_path / "b", resume=True, progress=False)
+    ta, ma = checkpoint.load(tmp_path / "a" / "last")
+    tb, mb = checkpoint.load(tmp_path / "b" / "last")
+    assert ma["step"] == mb["step"] == 20
+    for k in ta:
+        if k.startswith("net."):
+            assert torch.equal(ta[k], tb[k]), k
+    assert ma["history"][-1]["rollout_cm"] == mb["history"][-1]["rollout_cm"]
+    with pytest.raises(ValueError, match="resume"):
+        train(
+            TrainConfig(**{**kw, "net": "belief"}, max_steps=30),
+            tr,
+            va,
+            tmp_path / "b",
+            resume=True,
+        )
+
+
+def test_cli_trains_and_packages_a_loadable_model(tmp_path: Path) -> None:
+    common = ["--joints", "fixed", "--toy", "6", "--max-steps", "20", "--budget-min", "2"]
+    small = ["--set", "eval_every=10", "val_horizon=10", "window=15", "loss_from=2", "batch_size=4"]
+    assert train_main(["physics", *common, "--out", str(tmp_path / "p"), *small]) == 0
+    assert train_main(["belief", *common, "--out", str(tmp_path / "b"), *small]) == 0
+    stem = tmp_path / "model"
+    pkg = ["package", "--physics", str(tmp_path / "p" / "best")]
+    pkg += ["--belief", str(tmp_path / "b" / "best"), "--out", str(stem)]
+    assert train_main(pkg) == 0
+    m = BRDPN.load(stem)
+    assert m.joints == "fixed"
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    assert "rollout_cm" in meta["physics_training"]["metrics"]
+    assert "acc_mean" in meta["belief_training"]["metrics"]
+    assert train_main(["physics", "--joints", "fixed", "--toy", "4", "--out", str(tmp_path / "x"),
+                       "--set", "batch_size=0"]) == 2  # fmt: skip
+
+
+def test_checkpoint_refuses_missing_files_and_unknown_config_fields(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError):
+        BRDPN.load(tmp_path / "nothing")
+    m = BRDPN.untrained("fixed")
+    stem = m.save(tmp_path / "m")
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    meta["physics_config"]["bogus"] = 1
+    stem.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="bogus"):
+        BRDPN.load(stem)
