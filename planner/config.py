@@ -40,8 +40,9 @@ class PushSpace:
 class OptimiserConfig:
     """Cross-entropy method over push vectors, with elites kept and a seeded generator."""
 
-    n_candidates: int = 48  # K per iteration
-    n_elites: int = 6
+    n_candidates: int = 24  # K per iteration
+    first_population: int = 12  # K of the first iteration, before its cost is measured
+    n_elites: int = 4
     max_iterations: int = 8
     fresh_fraction: float = 0.2  # share of each population drawn from the prior again
     smoothing: float = 0.3  # std <- smoothing * old + (1 - smoothing) * elite std
@@ -49,8 +50,8 @@ class OptimiserConfig:
     min_std: tuple[float, float, float, float, float] = (0.003, 0.003, 0.03, 0.005, 0.003)
     # (x0, y0, heading, length, every via offset)
     patience: int = 2  # stop after this many iterations without improvement
-    search_hypotheses: int = 4  # hypotheses (most likely first) scored during the search
-    rescore: int = 8  # best distinct candidates re-scored under all hypotheses at the end
+    search_hypotheses: int = 2  # hypotheses (most likely first) scored during the search
+    rescore: int = 4  # best distinct candidates re-scored under all hypotheses at the end
 
 
 @dataclass(frozen=True)

@@ -260,17 +260,29 @@ def _score_fn(
 
 
 def _allowance(
-    clock: _Clock, deadline: float, budget: int | None, per: list[float]
+    clock: _Clock,
+    deadline: float,
+    budget: int | None,
+    per: list[float],
+    first: int,
+    reserve_candidates: float,
 ) -> Callable[[int], int]:
-    """How many of the next n candidates fit the time and sample budgets."""
+    """How many of the next n candidates fit the time and sample budgets.
+
+    The first population is capped at ``first`` (its cost is unknown); later ones are
+    sized by the last measured seconds per candidate, keeping the time of
+    ``reserve_candidates`` more candidates (the final re-scoring) in hand.
+    """
     used0 = clock.scored
 
     def allowance(n: int) -> int:
         if budget is not None:
             n = min(n, budget - (clock.scored - used0))
-        if per and np.isfinite(deadline):  # seconds per candidate, from the last iteration
-            left = deadline - time.perf_counter()
-            fit = int(left / max(per[-1], 1e-6))
+        if np.isfinite(deadline):
+            if not per:
+                return max(min(n, first), 0)
+            left = deadline - time.perf_counter() - per[-1] * reserve_candidates
+            fit = int(max(left, 0.0) / max(per[-1], 1e-6))
             n = min(n, fit) if fit >= max(4, n // 4) else 0
         return max(n, 0)
 
@@ -309,7 +321,14 @@ def _search_push(
         n_params=cand.n_params(space),
         cfg=cfg.opt,
         rng=rng,
-        allowance=_allowance(clock, deadline, sample_budget, per),
+        allowance=_allowance(
+            clock,
+            deadline,
+            sample_budget,
+            per,
+            cfg.opt.first_population,
+            cfg.opt.rescore * len(stage.weights) / n_search,
+        ),
         warm=warm,
     )
     if n_search == len(stage.weights) or search.best < 0:
@@ -374,8 +393,11 @@ def _verify(
     for r in range(len(order)):
         if chosen and len(chosen) > req.n_alternatives:
             break
-        if time.perf_counter() > hard_deadline and (chosen or r > 0):
-            timed_out = not chosen
+        now = time.perf_counter()
+        if chosen and now > clock.deadline:
+            break  # alternatives only within the budget
+        if now > hard_deadline and r > 0:
+            timed_out = True
             break
         t0 = time.perf_counter()
         try:
@@ -558,7 +580,7 @@ def plan_scene(
         raise PlanRequestError("warm_start", f"rows must have {n_p} values, got {warm.shape}")
     shares = np.array([0.6] + [0.4 / max(req.n_pushes - 1, 1)] * (req.n_pushes - 1))
     shares = shares / shares.sum()
-    reserve = 0.08 * (1 + req.n_alternatives)  # seconds kept for IK + Ruckig of the winners
+    reserve = 0.05 * (1 + req.n_alternatives)  # seconds kept for IK + Ruckig of the winners
     choices: list[_Choice] = []
     status, message = PlanStatus.SUCCESS, ""
     first_stage = stage
@@ -578,7 +600,7 @@ def plan_scene(
             dynamics, stage, layout, objective, cfg, req, rng, clock, stage_deadline,
             sample_budget, stage_warm,
         )  # fmt: skip
-        hard = clock.deadline + 0.5 if budget is not None else np.inf
+        hard = clock.deadline + 0.5 * budget if budget is not None else np.inf
         choice, st, msg = _verify(search, stage, dynamics, cfg, req, clock, hard)
         if choice is None:
             if p == 0:
@@ -677,6 +699,11 @@ class PushPlanner:
     def __init__(self, model: object, cfg: PlannerConfig = DEFAULT_CONFIG) -> None:
         self.model, self.cfg = model, cfg
         self._rest: tuple[tuple[float, ...], ...] = ()
+
+    @property
+    def warm_start(self) -> tuple[tuple[float, ...], ...]:
+        """Push vectors the next call starts its search from (the last plan's later pushes)."""
+        return self._rest
 
     def plan(self, state: object, req: PlanRequest) -> PlanResult:
         """Plan with ``req``; uses the previous sequence's remaining pushes as warm start."""

@@ -36,7 +36,7 @@ FRAME_DT: float = 0.05
 """Model frame period (s), `brdpn.api.FRAME_DT`: predicted frames are this far apart."""
 
 _DESCENT_STEPS = 3
-_MAX_PATH_ERROR_M = 0.004
+_MAX_PATH_ERROR_M = 0.006
 
 
 class UnreachableError(ValueError):
@@ -124,7 +124,7 @@ def build_trajectory(
 
     Raises:
         UnreachableError: an IK point fails (unreachable, joint limits, branch flip), Ruckig
-            cannot time a segment, the contact phase leaves the path by more than 4 mm, or
+            cannot time a segment, the contact phase leaves the path by more than 6 mm, or
             the approach or retreat dips low away from the push's start or end point.
 
     Shapes: path_xy (M, 2), q_start (D,) -> RobotPlan.
