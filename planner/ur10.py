@@ -190,13 +190,23 @@ def _pose_error_and_jacobian(q: np.ndarray, target: np.ndarray) -> tuple[np.ndar
     err = np.empty(5)
     err[:3] = target - p_tool
     err[3:] = -z_tool[:2]  # want z_tool = (0, 0, -1)
+    Z = F[:NUM_JOINTS, :3, 2]  # joint i rotates about the z axis of frame i (DH)
     J = np.empty((5, NUM_JOINTS))
-    for i in range(NUM_JOINTS):
-        zi = F[i, :3, 2]  # joint i rotates about the z axis of frame i (DH)
-        pi = F[i, :3, 3]
-        J[:3, i] = np.cross(zi, p_tool - pi)
-        J[3:, i] = np.cross(zi, z_tool)[:2]
+    J[:3] = _cross(Z, p_tool[None] - F[:NUM_JOINTS, :3, 3]).T
+    J[3:] = _cross(Z, np.broadcast_to(z_tool, Z.shape))[:, :2].T
     return err, J
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product (faster than np.cross for small arrays).
+
+    Shapes: a (n, 3), b (n, 3) -> (n, 3).
+    """
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 def solve_point(

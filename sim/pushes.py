@@ -60,7 +60,8 @@ def sparse_trajectory(
     The pusher starts on the workspace rim at bearing `approach` (radians, from the table
     centre) and first heads inwards. Each motion is the best of `n_candidates` headings
     (within 100 degrees of the previous one, ending inside the workspace): most objects
-    swept, objects not touched in the last motions counting double, ties broken at random.
+    swept, objects not touched in the last motions counting double, fewer carried out to
+    the rim, ending close to an object, ties broken at random.
 
     Shapes: -> (n_motions + 1, 2).
     """
@@ -87,7 +88,11 @@ def sparse_trajectory(
                 continue
             hit = _swept(a, b, x, reach)
             fresh = hit & (m - last_touch > 2)
-            score = hit.sum() + fresh.sum() - 0.2 * abs(turn) + rng.uniform(0, 0.1)
+            # objects carried towards the rim would leave the arm's reach
+            carried_out = hit & (np.linalg.norm(b + 0.1 * (b - a) / motion_length) > 0.38)
+            near = float(np.min(np.linalg.norm(x - b, axis=1) - reach))
+            score = (hit.sum() + fresh.sum() - 0.5 * carried_out.sum() - 0.2 * abs(turn)
+                     - 2.0 * max(near, 0.0) + rng.uniform(0, 0.1))  # fmt: skip
             if score > best_score:
                 best, best_score = (ang, b, hit), score
         if best is None:  # boxed in at the rim: head back towards the centre

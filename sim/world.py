@@ -18,6 +18,7 @@ Shapes: N objects, T frames, S control steps, D arm joints, M path points.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,10 +89,10 @@ class Recording:
 
 def _yaw_tilt(quat: tuple[float, float, float, float]) -> tuple[float, float]:
     x, y, z, w = quat
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     # angle between the body z axis and the world z axis
     cz = 1 - 2 * (x * x + y * y)
-    return float(yaw), float(np.arccos(np.clip(cz, -1.0, 1.0)))
+    return yaw, math.acos(min(1.0, max(-1.0, cz)))
 
 
 class World:

@@ -1,0 +1,277 @@
+"""Data-set generation: seeded scenes, pushes executed by the arm, resumable, parallel.
+
+Every scene is a pure function of (base seed, scene index): its generator is
+`np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(scene_id,)))` and the
+world is rebuilt before each trajectory, so the output does not depend on the number of
+workers or on interruptions. A run writes the manifest ("in_progress") first, then one
+shard per scene atomically; re-running the same command skips the shards present
+(never duplicates them) and marks the manifest "complete" after re-reading every shard.
+
+Shapes: N objects, T frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import multiprocessing as mp
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim import dataset as ds
+from sim import pushes, scenes
+from sim.world import World, WorldConfig
+
+log = logging.getLogger(__name__)
+
+DEFAULTS = {  # family -> (trajectories per scene, frames per trajectory)
+    "sparse": (4, 240),
+    "dense": (4, 50),
+    "shifted": (1, 0),  # 0: the whole push (30-60 cm, about 35-75 frames)
+}
+
+
+@dataclass(frozen=True)
+class GenConfig:
+    """What to generate. `objects` is the object count (sparse; shifted: 0 = 2-5 at
+    random), `grid` the dense layout ("2x3", "2x4", "3x3"); `joints_per_scene` -1 means
+    N - 3 (shifted: 1-3). `trajectories` and `frames` 0 mean the family's default."""
+
+    family: str = "sparse"
+    joints: str = "mixed"
+    objects: int = 9
+    grid: str = ""
+    scenes: int = 10
+    seed: int = 0
+    trajectories: int = 0
+    frames: int = 0
+    joints_per_scene: int = -1
+    solver_iterations: int = 20
+    speed: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.family not in scenes.FAMILIES:
+            raise ValueError(f"family: expected one of {scenes.FAMILIES}, got {self.family!r}")
+        if self.joints not in scenes.JOINT_VARIANTS:
+            raise ValueError(
+                f"joints: expected one of {scenes.JOINT_VARIANTS}, got {self.joints!r}"
+            )
+        if self.family == "dense" and self.grid not in scenes.DENSE_GRIDS:
+            raise ValueError(
+                f"grid: dense needs one of {tuple(scenes.DENSE_GRIDS)}, got {self.grid!r}"
+            )
+        if self.family == "shifted" and self.joints != "fixed":
+            raise ValueError("joints: the shifted family has fixed joints only")
+        if self.family == "sparse" and self.objects < 1:
+            raise ValueError(f"objects: must be >= 1, got {self.objects}")
+        if self.scenes < 1:
+            raise ValueError(f"scenes: must be >= 1, got {self.scenes}")
+        if self.trajectories < 0 or self.frames < 0:
+            raise ValueError("trajectories, frames: must be >= 0")
+
+    @property
+    def n_trajectories(self) -> int:
+        return self.trajectories or DEFAULTS[self.family][0]
+
+    @property
+    def n_frames(self) -> int:
+        return self.frames or DEFAULTS[self.family][1]
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def scene_rng(seed: int, scene_id: int) -> np.random.Generator:
+    """The generator of one scene, independent of every other scene."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(scene_id,)))
+
+
+def make_scene(cfg: GenConfig, rng: np.random.Generator) -> scenes.Scene:
+    nj = None if cfg.joints_per_scene < 0 else cfg.joints_per_scene
+    if cfg.family == "sparse":
+        return scenes.sparse_scene(rng, cfg.objects, cfg.joints, nj)
+    if cfg.family == "dense":
+        return scenes.dense_scene(rng, cfg.grid, cfg.joints, nj)
+    return scenes.shifted_scene(rng, cfg.objects if 2 <= cfg.objects <= 5 else None)
+
+
+def make_paths(cfg: GenConfig, scene: scenes.Scene, rng: np.random.Generator) -> list[tuple]:
+    """(approach bearing, path) per trajectory."""
+    K = cfg.n_trajectories
+    if cfg.family == "sparse":
+        a0 = rng.uniform(0, 2 * np.pi)
+        angles = [a0 + k * 2 * np.pi / K for k in range(K)]
+        return [(a, pushes.sparse_trajectory(scene, rng, a)) for a in angles]
+    if cfg.family == "dense":
+        angles = rng.uniform(0, 2 * np.pi, size=K)
+        return [(float(a), pushes.dense_push(scene, rng, float(a))) for a in angles]
+    out = []
+    for _ in range(K):
+        path = pushes.straight_push(scene, rng, float(rng.uniform(0.30, 0.60)))
+        d = path[0] - path[-1]
+        out.append((float(np.arctan2(d[1], d[0])), path))
+    return out
+
+
+def generate_scene(
+    cfg: GenConfig, scene_id: int, world: World
+) -> tuple[dict[str, Any], dict[str, np.ndarray], list[dict[str, Any]]]:
+    """Simulate one scene: shard attrs, scene arrays, trajectory dicts (see sim.dataset)."""
+    rng = scene_rng(cfg.seed, scene_id)
+    scene = make_scene(cfg, rng)
+    paths = make_paths(cfg, scene, rng)
+    noise_rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(scene_id, 1)))
+    sigma = scene.physics.position_noise
+    trajs = []
+    for approach, path in paths:
+        world.reset(scene)
+        rec = world.execute_push(path, cfg.speed, frames=cfg.n_frames or None)
+        pos_obs, hand_obs = rec.pos, rec.hand
+        if sigma > 0:
+            pos_obs = rec.pos + noise_rng.normal(0, sigma, size=rec.pos.shape)
+            hand_obs = rec.hand + noise_rng.normal(0, sigma, size=rec.hand.shape)
+        trajs.append({
+            "pos": pos_obs, "pos_true": rec.pos, "vel": ds.velocities(pos_obs),
+            "yaw": rec.yaw, "hand": hand_obs, "hand_cmd": rec.hand_cmd, "path": path,
+            "arm_t": rec.arm_t.astype(np.float32), "arm_q": rec.arm_q.astype(np.float32),
+            "hand_diameter": rec.hand_diameter, "approach": float(approach),
+            "ik_error_m": float(rec.ik_error_m), "frames": len(rec.t),
+        })  # fmt: skip
+    jt, piv, ax, lim = scene.relation_arrays()
+    phys = dataclasses.asdict(scene.physics)
+    phys = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in phys.items()}
+    meta = {
+        "generator_version": ds.GENERATOR_VERSION, "family": cfg.family,
+        "variant": scene.variant, "grid": scene.grid, "seed": cfg.seed,
+        "scene_id": scene_id, "n_objects": scene.n, "physics": json.dumps(phys),
+        "config": json.dumps(cfg.to_json(), sort_keys=True),
+    }  # fmt: skip
+    arrays = {"diameters": scene.diameters, "positions": scene.positions, "joint_type": jt,
+              "joint_pivot": piv, "joint_axis": ax, "joint_limits": lim}  # fmt: skip
+    return meta, arrays, trajs
+
+
+# ---------------------------------------------------------------------------- workers
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg: GenConfig, out: str) -> None:
+    _WORKER["cfg"] = cfg
+    _WORKER["out"] = Path(out)
+    _WORKER["world"] = World(WorldConfig(solver_iterations=cfg.solver_iterations))
+
+
+def _work(scene_id: int) -> tuple[int, int, float]:
+    t0 = time.perf_counter()
+    meta, arrays, trajs = generate_scene(_WORKER["cfg"], scene_id, _WORKER["world"])
+    ds.write_shard(ds.shard_path(_WORKER["out"], scene_id), meta, arrays, trajs)
+    return scene_id, len(trajs), time.perf_counter() - t0
+
+
+def _shard_ok(path: Path) -> bool:
+    if not path.exists():
+        return False
+    try:
+        ds.read_shard(path, load_arm=False)
+        return True
+    except ds.DatasetError as e:
+        log.warning("regenerating %s: %s", path.name, e)
+        return False
+
+
+def _check_manifest(out: Path, cfg: GenConfig) -> dict[str, Any] | None:
+    if not (out / ds.MANIFEST).exists():
+        return None
+    m = ds.read_manifest(out)
+    old = m.get("config", {})
+    diff = [k for k, v in cfg.to_json().items() if old.get(k) != v]
+    if diff:
+        k = diff[0]
+        raise ds.DatasetError(
+            f"{out}: {k}: the existing set was made with {k}={old.get(k)!r}, this run asks for "
+            f"{getattr(cfg, k)!r}; use another --out (nothing was changed)"
+        )
+    return m
+
+
+def generate(
+    cfg: GenConfig,
+    out: str | Path,
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+    max_scenes: int | None = None,
+) -> dict[str, Any]:
+    """Generate (or resume) a data set; returns the manifest.
+
+    `max_scenes` stops after that many new scenes (for tests of resumption); the set then
+    stays "in_progress". `progress(done, total)` is called after each scene.
+
+    Raises:
+        DatasetError: the directory holds a set made with another config.
+    """
+    out = Path(out)
+    m = _check_manifest(out, cfg)
+    if m is not None and m.get("status") == "complete":
+        log.info("%s is already complete (%d trajectories)", out, m.get("n_trajectories", 0))
+        return m
+    (out / ds.SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    for tmp in (out / ds.SHARD_DIR).glob("*.tmp"):
+        tmp.unlink()  # a shard interrupted mid-write
+    t_start = time.time()
+    manifest = {
+        "format": ds.FORMAT, "format_version": ds.FORMAT_VERSION,
+        "generator_version": ds.GENERATOR_VERSION, "status": "in_progress",
+        "config": cfg.to_json(), "n_scenes": cfg.scenes,
+        "trajectories_per_scene": cfg.n_trajectories, "frames": cfg.n_frames,
+        "created": (m or {}).get("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())),
+    }  # fmt: skip
+    ds.write_json_atomic(out / ds.MANIFEST, manifest)
+    missing = [i for i in range(cfg.scenes) if not _shard_ok(ds.shard_path(out, i))]
+    todo = missing if max_scenes is None else missing[:max_scenes]
+    total = cfg.scenes
+    done = total - len(missing)
+    if progress:
+        progress(done, total)
+    log.info("%s: %d scenes to generate, %d present, %d workers", out, len(todo),
+             total - len(todo), workers)  # fmt: skip
+    n_traj_new = 0
+    t_sim = 0.0
+    if todo:
+        if workers <= 1:
+            _init_worker(cfg, str(out))
+            try:
+                for sid in todo:
+                    _, k, dt = _work(sid)
+                    n_traj_new += k
+                    t_sim += dt
+                    done += 1
+                    if progress:
+                        progress(done, total)
+            finally:
+                _WORKER["world"].close()
+        else:
+            ctx = mp.get_context("fork")
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg, str(out))) as pool:
+                for _, k, dt in pool.imap_unordered(_work, todo, chunksize=1):
+                    n_traj_new += k
+                    t_sim += dt
+                    done += 1
+                    if progress:
+                        progress(done, total)
+    manifest["last_run"] = {"new_scenes": len(todo), "new_trajectories": n_traj_new,
+                            "wall_s": round(time.time() - t_start, 2),
+                            "worker_s": round(t_sim, 2), "workers": workers}  # fmt: skip
+    present = [i for i in range(cfg.scenes) if ds.shard_path(out, i).exists()]
+    if len(present) == cfg.scenes and all(_shard_ok(ds.shard_path(out, i)) for i in present):
+        manifest["status"] = "complete"
+        manifest["shards"] = [ds.shard_path(out, i).name for i in present]
+        manifest["n_trajectories"] = cfg.scenes * cfg.n_trajectories
+        manifest["completed"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    ds.write_json_atomic(out / ds.MANIFEST, manifest)
+    return manifest

@@ -1,0 +1,33 @@
+"""`brdpn-sim` end to end: generate (tiny), info, show (PNG and GIF)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from PIL import Image
+
+from sim import dataset as ds
+from sim.cli import main
+
+
+def test_generate_info_show(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "dense"
+    args = ["generate", "--family", "dense", "--joints", "mixed", "--grid", "2x3",
+            "--scenes", "1", "--seed", "3", "--frames", "10", "--trajectories", "2",
+            "--out", str(out), "--workers", "1", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    data = ds.load(out)
+    assert len(data) == 2 and data[0].pos.shape == (10, 6, 2) and data[0].grid == "2x3"
+    assert main(["info", str(out)]) == 0
+    assert main(args) == 0  # rerun: already complete, nothing duplicated
+    assert len(ds.load(out)) == 2
+    show = tmp_path / "show"
+    assert main(["show", str(out), "--scene", "0", "--out", str(show), "--stride", "5"]) == 0
+    png = Image.open(show / "scene_000000.png")
+    assert png.size[0] > 400
+    gif = Image.open(show / "scene_000000_traj0.gif")
+    assert getattr(gif, "n_frames", 1) == 2
+    capsys.readouterr()
+    assert main(["show", str(out), "--scene", "5", "--out", str(show)]) == 2
+    assert "no scene 5" in capsys.readouterr().err
+    assert main(["info", str(tmp_path)]) == 2  # not a data set: clear error, exit 2

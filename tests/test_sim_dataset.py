@@ -1,0 +1,154 @@
+"""Data-set format: generation end to end, round trip, schema errors, resumption,
+determinism across worker counts."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from sim import dataset as ds
+from sim.generate import GenConfig, generate
+
+TINY = GenConfig(family="sparse", joints="mixed", objects=4, scenes=2, seed=7,
+                 trajectories=2, frames=12)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sets") / "tiny"
+    m = generate(TINY, out, workers=1)
+    assert m["status"] == "complete"
+    return out
+
+
+def test_round_trip_fields_and_ground_truth(tiny_set: Path) -> None:
+    data = ds.load(tiny_set)
+    assert data.complete and len(data) == 4
+    t = data[0]
+    assert t.pos.shape == (12, 4, 2) and t.hand.shape == (12, 2) and t.vel.shape == (12, 4, 2)
+    np.testing.assert_allclose(t.vel[:-1], np.diff(t.pos, axis=0) / ds.FRAME_DT)
+    np.testing.assert_array_equal(t.vel[-1], t.vel[-2])
+    assert t.arm_q.shape[1] == 6 and len(t.arm_t) == len(t.arm_q) > 100
+    assert np.array_equal(t.joint_type, t.joint_type.T)
+    assert (np.triu(t.joint_type) > 0).sum() == 1  # N - 3 joints
+    assert (t.family, t.joints, t.seed, t.scene_id) == ("sparse", "mixed", 7, 0)
+    assert t.generator_version == ds.GENERATOR_VERSION
+    assert t.hand_diameter == pytest.approx(0.10)
+    i, j = np.argwhere(np.triu(t.joint_type) > 0)[0]
+    if t.joint_type[i, j] == 2:  # prismatic: unit axis, antisymmetric
+        assert np.linalg.norm(t.joint_axis[i, j]) == pytest.approx(1.0)
+        np.testing.assert_allclose(t.joint_axis[j, i], -t.joint_axis[i, j])
+    assert data[2].scene_id == 1
+
+
+def test_to_arrays_pads_and_masks(tiny_set: Path, tmp_path: Path) -> None:
+    a = ds.load(tiny_set).to_arrays()
+    assert a["pos"].shape == (4, 12, 4, 2) and a["pos"].dtype == np.float32
+    assert a["object_mask"].all() and a["frame_mask"].all()
+    # mixed sizes: a 3-object set of other length pads with the masks set
+    small = GenConfig(family="sparse", joints="fixed", objects=3, scenes=1, seed=1,
+                      trajectories=1, frames=8)  # fmt: skip
+    generate(small, tmp_path / "small", workers=1)
+    both = ds.Dataset(list(ds.load(tiny_set)) + list(ds.load(tmp_path / "small")), None, True)
+    b = both.to_arrays()
+    assert b["pos"].shape == (5, 12, 4, 2)
+    assert b["object_mask"][4].tolist() == [True, True, True, False]
+    assert b["frame_mask"][4].sum() == 8 and b["n_frames"][4] == 8
+    np.testing.assert_array_equal(b["pos"][4, 8:, :3], np.repeat(b["pos"][4, 7:8, :3], 4, 0))
+    assert (b["joint_type"][4, 3] == 0).all() and (b["diameters"][4, 3] == 0)
+
+
+def test_partial_sets_are_refused_unless_asked(tmp_path: Path) -> None:
+    out = tmp_path / "part"
+    m = generate(TINY, out, workers=1, max_scenes=1)
+    assert m["status"] == "in_progress"
+    assert not ds.is_complete(out)
+    with pytest.raises(ds.DatasetError, match=r"in_progress.*1 of 2.*allow_partial"):
+        ds.load(out)
+    assert len(ds.load(out, allow_partial=True)) == 2
+    first = ds.shard_path(out, 0).read_bytes()
+    m = generate(TINY, out, workers=1)  # resume
+    assert m["status"] == "complete" and m["last_run"]["new_scenes"] == 1
+    assert ds.shard_path(out, 0).read_bytes() == first  # not rewritten
+    assert len(ds.load(out)) == 4
+    m = generate(TINY, out, workers=1)  # nothing left to do
+    assert m["status"] == "complete"
+
+
+def test_resume_with_another_config_is_refused(tiny_set: Path) -> None:
+    other = GenConfig(**{**TINY.to_json(), "seed": 8})
+    with pytest.raises(ds.DatasetError, match="seed"):
+        generate(other, tiny_set, workers=1)
+    assert ds.is_complete(tiny_set)
+
+
+def test_interrupted_shard_write_is_redone(tmp_path: Path) -> None:
+    out = tmp_path / "crash"
+    generate(TINY, out, workers=1, max_scenes=1)
+    (out / ds.SHARD_DIR / "scene_000001.h5.tmp").write_bytes(b"half a shard")
+    # a truncated final shard (e.g. copied badly) is detected and regenerated
+    good = ds.shard_path(out, 0).read_bytes()
+    ds.shard_path(out, 0).write_bytes(good[: len(good) // 2])
+    m = generate(TINY, out, workers=1)
+    assert m["status"] == "complete" and m["last_run"]["new_scenes"] == 2
+    assert not list((out / ds.SHARD_DIR).glob("*.tmp"))
+    assert len(ds.load(out)) == 4
+
+
+def test_schema_errors_name_the_problem(tiny_set: Path, tmp_path: Path) -> None:
+    src = ds.shard_path(tiny_set, 0)
+    trunc = tmp_path / "trunc.h5"
+    trunc.write_bytes(src.read_bytes()[:2000])
+    with pytest.raises(ds.DatasetError, match="truncated or corrupt"):
+        ds.load(trunc)
+
+    def mutate(name: str, fn) -> Path:
+        dst = tmp_path / name
+        dst.write_bytes(src.read_bytes())
+        with h5py.File(dst, "a") as f:
+            fn(f)
+        return dst
+
+    with pytest.raises(ds.DatasetError, match="traj_1/hand: missing"):
+        ds.load(mutate("nohand.h5", lambda f: f["traj_1"].__delitem__("hand")))
+
+    def bad_shape(f: h5py.File) -> None:
+        del f["traj_0/pos"]
+        f["traj_0"].create_dataset("pos", data=np.zeros((12, 3, 2)))
+
+    with pytest.raises(ds.DatasetError, match=r"traj_0/pos: expected shape \(12, 4, 2\)"):
+        ds.load(mutate("shape.h5", bad_shape))
+
+    def asym(f: h5py.File) -> None:
+        jt = f["scene/joint_type"][()]
+        jt[0, 1], jt[1, 0] = 1, 0
+        f["scene/joint_type"][...] = jt
+
+    with pytest.raises(ds.DatasetError, match="joint_type: must be symmetric"):
+        ds.load(mutate("asym.h5", asym))
+    with pytest.raises(ds.DatasetError, match="format_version"):
+        ds.load(mutate("ver.h5", lambda f: f.attrs.__setitem__("format_version", 99)))
+    with pytest.raises(ds.DatasetError, match="not a data set"):
+        ds.load(tmp_path)
+    bad_manifest = tmp_path / "badman"
+    bad_manifest.mkdir()
+    (bad_manifest / ds.MANIFEST).write_text("{not json")
+    with pytest.raises(ds.DatasetError, match="unreadable manifest"):
+        ds.load(bad_manifest)
+
+
+def test_output_does_not_depend_on_worker_count(tmp_path: Path, tiny_set: Path) -> None:
+    generate(TINY, tmp_path / "w2", workers=2)
+    a, b = ds.load(tiny_set), ds.load(tmp_path / "w2")
+    assert len(a) == len(b)
+    for ta, tb in zip(a, b, strict=True):
+        np.testing.assert_array_equal(ta.pos, tb.pos)
+        np.testing.assert_array_equal(ta.hand, tb.hand)
+        np.testing.assert_array_equal(ta.arm_q, tb.arm_q)
+        np.testing.assert_array_equal(ta.joint_type, tb.joint_type)
+    man = json.loads((tmp_path / "w2" / ds.MANIFEST).read_text())
+    assert man["config"] == TINY.to_json() and len(man["shards"]) == 2
