@@ -8,8 +8,9 @@ pure pipeline, vectorised over K candidates:
     polylines(U)           -> (K, V+2, 2)       start, via points, end
     smooth(polylines)      -> (K, M, 2)         rounded corners, resampled by arc length
     feasible(paths)        -> (K,) reason code  table, reach, start inside an object
-    hand_frames(paths)     -> (K, T+1, 2)       pusher positions at the model's frame rate,
-                                                timed by a 1-DoF Ruckig profile along the path
+    hand_frames(paths)     -> (K, T+1, 2), (K,) pusher positions at the model's frame rate,
+                                                timed by a 1-DoF Ruckig profile along the
+                                                path, and each push's own frame count
 
 Shapes: K candidates, P parameters, V via points, M path samples, T frames, N objects.
 """
@@ -197,14 +198,16 @@ def arc_profile(length: float, speed: float, accel: float, jerk: float, dt: floa
 
 def hand_frames(
     paths: np.ndarray, length: np.ndarray, speed: float, space: PushSpace, dt: float
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Pusher positions at the model's frame rate: the path timed by `arc_profile`, held at
-    its end for ``space.settle_frames``, all padded to the longest push.
+    its end for ``space.settle_frames``, all padded (held) to the longest push.
 
-    Shapes: paths (K, M, 2), length (K,) -> (K, T+1, 2) with frame 0 = the contact start.
+    Shapes: paths (K, M, 2), length (K,) -> hand (K, T+1, 2) with frame 0 = the contact
+    start, and frames (K,) int: each push's own T+1 (the rest is padding).
     """
     prof = [arc_profile(L, speed, space.accel, space.jerk, dt) for L in length]
-    T1 = max(len(p) for p in prof) + space.settle_frames
+    frames = np.array([len(p) + space.settle_frames for p in prof], dtype=int)
+    T1 = int(frames.max())
     out = np.empty((len(paths), T1, 2))
     M = paths.shape[1]
     for k, s in enumerate(prof):
@@ -212,4 +215,4 @@ def hand_frames(
         i0 = np.clip(np.floor(u).astype(int), 0, M - 2)
         f = (u - i0)[:, None]
         out[k] = (1 - f) * paths[k, i0] + f * paths[k, i0 + 1]
-    return out
+    return out, frames

@@ -220,6 +220,10 @@ class _Objective:
         }
 
 
+Cache = dict[bytes, tuple[np.ndarray, np.ndarray]]
+"""Push vector bytes -> (its hand frames (T+1, 2), its outcomes (H, T+1, N, 2))."""
+
+
 def _score_fn(
     dynamics: Dynamics,
     stage: _Stage,
@@ -229,8 +233,13 @@ def _score_fn(
     cfg: PlannerConfig,
     speed: float,
     clock: _Clock,
+    cache: Cache | None = None,
 ) -> Callable[[np.ndarray], dict[str, np.ndarray]]:
-    """The optimiser's ``score(U)``: cheap checks, then the model under n_hyp hypotheses."""
+    """The optimiser's ``score(U)``: cheap checks, then the model under n_hyp hypotheses.
+
+    With a ``cache``, every candidate's predicted outcomes are kept (cut to its own length:
+    rollouts are causal, so the cut is exactly what a rollout of that push alone gives).
+    """
     w = stage.weights[:n_hyp] / stage.weights[:n_hyp].sum()
     space = cfg.push
 
@@ -244,7 +253,7 @@ def _score_fn(
         out["reason"] = reason.astype(float)
         t0 = clock.add("sample", t0)
         if len(ok):
-            hand = cand.hand_frames(paths[ok], length[ok], speed, space, FRAME_DT)
+            hand, frames = cand.hand_frames(paths[ok], length[ok], speed, space, FRAME_DT)
             t0 = clock.add("sample", t0)
             traj = dynamics(stage.pos0[:n_hyp], stage.vel0[:n_hyp], hand, stage.hyps[:n_hyp])
             t0 = clock.add("model", t0)
@@ -252,6 +261,10 @@ def _score_fn(
             for k, v in vals.items():
                 out[k][ok] = v
             out["score"][ok] = np.where(np.isfinite(vals["score"]), vals["score"], np.inf)
+            if cache is not None:
+                for j, i in enumerate(ok):
+                    n = frames[j]
+                    cache[U[i].tobytes()] = (hand[j, :n], traj[:, j, :n])
             clock.add("score", t0)
         clock.scored += K
         return out
@@ -301,11 +314,17 @@ def _search_push(
     deadline: float,
     sample_budget: int | None,
     warm: np.ndarray | None,
+    cache: Cache,
 ) -> Search:
-    """CEM under the first ``search_hypotheses`` hypotheses, then the best few re-scored."""
+    """CEM under the first ``search_hypotheses`` hypotheses, then the best few re-scored.
+
+    ``cache`` receives the outcomes of every candidate scored under all hypotheses."""
     space = cfg.push
     n_search = min(cfg.opt.search_hypotheses, len(stage.weights))
-    base = _score_fn(dynamics, stage, n_search, layout, objective, cfg, req.speed, clock)
+    full_cache = cache if n_search == len(stage.weights) else None
+    base = _score_fn(
+        dynamics, stage, n_search, layout, objective, cfg, req.speed, clock, full_cache
+    )
     per: list[float] = []
 
     def timed(U: np.ndarray) -> dict[str, np.ndarray]:
@@ -334,22 +353,24 @@ def _search_push(
     if n_search == len(stage.weights) or search.best < 0:
         return search
     top = _ranked(search, cfg.opt.rescore, space)
-    full = _score_fn(dynamics, stage, len(stage.weights), layout, objective, cfg, req.speed, clock)
+    H = len(stage.weights)
+    full = _score_fn(dynamics, stage, H, layout, objective, cfg, req.speed, clock, cache)
     vals = full(search.params[top])
     values = {k: v.copy() for k, v in search.values.items()}
     for k, v in vals.items():
         values[k][top] = v
-    rest = np.setdiff1d(np.arange(len(search.params)), top)
-    values["score"][rest] = np.inf  # only candidates scored under every hypothesis compete
-    finite = np.flatnonzero(np.isfinite(values["score"]))
-    best = int(finite[np.argmin(values["score"][finite])]) if len(finite) else -1
+    values["rescored"] = np.zeros(len(search.params))
+    values["rescored"][top] = 1.0  # these rank first: scored under every hypothesis
+    best = int(top[np.argmin(values["score"][top])]) if np.isfinite(vals["score"]).any() else -1
     return replace(search, values=values, best=best)
 
 
 def _ranked(search: Search, n: int, space: object) -> np.ndarray:
-    """Indices of up to n finite-scored candidates, best first, skipping near-duplicates
-    (start within 2 cm, heading within 0.2 rad, length within 2 cm of a kept one)."""
-    order = np.argsort(search.scores, kind="stable")
+    """Indices of up to n finite-scored candidates, best first (those re-scored under every
+    hypothesis before the others), skipping near-duplicates (start within 2 cm, heading
+    within 0.2 rad, length within 2 cm of a kept one)."""
+    rescored = search.values.get("rescored", np.zeros(len(search.params)))
+    order = np.lexsort((search.scores, -rescored))  # rescored first, then by score
     order = order[np.isfinite(search.scores[order])]
     kept: list[int] = []
     for i in order:
@@ -373,6 +394,8 @@ def _verify(
     search: Search,
     stage: _Stage,
     dynamics: Dynamics,
+    objective: _Objective,
+    cache: Cache,
     cfg: PlannerConfig,
     req: PlanRequest,
     clock: _Clock,
@@ -415,12 +438,18 @@ def _verify(
         return None, status, f"{len(failures)} candidates failed IK/timing ({why})"
     r0, robot = chosen[0]
     i0 = int(order[r0])
-    t0 = time.perf_counter()
-    path = paths[r0]
-    length = np.array([np.linalg.norm(np.diff(path, axis=0), axis=1).sum()])
-    hand = cand.hand_frames(path[None], length, req.speed, space, FRAME_DT)
-    traj = dynamics(stage.pos0, stage.vel0, hand, stage.hyps)[:, 0]  # (H, T+1, N, 2)
-    clock.add("model", t0)
+    key = search.params[i0].tobytes()
+    refreshed = None
+    if key not in cache:  # a candidate scored under the search's hypotheses only
+        t0 = time.perf_counter()
+        length = np.array([np.linalg.norm(np.diff(paths[r0], axis=0), axis=1).sum()])
+        hand, _ = cand.hand_frames(paths[r0][None], length, req.speed, space, FRAME_DT)
+        traj = dynamics(stage.pos0, stage.vel0, hand, stage.hyps)  # (H, 1, T+1, N, 2)
+        cache[key] = (hand[0], traj[:, 0])
+        refreshed = objective(traj, hand, length, stage.weights)
+        clock.add("model", t0)
+    hand, traj = cache[key]  # (T+1, 2), (H, T+1, N, 2)
+    status = PlanStatus.SUCCESS
     alts = tuple(
         Alternative(
             push=PushSpec(tuple(map(float, search.params[order[r]])), paths[r], req.speed),
@@ -433,11 +462,9 @@ def _verify(
         for r, _ in chosen
     )
     values = {k: float(v[i0]) for k, v in search.values.items()}
-    return (
-        _Choice(search.params[i0], path, hand[0], traj, values, robot, alts),
-        PlanStatus.SUCCESS,
-        "",
-    )
+    if refreshed is not None:
+        values.update({k: float(v[0]) for k, v in refreshed.items()})
+    return _Choice(search.params[i0], paths[r0], hand, traj, values, robot, alts), status, ""
 
 
 # --------------------------------------------------------------------------- the call
@@ -596,12 +623,13 @@ def plan_scene(
             sample_budget = max(int(req.sample_budget * shares[p]), 1)
         layout = _layout(scene, stage.pos0[0], req.goal, mode)
         stage_warm = None if warm is None or p >= len(warm) else warm[p:]
+        cache: Cache = {}
         search = _search_push(
             dynamics, stage, layout, objective, cfg, req, rng, clock, stage_deadline,
-            sample_budget, stage_warm,
+            sample_budget, stage_warm, cache,
         )  # fmt: skip
         hard = clock.deadline + 0.5 * budget if budget is not None else np.inf
-        choice, st, msg = _verify(search, stage, dynamics, cfg, req, clock, hard)
+        choice, st, msg = _verify(search, stage, dynamics, objective, cache, cfg, req, clock, hard)
         if choice is None:
             if p == 0:
                 status, message = st, msg

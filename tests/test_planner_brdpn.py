@@ -85,7 +85,7 @@ def test_certain_belief_prediction_is_the_models_own_rollout(model: BRDPN) -> No
     assert res.pred_std.max() == 0.0
     rel = one_hot(np.zeros((1, 4, 4), dtype=int), model.n_classes)
     direct = model.rollout(POS, np.zeros((4, 2)), res.pred_hand[None], D, rel, 0.1)[0]
-    np.testing.assert_allclose(res.pred_mean[1:], direct, atol=1e-9)
+    np.testing.assert_allclose(res.pred_mean[1:], direct, atol=1e-6)  # float32 batches
 
 
 def test_explore_and_auto_on_brdpn(model: BRDPN) -> None:

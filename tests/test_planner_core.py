@@ -180,7 +180,8 @@ def test_straight_push_path_and_timing_by_hand() -> None:
     np.testing.assert_allclose(poly[0, -1], [0.0, 0.09], atol=1e-12)
     paths, length = cand.contact_paths(U, space)
     assert paths.shape == (1, space.path_points, 2) and length[0] == pytest.approx(0.2)
-    hand = cand.hand_frames(paths, length, 0.2, space, 0.05)
+    hand, frames = cand.hand_frames(paths, length, 0.2, space, 0.05)
+    assert frames.tolist() == [hand.shape[1]]
     np.testing.assert_allclose(hand[0, 0], [0.0, -0.11], atol=1e-12)
     np.testing.assert_allclose(hand[0, -1], [0.0, 0.09], atol=1e-9)
     step = np.linalg.norm(np.diff(hand[0], axis=0), axis=-1)

@@ -221,3 +221,21 @@ def test_bad_requests_raise_naming_the_field(change: dict, field: str) -> None:
 def test_validate_request_accepts_the_defaults() -> None:
     validate_request(_req(), 3)
     validate_request(replace(_req(), mode=PlanMode.EXPLORE, goal=None), 3)
+
+
+def test_rescored_prediction_is_the_rollout_of_the_chosen_push_alone() -> None:
+    """More hypotheses than the search uses: the best few are re-scored under all of them,
+    and the reported prediction (cut from a batch) equals a rollout of that push alone."""
+    b = np.zeros((3, 3, 4))
+    b[..., 0] = 1.0
+    for i, j, p in ((0, 1, 0.5), (0, 2, 0.4), (1, 2, 0.3)):
+        b[i, j] = b[j, i] = [1 - p, p, 0, 0]
+    scene = Scene(POS, np.zeros((3, 2)), D, 0.1, b)
+    res = plan_scene(DYN, scene, _req(n_hypotheses=8, sample_budget=60))
+    assert res.ok and len(res.hypothesis_weights) > 2
+    H = len(res.hypothesis_weights)
+    alone = DYN(
+        np.repeat(POS[None], H, 0), np.zeros((H, 3, 2)), res.pred_hand[None], res.hypotheses
+    )
+    w = res.hypothesis_weights[:, None, None, None]
+    np.testing.assert_allclose(res.pred_mean, (w * alone[:, 0]).sum(0), atol=1e-12)
