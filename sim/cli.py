@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--trajectories", type=int, default=0, help="per scene; 0 = family default")
     g.add_argument("--frames", type=int, default=0, help="per trajectory; 0 = family default")
     g.add_argument("--joints-per-scene", type=int, default=-1, help="-1 = N - 3")
-    g.add_argument("--solver-iterations", type=int, default=20)
+    g.add_argument("--solver-iterations", type=int, default=10)
     g.add_argument("--speed", type=float, default=0.2, help="pusher speed [m/s]")
     g.add_argument("--quiet", action="store_true")
     g.set_defaults(func=_generate)

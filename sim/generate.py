@@ -52,7 +52,7 @@ class GenConfig:
     trajectories: int = 0
     frames: int = 0
     joints_per_scene: int = -1
-    solver_iterations: int = 20
+    solver_iterations: int = 10
     speed: float = 0.2
 
     def __post_init__(self) -> None:

@@ -48,7 +48,7 @@ class WorldConfig:
 
     gui: bool = False
     arm: bool = True
-    solver_iterations: int = 20
+    solver_iterations: int = 10
     speed: float = 0.2
     accel: float = 0.5
     jerk: float = 2.0
