@@ -7,7 +7,7 @@
          at the Cartesian durations
       -> IK of a vertical lift at the end
       -> chained Ruckig state-to-state segments under the joint limits (timing.chain_segments):
-         approach  q_start -> above the start -> down to the start      (time-optimal)
+         approach  q_start (-> straight up if low) -> above the start -> down to it
          contact   the timed push                                        (Cartesian timing)
          retreat   lift straight up                                      (time-optimal)
       -> one JointTrajectory at a fixed step, with phase markers and the pusher's path (FK)
@@ -136,11 +136,18 @@ def build_trajectory(
     z_top = space.push_z + space.approach_height
     levels = np.linspace(z_top, space.push_z, _DESCENT_STEPS + 1)
     start, end = path_xy[:1], path_xy[-1:]
+    here = fk(q_start)[:3, 3]
+    lift: list[np.ndarray] = []
+    if here[2] < z_top - 0.01:  # the pusher is low (e.g. after a push): straight up first
+        seed = q_start
+        for z in np.linspace(here[2], z_top, _DESCENT_STEPS + 1)[1:]:
+            seed = _ik(here[None, :2], float(z), seed, "lift", limits)[0]
+            lift.append(seed)
     try:
-        q_top = _ik(start, z_top, q_start, "approach", limits)
+        q_top = _ik(start, z_top, lift[-1] if lift else q_start, "approach", limits)
     except UnreachableError:
         q_top = _ik(start, z_top, REST_Q, "approach", limits)  # q_start far from the branch
-    down = [q_top[0]]
+    down = [*lift, q_top[0]]
     for z in levels[1:]:
         down.append(_ik(start, float(z), down[-1], "descent", limits)[0])
     timings["ik"] += time.perf_counter() - t0
@@ -179,10 +186,8 @@ def build_trajectory(
     if path_error > _MAX_PATH_ERROR_M:
         raise UnreachableError(f"contact: pusher leaves the path by {path_error * 1000:.1f} mm")
     low = xyz[:, 2] < space.push_z + 0.5 * space.approach_height
-    near = np.minimum(
-        np.linalg.norm(xyz[:, :2] - xy_c[0], axis=-1),
-        np.linalg.norm(xyz[:, :2] - xy_c[-1], axis=-1),
-    )
+    near = np.linalg.norm(xyz[:, None, :2] - np.stack([xy_c[0], xy_c[-1], here[:2]]), axis=-1)
+    near = near.min(-1)  # distance to the push's start, its end or where the pusher was
     outside = low & (near > 0.01)
     outside[i_c0 : i_c1 + 1] = False
     if outside.any():

@@ -9,7 +9,7 @@ from planner import candidates as cand
 from planner.config import PushSpace
 from planner.timing import JointTrajectory
 from planner.trajectory import UnreachableError, build_trajectory, concat_at_rest
-from planner.ur10 import LIMITS, REST_Q, fk
+from planner.ur10 import LIMITS, REST_Q, fk, ik_path
 
 DT = 0.008
 SPACE = PushSpace()
@@ -85,3 +85,18 @@ def test_concat_at_rest_holds_off_grid_ends_to_the_next_step() -> None:
     np.testing.assert_allclose(traj.t, [0.0, 0.1, 0.2, 0.3, 0.4])
     assert starts == [0, 2]
     assert len(traj.q) == 5
+
+
+def test_a_low_start_lifts_straight_up_before_moving_over() -> None:
+    low = ik_path(np.array([[0.2, 0.2]]), SPACE.push_z, REST_Q).q[0]  # after some push
+    plan = build_trajectory(_path([-0.2, 0.0, 0.0, 0.15, 0.0, 0.0]), low, 0.2, SPACE, DT)
+    _check_limits_and_continuity(plan.trajectory)
+    np.testing.assert_array_equal(plan.trajectory.q[0], low)
+    xyz = plan.pusher_xyz[: plan.phases[1].i0]
+    low_z = SPACE.push_z + 0.5 * SPACE.approach_height
+    low = xyz[:, 2] < low_z
+    away = np.linalg.norm(xyz[:, :2] - [0.2, 0.2], axis=-1) > 0.01
+    near_push = np.linalg.norm(xyz[:, :2] - [-0.2, 0.0], axis=-1) < 0.01
+    assert not (low & away & ~near_push).any()  # low only above the old or the new point
+    first_high = np.flatnonzero(~low)[0]
+    assert not away[:first_high].any()  # it rose straight up from where it was

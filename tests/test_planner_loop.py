@@ -1,0 +1,58 @@
+"""Closed loop on the real simulator: plan on BRDPN, push with the simulated UR10, observe."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from brdpn.api import BRDPN
+from brdpn.joints import JointType
+from planner.api import Goal, ObjectTarget, PlanMode, PlanRequest
+from planner.loop import closed_loop, observe_at_rest
+from planner.ur10 import REST_Q
+from sim.scenes import JointSpec, Scene
+from sim.world import World, WorldConfig
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread() -> None:
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_two_rounds_with_the_simulated_arm() -> None:
+    pos = np.array([[0.0, 0.0], [0.11, 0.0], [-0.2, 0.12]])
+    d = np.array([0.1, 0.1, 0.1])
+    joint = JointSpec(0, 1, JointType.FIXED, pivot=pos[:2].mean(0), axis=np.zeros(2))
+    scene = Scene(diameters=d, positions=pos, joints=(joint,))
+    model = BRDPN.untrained("mixed", seed=0)
+    state = observe_at_rest(model, model.new_belief(d, 0.1), pos)
+    req = PlanRequest(
+        q_start=tuple(REST_Q),
+        goal=Goal(targets=(ObjectTarget(2, (-0.2, 0.25), 0.03),)),
+        mode=PlanMode.TASK,
+        time_budget_s=None,
+        sample_budget=12,
+        n_hypotheses=3,
+        seed=5,
+    )
+    with World(WorldConfig(arm=True)) as world:
+        world.reset(scene)
+        steps, final = closed_loop(model, world, state, req, max_pushes=2)
+        q_after = world.arm.joint_positions()
+    assert 1 <= len(steps) <= 2
+    for k, s in enumerate(steps):
+        assert s.result.ok, s.result.message
+        assert s.result.seed == 5 + k
+        assert s.pos.shape[1:] == (3, 2) and len(s.pos) == len(s.hand) >= 2
+        np.testing.assert_allclose(s.hand[0], s.result.push.path_xy[0], atol=0.01)
+        assert np.isfinite(s.prediction_error_m)
+        assert s.belief.shape == (3, 3, 4)
+    if len(steps) == 2:  # the second plan started where the arm was after the first push
+        np.testing.assert_allclose(steps[1].result.q_start, steps[1].result.trajectory.q[0])
+        assert not np.allclose(steps[1].result.q_start, REST_Q)
+    assert final.n_frames == state.n_frames + sum(len(s.pos) for s in steps)
+    assert q_after.shape == (6,)
