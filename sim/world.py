@@ -345,24 +345,28 @@ class World:
             )  # fmt: skip
             return self._run_kinematic(t, pts, frames)
         q_now = self.arm.joint_positions()
-        tp = timing.time_push(
-            path_xy, PUSH_Z, q_now if approach == "lift" else ur10.REST_Q, speed, cfg.accel,
-            cfg.jerk, 1.0 / PHYSICS_HZ, cfg.corner_radius,
-        )  # fmt: skip
+        if approach == "lift":
+            # up from where the tool is, across at SAFE_Z, then down onto the path start
+            here = self.arm.tool_xyz()
+            above_here = ur10.ik_path(here[None, :2], SAFE_Z, q_now)
+            above_start = ur10.ik_path(path_xy[:1], SAFE_Z, above_here.q[-1])
+            if not (above_here.ok and above_start.ok):
+                reason = above_here.reason or above_start.reason
+                raise ValueError(f"path_xy: no IK for the approach ({reason})")
+            seed = above_start.q[-1]
+        else:
+            seed = ur10.REST_Q
+        tp = timing.time_push(path_xy, PUSH_Z, seed, speed, cfg.accel, cfg.jerk,
+                              1.0 / PHYSICS_HZ, cfg.corner_radius)  # fmt: skip
         if approach == "teleport":
             self.arm.reset(tp.waypoints_q[0])
         else:
-            self._lift_approach(q_now, path_xy[0], tp.waypoints_q[0])
+            W = np.vstack([q_now, above_here.q, above_start.q, tp.waypoints_q[:1]])
+            self._run_joint_moves(timing.chain_segments(W, ur10.LIMITS, 1.0 / PHYSICS_HZ))
         return self._run_arm(tp, frames)
 
-    def _lift_approach(self, q_now: np.ndarray, xy0: np.ndarray, q_start: np.ndarray) -> None:
-        here = self.arm.tool_xyz()
-        above_here = ur10.ik_path(here[None, :2], SAFE_Z, q_now)
-        above_start = ur10.ik_path(xy0[None], SAFE_Z, above_here.q[-1])
-        if not (above_here.ok and above_start.ok):
-            raise ValueError(f"path_xy: no IK for the approach ({above_start.reason})")
-        W = np.vstack([q_now, above_here.q, above_start.q, q_start])
-        jt = timing.chain_segments(W, ur10.LIMITS, 1.0 / PHYSICS_HZ)
+    def _run_joint_moves(self, jt: timing.JointTrajectory) -> None:
+        """Execute a joint trajectory without recording (approach moves)."""
         for k in range(len(jt.t)):
             self.arm.command(jt.q[k], jt.qd[k])
             p.stepSimulation(physicsClientId=self.client)

@@ -149,6 +149,10 @@ def test_lift_approach_moves_the_arm_over_the_objects(world: World) -> None:
     rec = world.execute_push(np.array([[-0.25, 0.0], [-0.15, 0.0]]), approach="lift")
     np.testing.assert_allclose(rec.hand[0], [-0.25, 0.0], atol=0.005)
     np.testing.assert_allclose(rec.pos[0], sc.positions, atol=0.002)  # untouched on the way
+    # a second push from where the first ended, as a robot cell would chain them
+    rec2 = world.execute_push(np.array([[0.0, 0.2], [0.0, 0.1]]), approach="lift")
+    np.testing.assert_allclose(rec2.hand[0], [0.0, 0.2], atol=0.005)
+    np.testing.assert_allclose(rec2.pos[0], rec.pos[-1], atol=0.002)
 
 
 def test_kinematic_pusher_pushes() -> None:
