@@ -64,6 +64,7 @@ log = logging.getLogger(__name__)
 
 NETS: tuple[str, ...] = ("physics", "belief")
 ARCHS: tuple[str, ...] = ("session", "release")
+NOISE_MODES: tuple[str, ...] = ("none", "release", "consistent")
 
 
 @dataclass(frozen=True)
@@ -85,9 +86,15 @@ class TrainConfig:
         eval_every: steps between validations.
         loss: "mse" or "l1" on standardised displacement errors (physics).
         rollout_steps: training rollout length R (physics; 1 = the release's one step).
-        noise_prob, noise_scale: each of x, y, vx, vy of each node is perturbed with
-            probability noise_prob by N(0, noise_scale * std of that quantity in the data).
-        noise_corrected: targets are measured from the noisy input position (GNS).
+        noise: input noise of the physics net: "none"; "release" (each of x, y, vx, vy of
+            each object is perturbed with probability noise_prob by N(0, noise_scale * std
+            of that quantity in the data), targets uncorrected); "consistent" (GNS-style:
+            object positions get N(0, noise_pos_m) and the previous displacement is
+            recomputed from the noisy position, as after a drifting rollout step).
+        noise_prob, noise_scale: the "release" noise.
+        noise_pos_m: the "consistent" noise (metres).
+        noise_corrected: targets are measured from the noisy input position (GNS), so
+            the net learns to undo drift; off, they are the true displacements.
         val_horizon: frames of the validation rollouts (physics).
         val_max_traj: validation trajectories used.
         window, loss_from: belief windows of ``window`` steps, loss on steps >= loss_from.
@@ -113,8 +120,10 @@ class TrainConfig:
     eval_every: int = 400
     loss: str = "mse"
     rollout_steps: int = 1
+    noise: str = "consistent"
     noise_prob: float = 0.2
     noise_scale: float = 0.05
+    noise_pos_m: float = 0.0005
     noise_corrected: bool = True
     val_horizon: int = 100
     val_max_traj: int = 48
@@ -129,6 +138,8 @@ class TrainConfig:
         if self.arch not in ARCHS:
             raise ValueError(f"TrainConfig.arch must be one of {ARCHS}, got {self.arch!r}")
         n_model_classes(self.joints)
+        if self.noise not in NOISE_MODES:
+            raise ValueError(f"TrainConfig.noise must be one of {NOISE_MODES}, got {self.noise!r}")
         if self.loss not in ("mse", "l1"):
             raise ValueError(f"TrainConfig.loss must be 'mse' or 'l1', got {self.loss!r}")
         for name in ("batch_size", "rollout_steps", "eval_every", "window", "val_horizon"):
@@ -236,9 +247,12 @@ def fit_belief_norms(net: BeliefNet, data: TrajectorySet, rng: np.random.Generat
 def _noisy(
     b: PhysicsBatch, tc: TrainConfig, rng: np.random.Generator, pos_std: float, disp_std: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Release-style input noise on object positions and previous displacements."""
-    if tc.noise_prob <= 0:
+    """Input noise on object positions and previous displacements (see ``TrainConfig``)."""
+    if tc.noise == "none":
         return b.pos0, b.disp0
+    if tc.noise == "consistent":
+        eps = rng.normal(0.0, tc.noise_pos_m, b.pos0.shape)
+        return b.pos0 + eps, b.disp0 + eps
 
     def perturb(x: np.ndarray, std: float) -> np.ndarray:
         hit = rng.random(x.shape) < tc.noise_prob
@@ -301,12 +315,13 @@ def evaluate_physics(
 ) -> dict[str, float]:
     """Long rollouts from frame 1 with the true joints: error of object positions in cm.
 
-    Returns mean Euclidean error, RMSE, and the error at the last frame.
+    Returns mean Euclidean error, RMSE, the error at the last frame, and the error of
+    predicting that nothing moves (``static_cm``, the reference any useful model beats).
     """
     net.eval()
     idx = np.arange(min(len(val), max_traj))
     H = int(min(horizon, val.lengths[idx].min() - 2))
-    sq, eu, last, n = 0.0, 0.0, 0.0, 0
+    sq, eu, last, n, static = 0.0, 0.0, 0.0, 0, 0.0
     for s in range(0, len(idx), chunk):
         m = idx[s : s + chunk]
         counts = val.counts[m]
@@ -319,6 +334,8 @@ def evaluate_physics(
         mask = (np.arange(val.max_objects)[None] < counts[:, None])[:, None, :]
         d = np.linalg.norm(pred - true, axis=-1) * 100.0  # (S, H, N) cm
         eu += float((d * mask).sum())
+        moved = np.linalg.norm(true - val.pos[m, 1][:, None], axis=-1) * 100.0
+        static += float((moved * mask).sum())
         sq += float((d**2 * mask).sum())
         last += float((d[:, -1] * mask[:, 0]).sum())
         n += int(mask.sum())  # objects in this chunk
@@ -326,6 +343,7 @@ def evaluate_physics(
         "rollout_cm": eu / (n * H),
         "rollout_rmse_cm": math.sqrt(sq / (n * H)),
         "rollout_final_cm": last / n,
+        "static_cm": static / (n * H),
         "horizon": float(H),
     }
 
