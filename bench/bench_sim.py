@@ -3,8 +3,9 @@ the paper-scale sparse training set (900 scenes x 4 trajectories x 240 frames).
 
     python bench/bench_sim.py --scenes 8 --workers 2 --seed 0
 
-Writes a JSON line to stdout (and to --json if given). Run it on an otherwise idle machine:
-the number is wall-clock throughput of `sim.generate.generate` into a scratch directory.
+Writes a JSON line to stdout (and to --json if given): wall-clock throughput of
+`sim.generate.generate` into a scratch directory, and the CPU seconds per trajectory
+(what an otherwise idle machine would reach: the projection divides them by the workers).
 """
 
 from __future__ import annotations
@@ -39,7 +40,11 @@ def main(scenes: int, workers: int, seed: int, solver_iterations: int, objects: 
         "objects": objects, "solver_iterations": solver_iterations, "wall_s": round(wall, 2),
         "trajectories_per_s": round(rate, 3),
         "worker_s_per_trajectory": round(m["last_run"]["worker_s"] / n, 3),
+        "cpu_s_per_trajectory": round(m["last_run"]["worker_cpu_s"] / n, 3),
         "paper_scale_minutes": round(paper / rate / 60, 1),
+        # what two uncontended cores would take: CPU seconds per trajectory / 2 workers
+        "paper_scale_minutes_idle_2_cores": round(
+            paper * m["last_run"]["worker_cpu_s"] / n / workers / 60, 1),
         "loadavg_1min_after": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
     }  # fmt: skip
     line = json.dumps(res)

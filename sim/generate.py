@@ -167,11 +167,12 @@ def _init_worker(cfg: GenConfig, out: str) -> None:
     _WORKER["world"] = World(WorldConfig(solver_iterations=cfg.solver_iterations))
 
 
-def _work(scene_id: int) -> tuple[int, int, float]:
-    t0 = time.perf_counter()
+def _work(scene_id: int) -> tuple[int, int, float, float]:
+    """Generate and write one scene: (scene_id, trajectories, wall s, CPU s)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     meta, arrays, trajs = generate_scene(_WORKER["cfg"], scene_id, _WORKER["world"])
     ds.write_shard(ds.shard_path(_WORKER["out"], scene_id), meta, arrays, trajs)
-    return scene_id, len(trajs), time.perf_counter() - t0
+    return scene_id, len(trajs), time.perf_counter() - t0, time.process_time() - c0
 
 
 def _shard_ok(path: Path) -> bool:
@@ -241,16 +242,19 @@ def generate(
     log.info("%s: %d scenes to generate, %d present, %d workers", out, len(todo),
              total - len(todo), workers)  # fmt: skip
     n_traj_new = 0
-    t_sim = 0.0
+    t_sim = t_cpu = 0.0
     if todo:
         if workers <= 1:
             _init_worker(cfg, str(out))
             try:
-                for sid in todo:
-                    _, k, dt = _work(sid)
-                    n_traj_new += k
-                    t_sim += dt
-                    done += 1
+                results = map(_work, todo)
+                for _, k, dt, dc in results:
+                    n_traj_new, t_sim, t_cpu, done = (
+                        n_traj_new + k,
+                        t_sim + dt,
+                        t_cpu + dc,
+                        done + 1,
+                    )
                     if progress:
                         progress(done, total)
             finally:
@@ -258,15 +262,19 @@ def generate(
         else:
             ctx = mp.get_context("fork")
             with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg, str(out))) as pool:
-                for _, k, dt in pool.imap_unordered(_work, todo, chunksize=1):
-                    n_traj_new += k
-                    t_sim += dt
-                    done += 1
+                for _, k, dt, dc in pool.imap_unordered(_work, todo, chunksize=1):
+                    n_traj_new, t_sim, t_cpu, done = (
+                        n_traj_new + k,
+                        t_sim + dt,
+                        t_cpu + dc,
+                        done + 1,
+                    )
                     if progress:
                         progress(done, total)
     manifest["last_run"] = {"new_scenes": len(todo), "new_trajectories": n_traj_new,
                             "wall_s": round(time.time() - t_start, 2),
-                            "worker_s": round(t_sim, 2), "workers": workers}  # fmt: skip
+                            "worker_s": round(t_sim, 2), "worker_cpu_s": round(t_cpu, 2),
+                            "workers": workers}  # fmt: skip
     present = [i for i in range(cfg.scenes) if ds.shard_path(out, i).exists()]
     if len(present) == cfg.scenes and all(_shard_ok(ds.shard_path(out, i)) for i in present):
         manifest["status"] = "complete"
