@@ -1,0 +1,271 @@
+"""A typed Python client of the BRDPN belief service (over Zenoh, see docs/PROTOCOL.md).
+
+    with BrdpnClient(connect=["tcp/127.0.0.1:7447"]) as c:
+        sid = c.create(scene).session.session_id
+        belief = c.observe(sid, frames)
+        pred = c.predict(sid, [StraightPush((0, 0), (0.3, 0), 0.15)])
+
+Every method returns a `service.wire` reply message or raises `ServiceError` carrying
+the service's error code. Retries: a query that reached no instance (zero replies: not
+delivered) is retried for every operation; a query that timed out is retried only for
+the read-only ones (info, health, belief, predict, list), since an observe or create
+that timed out may have been applied. A session key that no instance answers after the
+retries raises ``not_found``.
+
+Shapes: N objects, T frames, K candidates.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from service import wire
+from service.zconf import client_config
+
+log = logging.getLogger(__name__)
+
+_READ_ONLY = frozenset({"info", "health", "belief", "predict", "list"})
+
+
+class ServiceError(Exception):
+    """An error answered by the service (or ``unavailable`` / ``timeout`` / ``not_found``)."""
+
+    def __init__(self, code: str, message: str, field: str = "") -> None:
+        super().__init__(f"{code}: {field + ': ' if field else ''}{message}")
+        self.code = code
+        self.message = message
+        self.field = field
+
+
+class BrdpnClient:
+    """A connection to the service instances reachable through one Zenoh session.
+
+    Args:
+        zconf: a ready Zenoh config; else one is built from ``zenoh_config`` (a JSON5
+            file) and ``connect`` (default ``tcp/127.0.0.1:7447``).
+        prefix: the service's key prefix.
+        timeout: seconds per query attempt.
+        retries: extra attempts where safe (see module docstring).
+        session: an open Zenoh session to use (not closed by `close`).
+    """
+
+    def __init__(
+        self,
+        zconf: zenoh.Config | None = None,
+        *,
+        connect: Sequence[str] | None = None,
+        zenoh_config: str | None = None,
+        prefix: str = wire.PROTOCOL,
+        timeout: float = 10.0,
+        retries: int = 2,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self.keys = wire.Keys(prefix)
+        self.timeout = timeout
+        self.retries = retries
+        self._own = session is None
+        if session is None:
+            session = zenoh.open(zconf or client_config(zenoh_config, connect=connect))
+        self.z = session
+
+    def close(self) -> None:
+        if self._own:
+            self.z.close()
+
+    def __enter__(self) -> BrdpnClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ transport
+
+    def _query(
+        self,
+        key: str,
+        op: str,
+        body: dict[str, Any],
+        *,
+        target: zenoh.QueryTarget | None = None,
+        collect: bool = False,
+    ) -> list[dict[str, Any]]:
+        payload = wire.packb(body)
+        attempts = 1 + max(0, self.retries)
+        last: ServiceError | None = None
+        for attempt in range(attempts):
+            if attempt:
+                time.sleep(min(0.05 * 2**attempt, 1.0))
+            kw: dict[str, Any] = {}
+            if target is not None:
+                kw["target"] = target
+            if collect:
+                kw["consolidation"] = zenoh.ConsolidationMode.NONE
+            replies = list(
+                self.z.get(
+                    key,
+                    payload=payload,
+                    encoding=zenoh.Encoding(wire.ENCODING),
+                    timeout=self.timeout,
+                    **kw,
+                )
+            )
+            if not replies:
+                last = ServiceError(
+                    wire.ErrorCode.NOT_FOUND.value if "/session/" in key else "unavailable",
+                    f"no service instance answered on {key}",
+                    "session" if "/session/" in key else "",
+                )
+                continue
+            out: list[dict[str, Any]] = []
+            first_err: ServiceError | None = None
+            for r in replies:
+                if r.ok is not None:
+                    out.append(wire.unpackb(r.ok.payload.to_bytes()))
+                    continue
+                err = r.err
+                if str(err.encoding) == wire.ERROR_ENCODING:
+                    e = wire.ErrorReply.from_wire(wire.unpackb(err.payload.to_bytes()))
+                    first_err = first_err or ServiceError(e.code, e.message, e.field)
+                    if not collect:
+                        raise first_err
+                    continue
+                last = ServiceError(
+                    wire.ErrorCode.TIMEOUT.value,
+                    f"zenoh: {err.payload.to_string()} on {key} after {self.timeout} s",
+                )
+            if out:
+                return out
+            if first_err is not None:
+                raise first_err
+            timed_out = last is not None and last.code == wire.ErrorCode.TIMEOUT.value
+            if timed_out and op not in _READ_ONLY:
+                raise last
+        assert last is not None
+        raise last
+
+    def _one(self, key: str, op: str, msg: Any) -> dict[str, Any]:
+        return self._query(key, op, msg.to_wire())[0]
+
+    def _global(self, op: str, instance: str | None) -> str:
+        if instance is not None:
+            return self.keys.instance(instance, op)
+        return {
+            "info": self.keys.info(),
+            "health": self.keys.health(),
+            "create": self.keys.create(),
+            "list": self.keys.list(),
+        }[op]
+
+    # ------------------------------------------------------------------ operations
+
+    def info(self, instance: str | None = None) -> wire.InfoReply:
+        """Versions, models, limits and load of one instance (any, or the given one)."""
+        return wire.InfoReply.from_wire(
+            self._one(self._global("info", instance), "info", wire.EmptyRequest())
+        )
+
+    def health(self, instance: str | None = None) -> wire.HealthReply:
+        return wire.HealthReply.from_wire(
+            self._one(self._global("health", instance), "health", wire.EmptyRequest())
+        )
+
+    def create(self, scene: wire.Scene, instance: str | None = None) -> wire.CreateReply:
+        """Start a belief session; its id is ``reply.session.session_id``."""
+        return wire.CreateReply.from_wire(
+            self._one(self._global("create", instance), "create", wire.CreateRequest(scene))
+        )
+
+    def observe(self, session_id: str, frames: wire.Frames) -> wire.BeliefReply:
+        """Append frames (timestamps, object and pusher positions); returns the new belief."""
+        return wire.BeliefReply.from_wire(
+            self._one(
+                self.keys.session(session_id, "observe"), "observe", wire.ObserveRequest(frames)
+            )
+        )
+
+    def put_frames(self, session_id: str, frames: wire.Frames) -> None:
+        """Stream frames without waiting (errors are counted in the session's info)."""
+        self.z.put(
+            self.keys.session(session_id, "frames"),
+            wire.packb(wire.ObserveRequest(frames).to_wire()),
+            encoding=zenoh.Encoding(wire.ENCODING),
+        )
+
+    def belief(self, session_id: str) -> wire.BeliefReply:
+        return wire.BeliefReply.from_wire(
+            self._one(self.keys.session(session_id, "belief"), "belief", wire.EmptyRequest())
+        )
+
+    def predict(
+        self,
+        session_id: str,
+        candidates: Sequence[wire.Candidate],
+        n_hypotheses: int = 8,
+        seed: int = 0,
+    ) -> wire.PredictReply:
+        """Predicted object trajectories for each candidate pusher path (batched)."""
+        req = wire.PredictRequest(tuple(candidates), n_hypotheses, seed)
+        return wire.PredictReply.from_wire(
+            self._one(self.keys.session(session_id, "predict"), "predict", req)
+        )
+
+    def list_sessions(self) -> list[wire.SessionInfo]:
+        """Sessions of every reachable instance."""
+        replies = self._query(
+            self.keys.list(),
+            "list",
+            wire.EmptyRequest().to_wire(),
+            target=zenoh.QueryTarget.ALL,
+            collect=True,
+        )
+        return [s for r in replies for s in wire.ListReply.from_wire(r).sessions]
+
+    def close_session(self, session_id: str) -> wire.CloseReply:
+        return wire.CloseReply.from_wire(
+            self._one(self.keys.session(session_id, "close"), "close", wire.EmptyRequest())
+        )
+
+    # ------------------------------------------------------------------ discovery
+
+    def instances(self, timeout: float = 2.0) -> list[str]:
+        """Ids of the live instances (their liveliness tokens)."""
+        out = []
+        for r in self.z.liveliness().get(self.keys.liveliness("*"), timeout=timeout):
+            if r.ok is not None:
+                out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        return sorted(set(out))
+
+    def watch_instances(self, callback: Callable[[str, bool], None]) -> Any:
+        """Call ``callback(instance_id, alive)`` on every appearance and death.
+
+        Instances already alive are reported at once (history). Keep the returned
+        subscriber; undeclare it to stop watching.
+        """
+
+        def on_sample(s: zenoh.Sample) -> None:
+            iid = str(s.key_expr).rsplit("/", 1)[-1]
+            callback(iid, s.kind == zenoh.SampleKind.PUT)
+
+        return self.z.liveliness().declare_subscriber(
+            self.keys.liveliness("*"), on_sample, history=True
+        )
+
+    def wait_ready(self, timeout: float = 30.0) -> wire.HealthReply:
+        """Poll ``health`` until an instance answers (service start-up)."""
+        deadline = time.monotonic() + timeout
+        saved, self.retries = self.retries, 0
+        try:
+            while True:
+                try:
+                    return self.health()
+                except ServiceError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.1)
+        finally:
+            self.retries = saved

@@ -1,0 +1,97 @@
+"""Run the service locally on loopback: free ports, a service subprocess, readiness.
+
+Used by the demo, the benchmarks and the tests (always 127.0.0.1, never another address).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+from service import wire
+from service.zconf import client_config
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def endpoint(port: int) -> str:
+    """The loopback Zenoh endpoint of ``port``."""
+    return f"tcp/127.0.0.1:{port}"
+
+
+def spawn_service(
+    state_dir: Path,
+    port: int,
+    *,
+    model: str = "untrained",
+    extra: Sequence[str] = (),
+    log_path: Path | None = None,
+) -> subprocess.Popen:
+    """Start ``brdpn-service`` as a subprocess listening on loopback ``port``."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "service.server",
+        "--state-dir",
+        str(state_dir),
+        "--listen",
+        endpoint(port),
+        "--model",
+        model,
+        *extra,
+    ]
+    out = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL  # noqa: SIM115
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+
+
+def wait_health(
+    port: int,
+    timeout: float = 60.0,
+    prefix: str = wire.PROTOCOL,
+    proc: subprocess.Popen | None = None,
+) -> dict:
+    """Poll ``<prefix>/health`` on ``port`` until it answers; returns the reply body.
+
+    Raises:
+        TimeoutError: if nothing answered within ``timeout`` (or ``proc`` exited).
+    """
+    deadline = time.monotonic() + timeout
+    with zenoh.open(client_config(connect=[endpoint(port)])) as z:
+        while time.monotonic() < deadline:
+            if proc is not None and proc.poll() is not None:
+                raise TimeoutError(f"service exited with {proc.returncode} before it was ready")
+            for r in z.get(f"{prefix}/health", timeout=2.0):
+                if r.ok is not None:
+                    return wire.unpackb(r.ok.payload.to_bytes())
+            time.sleep(0.1)
+    raise TimeoutError(f"no health reply on port {port} within {timeout} s")
+
+
+def kill9(proc: subprocess.Popen) -> None:
+    """SIGKILL a subprocess started here and reap it."""
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 30.0) -> None:
+    """SIGTERM a subprocess started here; SIGKILL it if it does not exit in time."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            kill9(proc)

@@ -1,0 +1,203 @@
+"""Wire schema, numpy codec, resampling and the session store (no network)."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service import wire
+from service.resample import GridState, resample_frames, straight_path, timed_path
+from service.store import Store
+
+L = wire.Limits()
+
+
+def test_array_codec_round_trips_numeric_and_refuses_objects() -> None:
+    for a in (
+        np.arange(6, dtype=np.float32).reshape(2, 3),
+        np.array([1, -2], dtype=np.int64),
+        np.zeros((0, 2)),
+        np.array([True, False]),
+    ):
+        b = wire.decode_array(wire.unpackb(wire.packb(a)))
+        assert b.dtype == a.dtype.newbyteorder("<") and np.array_equal(a, b)
+    with pytest.raises(ValueError, match="dtype object"):
+        wire.encode_array(np.array([{"x": 1}], dtype=object))
+    bad = {"__ndarray__": True, "dtype": "|O", "shape": [1], "data": b"\0" * 8}
+    with pytest.raises(wire.WireError) as e:
+        wire.decode_array(bad, "f")
+    assert e.value.code is wire.ErrorCode.INVALID_FIELD and e.value.field == "f"
+    big_endian = np.arange(3, dtype=">f8")
+    assert np.array_equal(wire.decode_array(wire.encode_array(big_endian)), big_endian)
+
+
+def test_unpackb_never_unpickles_and_refuses_extensions() -> None:
+    for data in (pickle.dumps({"schema_version": 1}), b"\xd4\x05\x00", b"\xc1"):
+        with pytest.raises(wire.WireError) as e:
+            wire.unpackb(data)
+        assert e.value.code is wire.ErrorCode.BAD_REQUEST
+    with pytest.raises(wire.WireError) as e:
+        wire.unpackb(b"\x90" * 11, max_bytes=10)
+    assert e.value.code is wire.ErrorCode.TOO_LARGE
+
+
+def _scene() -> wire.Scene:
+    return wire.Scene(
+        ("a", "b", "c"),
+        np.array([0.1, 0.12, 0.08]),
+        np.array([[0.0, 0.0], [0.1, 0.0], [0.3, 0.2]]),
+        0.1,
+        (wire.Prior("a", "b", known="revolute"), wire.Prior("b", "c", forbidden=("fixed",))),
+    )
+
+
+def _rt(msg: object) -> dict:
+    return wire.unpackb(wire.packb(msg.to_wire()))
+
+
+def test_every_request_round_trips() -> None:
+    s = _scene()
+    got = wire.CreateRequest.from_wire(_rt(wire.CreateRequest(s)), L, wire.JOINT_NAMES).scene
+    assert got.object_ids == s.object_ids and got.priors == s.priors
+    np.testing.assert_array_equal(got.positions, s.positions)
+    fr = wire.Frames(np.array([0.0, 0.04]), np.zeros((2, 3, 2)), np.ones((2, 2)))
+    back = wire.ObserveRequest.from_wire(_rt(wire.ObserveRequest(fr)), 3, L).frames
+    np.testing.assert_array_equal(back.pusher, fr.pusher)
+    cands = (
+        wire.StraightPush((0.0, 0.0), (0.3, 0.1), 0.2),
+        wire.TimedPath(np.array([0.0, 1.0]), np.array([[0.0, 0.0], [0.1, 0.0]])),
+    )
+    p = wire.PredictRequest.from_wire(_rt(wire.PredictRequest(cands, 5, 7)), L)
+    assert p.n_hypotheses == 5 and p.seed == 7 and p.candidates[0] == cands[0]
+    np.testing.assert_array_equal(p.candidates[1].xy, cands[1].xy)
+    assert wire.EmptyRequest.from_wire(_rt(wire.EmptyRequest())) == wire.EmptyRequest()
+
+
+def test_every_reply_round_trips() -> None:
+    p = np.full((3, 3, 4), 0.25)
+    b = wire.BeliefReply.from_probabilities(
+        "s" * 32, wire.JOINT_NAMES, ("a", "b", "c"), p, 5, 7, 1.5
+    )
+    b2 = wire.BeliefReply.from_wire(_rt(b))
+    assert b2.pairs == b.pairs and b2.pair("c", "a").entropy_bits == pytest.approx(2.0)
+    np.testing.assert_array_equal(b2.probabilities, p)
+    info = wire.SessionInfo("s" * 32, "i", ("a",), 1, 2, None, 3.0, 0.5)
+    assert wire.SessionInfo.from_wire(_rt(info)) == info
+    assert wire.ListReply.from_wire(_rt(wire.ListReply("i", (info,)))).sessions == (info,)
+    assert wire.CreateReply.from_wire(_rt(wire.CreateReply(info, {"observe": "k"}))).session == info
+    assert wire.CloseReply.from_wire(_rt(wire.CloseReply("x", True))).closed
+    h = wire.HealthReply("ok", "i", 1.0, 2, 0, 0)
+    assert wire.HealthReply.from_wire(_rt(h)) == h
+    m = wire.ModelInfo("m", "v", wire.JOINT_NAMES, 0.05, True)
+    inf = wire.InfoReply("0.1", wire.PROTOCOL, "i", (m,), L.to_wire(), {"sessions": 0}, ("info",))
+    assert wire.InfoReply.from_wire(_rt(inf)) == inf
+    c = wire.CandidatePrediction(
+        np.zeros((3, 2)), np.ones((2, 4, 2)), np.zeros((2, 4, 2)), np.ones((2, 4, 2))
+    )
+    pr = wire.PredictReply(
+        "s",
+        0.05,
+        None,
+        ("a",),
+        wire.JOINT_NAMES,
+        (c,),
+        np.zeros((2, 4, 4), int),
+        np.array([0.5, 0.5]),
+        3,
+    )
+    pr2 = wire.PredictReply.from_wire(_rt(pr))
+    np.testing.assert_array_equal(pr2.candidates[0].mean, c.mean)
+    assert pr2.hypotheses.dtype.kind == "i" and pr2.seed == 3
+    e = wire.ErrorReply("out_of_range", "too far", "frames.t[3]")
+    assert wire.ErrorReply.from_wire(_rt(e)) == e
+
+
+def test_priors_become_a_symmetric_allowed_mask() -> None:
+    m = _scene().allowed()
+    assert m.shape == (3, 3, 4) and np.array_equal(m, m.transpose(1, 0, 2))
+    assert m[0, 1].tolist() == [False, False, False, True]
+    assert m[2, 1].tolist() == [True, False, True, True]
+    assert m[0, 2].all() and m[1, 1].tolist() == [True, False, False, False]
+
+
+def test_resampling_is_independent_of_how_frames_are_split() -> None:
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.uniform(0.01, 0.07, 60)) + 100.0
+    pos = rng.normal(size=(60, 2, 2))
+    hand = rng.normal(size=(60, 2))
+    _, gt, gp, gh = resample_frames(GridState(), t, pos, hand, 0.05)
+    assert gt[0] == t[0] and np.allclose(np.diff(gt), 0.05)
+    np.testing.assert_allclose(gp[0], pos[0])
+    parts, g = [], GridState()
+    for idx in np.array_split(np.arange(60), 9):
+        g, a, b, c = resample_frames(g, t[idx], pos[idx], hand[idx], 0.05)
+        parts.append((a, b, c))
+    np.testing.assert_allclose(np.concatenate([p[0] for p in parts]), gt)
+    np.testing.assert_allclose(np.concatenate([p[1] for p in parts]), gp)
+    np.testing.assert_allclose(np.concatenate([p[2] for p in parts]), gh)
+    # a grid point halfway between two received frames is their mean
+    _, _gt2, gp2, _ = resample_frames(
+        GridState(),
+        np.array([0.0, 0.1]),
+        np.array([[[0.0, 0.0]], [[1.0, 2.0]]]),
+        np.zeros((2, 2)),
+        0.05,
+    )
+    np.testing.assert_allclose(gp2[1, 0], [0.5, 1.0])
+    with pytest.raises(ValueError, match="not after"):
+        resample_frames(g, t[:1], pos[:1], hand[:1], 0.05)
+
+
+def test_pusher_paths_on_the_frame_grid() -> None:
+    p = straight_path((0.0, 0.0), (0.5, 0.0), 0.2, 0.05)  # 1 cm per frame
+    assert p.shape == (51, 2) and np.allclose(np.diff(p[:, 0]), 0.01) and p[-1, 0] == 0.5
+    q = straight_path((0.0, 0.0), (0.105, 0.0), 0.2, 0.05)
+    assert len(q) == 12 and q[-1, 0] == pytest.approx(0.105)
+    tp = timed_path(np.array([2.0, 2.5, 3.0]), np.array([[0, 0], [0.1, 0], [0.1, 0.1]]), 0.05)
+    assert tp.shape == (21, 2)
+    np.testing.assert_allclose(tp[10], [0.1, 0.0])
+    np.testing.assert_allclose(tp[-1], [0.1, 0.1])
+
+
+def test_store_cuts_a_torn_tail_and_keeps_the_rest(tmp_path: Path) -> None:
+    st = Store(tmp_path)
+    sid = "ab" * 16
+    log = st.create(sid, {"op": "create", "n": 1})
+    log.append({"op": "observe", "k": 1})
+    log.append({"op": "observe", "k": 2})
+    log.close()
+    path = tmp_path / "sessions" / sid / "log.bin"
+    full = path.read_bytes()
+    path.write_bytes(full[:-3])  # a kill -9 in the middle of the last append
+    (rec,) = list(Store(tmp_path).recover())
+    assert [r.get("k") for r in rec.records] == [None, 1] and rec.truncated_bytes > 0
+    assert path.stat().st_size < len(full) - 3  # cut back to the last whole record
+    # a flipped bit in a record is caught by the CRC: that record and later ones are dropped
+    data = bytearray(path.read_bytes())
+    data[-2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    (rec,) = list(Store(tmp_path).recover())
+    assert len(rec.records) == 1
+    # an interrupted create (tmp dir) is not a session; delete is durable
+    (tmp_path / "sessions" / (".tmp-" + "cd" * 16)).mkdir()
+    assert [r.session_id for r in Store(tmp_path).recover()] == [sid]
+    Store(tmp_path).delete(sid)
+    assert list(Store(tmp_path).recover()) == []
+
+
+def test_field_errors_name_the_field() -> None:
+    with pytest.raises(wire.WireError) as e:
+        wire.to_array([[0.0, 1.0], [2.0]], "xy", (None, 2))
+    assert e.value.code is wire.ErrorCode.INVALID_FIELD and e.value.field.startswith("xy")
+    with pytest.raises(wire.WireError) as e:
+        wire.to_array([[0.0, 1.0], [2.0, float("nan")]], "xy", (None, 2))
+    assert (e.value.code, e.value.field) == (wire.ErrorCode.NON_FINITE, "xy[1][1]")
+    with pytest.raises(wire.WireError) as e:
+        wire.to_array([[0.0, True]], "xy", (None, 2))
+    assert e.value.code is wire.ErrorCode.INVALID_FIELD
+    with pytest.raises(wire.WireError) as e:
+        wire.check_schema_version({"schema_version": "1"})
+    assert e.value.code is wire.ErrorCode.UNSUPPORTED_SCHEMA
