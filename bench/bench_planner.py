@@ -1,17 +1,20 @@
 """Planner benchmarks: latency vs candidates and objects, candidates/s, time shares.
 
 Runs `planner.api.plan` on BRDPN (untrained nets by default: the same architecture and
-cost as a trained checkpoint) on grid scenes of N objects observed at rest, with a target
-for the centre object. Three tables:
+cost as a trained checkpoint) on the simulator's sparse scenes of N objects observed at
+rest, with a target 10 cm out for the object nearest the centre. Three tables:
 
   candidates  latency at N = 9 for a fixed sample budget K (no time budget)
   objects     latency at K = 24 for N objects
   default     the default request (2 s time budget, 8 hypotheses, auto mode) at N = 9
 
-Each row is the median over ``--repeats`` seeds; shares are of the planning time.
-Writes JSON to ``bench/out/planner.json`` and prints markdown tables.
+Each row is the median over ``--repeats`` seeds. Latency is CPU time of the plan call
+(``time.process_time``, all threads): on a machine shared with other jobs it is the
+robust figure, and with one thread and an idle core it equals the wall time. Wall time
+(``PlanResult.planning_time_s``) and the shares (of wall time) are reported too. Writes
+JSON to ``bench/out/planner.json`` and prints markdown tables.
 
-    python bench/bench_planner.py --threads 2
+    python bench/bench_planner.py --threads 1
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -28,46 +32,53 @@ import torch
 
 from brdpn.api import BRDPN, BeliefState
 from planner.api import Goal, ObjectTarget, PlanMode, PlanRequest, PlanResult, plan
+from planner.loop import observe_at_rest
 from planner.ur10 import REST_Q
+from sim.scenes import sparse_scene
 
 log = logging.getLogger("bench_planner")
 
 
-def grid_scene(model: BRDPN, n: int, spacing: float = 0.15) -> tuple[BeliefState, int]:
-    """N objects on a near-square grid about (0, 0.05), observed for 3 frames at rest.
+def bench_scene(model: BRDPN, n: int, seed: int = 0) -> tuple[BeliefState, int, np.ndarray]:
+    """A sparse scene of the simulator's (N objects in a 0.3 m disc, N - 3 joints),
+    observed for 3 frames at rest with the pusher parked at the arm's base.
 
-    Returns the belief state and the index of the object nearest the centre.
+    Returns the belief state, the object nearest the table centre and its target
+    (10 cm further out, away from the centre).
     """
-    cols = int(np.ceil(np.sqrt(n)))
-    rows = int(np.ceil(n / cols))
-    xs = (np.arange(cols) - (cols - 1) / 2) * spacing
-    ys = (np.arange(rows) - (rows - 1) / 2) * spacing + 0.05
-    pos = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)[:n]
-    state = model.new_belief(np.full(n, 0.1), 0.1)
-    state = model.observe(state, np.repeat(pos[None], 3, 0), np.tile([[0.0, -0.4]], (3, 1)))
-    centre = int(np.argmin(np.linalg.norm(pos - [0.0, 0.05], axis=-1)))
-    return state, centre
+    scene = sparse_scene(np.random.default_rng(seed), n, "mixed")
+    pos = scene.positions
+    state = observe_at_rest(model, model.new_belief(scene.diameters, 0.1), pos, frames=3)
+    centre = int(np.argmin(np.linalg.norm(pos, axis=-1)))
+    away = pos[centre] / max(np.linalg.norm(pos[centre]), 1e-6)
+    away = away if np.linalg.norm(pos[centre]) > 1e-3 else np.array([1.0, 0.0])
+    return state, centre, pos[centre] + 0.1 * away
 
 
-def run(model: BRDPN, state: BeliefState, centre: int, **kw: object) -> tuple[PlanResult, float]:
-    goal = Goal(targets=(ObjectTarget(centre, (0.05, 0.12), 0.03),))
+def run(
+    model: BRDPN, state: BeliefState, centre: int, target: np.ndarray, **kw: object
+) -> tuple[PlanResult, float]:
+    """One plan; returns it and the CPU seconds it took (all threads)."""
+    goal = Goal(targets=(ObjectTarget(centre, tuple(map(float, target)), 0.03),))
     req = PlanRequest(q_start=tuple(REST_Q), goal=goal, **kw)
-    t0 = time.perf_counter()
+    c0 = time.process_time()
     res = plan(model, state, req)
-    return res, time.perf_counter() - t0
+    return res, time.process_time() - c0
 
 
 def summarise(results: list[tuple[PlanResult, float]]) -> dict[str, float]:
-    """Median latency, candidates scored per second and the time shares."""
-    lat = np.array([w for _, w in results])
+    """Median CPU time and wall time, candidates scored per CPU second, time shares."""
+    lat = np.array([c for _, c in results])
+    wall = np.array([r.planning_time_s for r, _ in results])
     scored = np.array([r.n_scored for r, _ in results])
     shares = {
         k: float(np.median([r.timings[k] / max(r.planning_time_s, 1e-9) for r, _ in results]))
         for k in ("model", "ik", "ruckig", "sample", "score", "other")
     }
     return {
-        "latency_s": float(np.median(lat)),
-        "latency_max_s": float(lat.max()),
+        "cpu_s": float(np.median(lat)),
+        "cpu_max_s": float(lat.max()),
+        "wall_s": float(np.median(wall)),
         "scored": float(np.median(scored)),
         "candidates_per_s": float(np.median(scored / lat)),
         "ok": float(np.mean([r.ok for r, _ in results])),
@@ -76,12 +87,16 @@ def summarise(results: list[tuple[PlanResult, float]]) -> dict[str, float]:
 
 
 def table(title: str, key: str, rows: list[dict[str, float]]) -> str:
-    head = f"| {key} | latency s (median, max) | scored | cand/s | model | IK | Ruckig | other |"
-    lines = [f"### {title}", "", head, "|---|---|---|---|---|---|---|---|"]
+    head = (
+        f"| {key} | CPU s (median, max) | wall s | scored | cand/CPU s | model | IK | Ruckig "
+        "| other |"
+    )
+    lines = [f"### {title}", "", head, "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         other = r["share_sample"] + r["share_score"] + r["share_other"]
         lines.append(
-            f"| {r[key]:g} | {r['latency_s']:.2f}, {r['latency_max_s']:.2f} | {r['scored']:.0f} "
+            f"| {r[key]:g} | {r['cpu_s']:.2f}, {r['cpu_max_s']:.2f} | {r['wall_s']:.2f} "
+            f"| {r['scored']:.0f} "
             f"| {r['candidates_per_s']:.1f} | {r['share_model']:.0%} | {r['share_ik']:.0%} "
             f"| {r['share_ruckig']:.0%} | {other:.0%} |"
         )
@@ -91,28 +106,31 @@ def table(title: str, key: str, rows: list[dict[str, float]]) -> str:
 def main(threads: int, repeats: int, out: Path, model_name: str | None) -> None:
     torch.set_num_threads(threads)
     model = BRDPN.load(model_name) if model_name else BRDPN.untrained("mixed", seed=0)
-    report: dict[str, object] = {"threads": threads, "model": model.version, "repeats": repeats}
+    report: dict[str, object] = {
+        "threads": threads, "model": model.version, "repeats": repeats,
+        "load_before": os.getloadavg()[0],
+    }  # fmt: skip
     fixed = {"time_budget_s": None, "n_hypotheses": 8, "mode": PlanMode.TASK}
 
-    state9, c9 = grid_scene(model, 9)
-    run(model, state9, c9, sample_budget=4, **fixed)  # warm-up (allocations, first calls)
+    s9 = bench_scene(model, 9)
+    run(model, *s9, sample_budget=4, **fixed)  # warm-up (allocations, first calls)
     rows = []
     for K in (12, 24, 48, 96):
-        res = [run(model, state9, c9, sample_budget=K, seed=s, **fixed) for s in range(repeats)]
+        res = [run(model, *s9, sample_budget=K, seed=s, **fixed) for s in range(repeats)]
         rows.append({"K": K, **summarise(res)})
     report["candidates"] = rows
     print(table("Latency vs candidates (N = 9, 8 hypotheses, sample budget K)", "K", rows))
 
     rows = []
     for N in (3, 6, 9, 12):
-        state, c = grid_scene(model, N)
-        res = [run(model, state, c, sample_budget=24, seed=s, **fixed) for s in range(repeats)]
+        sn = bench_scene(model, N)
+        res = [run(model, *sn, sample_budget=24, seed=s, **fixed) for s in range(repeats)]
         rows.append({"N": N, **summarise(res)})
     report["objects"] = rows
     print()
     print(table("Latency vs objects (K = 24, 8 hypotheses)", "N", rows))
 
-    res = [run(model, state9, c9, seed=s) for s in range(repeats)]
+    res = [run(model, *s9, seed=s) for s in range(repeats)]
     default = {"budget_s": PlanRequest(q_start=tuple(REST_Q)).time_budget_s, **summarise(res)}
     report["default"] = [default]
     report["default_request"] = {
@@ -122,6 +140,10 @@ def main(threads: int, repeats: int, out: Path, model_name: str | None) -> None:
     }
     print()
     print(table("Default request (N = 9, auto, 2 s budget, 8 hypotheses)", "budget_s", [default]))
+    report["load_after"] = os.getloadavg()[0]
+    print(
+        f"\nload average (1 min) before {report['load_before']:.1f}, after {os.getloadavg()[0]:.1f}"
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
     log.info("wrote %s", out)
@@ -129,7 +151,7 @@ def main(threads: int, repeats: int, out: Path, model_name: str | None) -> None:
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--repeats", type=int, default=3, help="seeds per row")
     ap.add_argument("--out", type=Path, default=Path("bench/out/planner.json"))
     ap.add_argument("--model", default=None, help="checkpoint name/path (default: untrained)")

@@ -74,19 +74,40 @@ class Layout:
 
 def prior_sample(rng: np.random.Generator, n: int, layout: Layout, space: PushSpace) -> np.ndarray:
     """Object-centred pushes: pick an object, a heading (towards its target if it has one),
-    a contact offset across it, and start ``standoff`` behind it.
+    a contact offset across it, and start ``standoff`` behind it. A start that lands on
+    another object is drawn again (up to 3 times) with any heading.
 
     Shapes: -> (n, P).
     """
-    P = n_params(space)
-    U = np.zeros((n, P))
     if n == 0:
-        return U
+        return np.zeros((0, n_params(space)))
     p = layout.focus / layout.focus.sum()
     obj = rng.choice(len(p), size=n, p=p)
+    U = _draw(rng, obj, layout, space, aim=True)
+    for _ in range(3):
+        start = U[:, [X0, Y0]]
+        gap = np.linalg.norm(start[:, None] - layout.centres[None], axis=-1)
+        blocked = np.flatnonzero(
+            (gap < layout.radii[None] + layout.hand_radius + 0.5 * space.standoff).any(-1)
+        )
+        if len(blocked) == 0:
+            break
+        U[blocked] = _draw(rng, obj[blocked], layout, space, aim=False)
+    return project(U, space)
+
+
+def _draw(
+    rng: np.random.Generator, obj: np.ndarray, layout: Layout, space: PushSpace, aim: bool
+) -> np.ndarray:
+    """Push vectors behind objects ``obj`` (K,); aimed at their targets when ``aim``.
+
+    Shapes: obj (K,) -> (K, P).
+    """
+    n = len(obj)
+    U = np.zeros((n, n_params(space)))
     c, r = layout.centres[obj], layout.radii[obj] + layout.hand_radius
     tgt = layout.targets[obj]
-    has_t = np.isfinite(tgt[:, 0])
+    has_t = np.isfinite(tgt[:, 0]) & aim
     to_t = np.where(has_t[:, None], tgt - c, 0.0)
     heading_t = np.arctan2(to_t[:, 1], to_t[:, 0]) + rng.normal(0.0, 0.3, n)
     heading = np.where(has_t, heading_t, rng.uniform(-np.pi, np.pi, n))
@@ -103,7 +124,7 @@ def prior_sample(rng: np.random.Generator, n: int, layout: Layout, space: PushSp
     U[:, X0], U[:, Y0], U[:, HEADING], U[:, LENGTH] = start[:, 0], start[:, 1], heading, length
     bent = rng.random(n) < 0.4
     U[:, VIA] = np.where(bent[:, None], rng.uniform(-1, 1, (n, space.n_via)) * space.via_max, 0.0)
-    return project(U, space)
+    return U
 
 
 def project(U: np.ndarray, space: PushSpace) -> np.ndarray:

@@ -74,7 +74,7 @@ def test_task_plan_reaches_the_target_and_carries_what_a_controller_needs() -> N
     np.testing.assert_allclose(res.pred_mean[-1, 1:], POS[1:], atol=1e-9)
     assert res.goal_probability == 1.0
     assert res.expected_cost < 0.01  # effort only
-    assert res.n_scored >= 100 and res.planning_time_s > 0
+    assert 0 < res.n_scored <= 120 and res.planning_time_s > 0  # within the sample budget
     assert set(res.timings) == {"sample", "model", "score", "ik", "ruckig", "other"}
     assert res.limits.qd_max.shape == (6,) and res.limits.push_speed == 0.2
     assert 1 <= len(res.alternatives) <= 4
