@@ -1,0 +1,106 @@
+"""Durability: a service process killed with SIGKILL comes back with every session's belief."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from clients.client import BrdpnClient, ServiceError
+from service import wire
+from service.local import endpoint, free_port, kill9, spawn_service, stop, wait_health
+from service.model import load_backend
+from service.resample import GridState, resample_frames
+
+
+def _scene() -> wire.Scene:
+    return wire.Scene(
+        ("a", "b", "c", "d"),
+        np.array([0.1, 0.1, 0.12, 0.08]),
+        np.array([[0.0, 0.0], [0.1, 0.0], [0.3, 0.2], [-0.3, 0.3]]),
+        0.1,
+        (wire.Prior("c", "d", known="none"),),
+    )
+
+
+def _frames(t: np.ndarray) -> wire.Frames:
+    sc = _scene()
+    x = np.maximum(0.0, t - 0.3) * 0.1
+    pos = np.repeat(sc.positions[None], len(t), 0).copy()
+    pos[:, :2, 0] += x[:, None]
+    hand = np.stack([-0.1 + x, np.zeros(len(t))], 1)
+    return wire.Frames(t, pos, hand)
+
+
+def _local(calls: list[wire.Frames]) -> np.ndarray:
+    be = load_backend("untrained")  # the same seeded weights as the service process
+    state, grid = be.new_state(_scene()), GridState()
+    for f in calls:
+        grid, gt, gp, gh = resample_frames(grid, f.t, f.positions, f.pusher, be.frame_dt)
+        if len(gt):
+            state = be.observe(state, gp, gh)
+    return be.belief(state)
+
+
+def test_kill9_and_restart_give_the_same_belief(tmp_path: Path) -> None:
+    state, port = tmp_path / "state", free_port()
+    proc = spawn_service(state, port, log_path=tmp_path / "svc1.log")
+    try:
+        wait_health(port, proc=proc)
+        t = np.arange(0, 2.0, 1 / 30)
+        calls = [_frames(t[i : i + 10]) for i in range(0, 40, 10)]
+        inflight = _frames(t[40:])
+        events: list[tuple[str, bool]] = []
+        with BrdpnClient(connect=[endpoint(port)], timeout=20) as c:
+            iid = c.health().instance_id
+            sub = c.watch_instances(lambda i, alive: events.append((i, alive)))
+            sid = c.create(_scene()).session.session_id
+            other = c.create(_scene()).session.session_id  # a second, untouched session
+            for f in calls:
+                c.observe(sid, f)
+            before = c.belief(sid)
+            outcome: list[object] = []
+
+            def last_observe() -> None:
+                try:
+                    outcome.append(c.observe(sid, inflight))
+                except ServiceError as e:
+                    outcome.append(e)
+
+            th = threading.Thread(target=last_observe)
+            th.start()
+            time.sleep(0.02)
+            kill9(proc)  # in the middle of (or just after) that observe
+            th.join(timeout=60)
+            deadline = time.monotonic() + 30
+            while (iid, False) not in events:  # liveliness: the death is noticed
+                assert time.monotonic() < deadline, events
+                time.sleep(0.05)
+            sub.undeclare()
+        acked = isinstance(outcome[0], wire.BeliefReply)
+
+        port2 = free_port()
+        proc = spawn_service(state, port2, log_path=tmp_path / "svc2.log")
+        wait_health(port2, proc=proc)
+        with BrdpnClient(connect=[endpoint(port2)], timeout=20) as c:
+            assert {s.session_id for s in c.list_sessions()} == {sid, other}
+            after = c.belief(sid)
+            if acked or after.n_frames != before.n_frames:  # the in-flight call was made durable
+                want = _local([*calls, inflight])
+                assert after.frames_received == len(t)
+            else:  # it was lost whole, and its caller saw it fail
+                want = _local(calls)
+                assert (after.n_frames, after.frames_received) == (
+                    before.n_frames,
+                    before.frames_received,
+                )
+                np.testing.assert_array_equal(after.probabilities, before.probabilities)
+            np.testing.assert_allclose(after.probabilities, want, atol=1e-9)
+            assert c.belief(other).n_frames == 0
+            # the recovered session keeps working
+            more = c.observe(sid, _frames(np.array([5.0, 5.05])))
+            assert more.n_frames > after.n_frames
+    finally:
+        stop(proc)

@@ -1,0 +1,87 @@
+"""Zenoh's own authentication through the service's config file: strangers are refused."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from clients.client import BrdpnClient, ServiceError
+from service import wire
+from service.local import endpoint, free_port
+from service.model import load_backend
+from service.server import Service
+from service.settings import ServiceConfig
+from service.zconf import CONFIG_DIR, client_config, zenoh_config
+
+
+def _write_config(path: Path, port: int, mode: str, auth: dict | None, listen: bool) -> Path:
+    conf: dict = {
+        "mode": mode,
+        "listen": {"endpoints": [endpoint(port)] if listen else []},
+        "connect": {"endpoints": [] if listen else [endpoint(port)]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    if auth is not None:
+        conf["transport"] = {"auth": {"usrpwd": auth}}
+    path.write_text(json.dumps(conf))  # JSON is JSON5
+    return path
+
+
+@pytest.fixture
+def secured(tmp_path: Path):
+    port = free_port()
+    creds = tmp_path / "credentials.txt"
+    creds.write_text("robot:s3cret\n")
+    cfg_file = _write_config(
+        tmp_path / "svc.json5",
+        port,
+        "peer",
+        {"user": "svc", "password": "svcpw", "dictionary_file": str(creds)},
+        True,
+    )
+    cfg = ServiceConfig(state_dir=tmp_path / "state", model="untrained", zenoh_config=cfg_file)
+    with Service(cfg, load_backend("untrained")) as svc:
+        yield svc, port, tmp_path
+
+
+def test_authenticated_client_is_served(secured) -> None:
+    svc, port, tmp = secured
+    f = _write_config(
+        tmp / "robot.json5", port, "client", {"user": "robot", "password": "s3cret"}, False
+    )
+    with BrdpnClient(zenoh_config=str(f), timeout=10) as c:
+        assert c.wait_ready(timeout=20).instance_id == svc.instance_id
+        sc = wire.Scene(("a",), np.array([0.1]), np.array([[0.0, 0.0]]))
+        assert wire.SESSION_ID_RE.match(c.create(sc).session.session_id)
+
+
+@pytest.mark.parametrize(
+    "auth",
+    [None, {"user": "robot", "password": "wrong"}, {"user": "mallory", "password": "s3cret"}],
+)
+def test_unauthenticated_client_is_refused(secured, auth: dict | None) -> None:
+    _, port, tmp = secured
+    f = _write_config(tmp / "stranger.json5", port, "client", auth, False)
+    with pytest.raises(zenoh.ZError):
+        BrdpnClient(zenoh_config=str(f), timeout=2)
+
+
+def test_unauthenticated_peer_reaches_nothing(secured) -> None:
+    _, port, _ = secured
+    with BrdpnClient(client_config(connect=[endpoint(port)]), timeout=2, retries=1) as c:
+        with pytest.raises(ServiceError) as e:
+            c.health()
+        assert e.value.code == "unavailable"
+        assert c.instances(timeout=1.0) == []
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in CONFIG_DIR.glob("*.json5")))
+def test_shipped_zenoh_configs_parse(name: str) -> None:
+    conf = zenoh_config(CONFIG_DIR / name)
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    with pytest.raises(ValueError, match="zenoh_config"):
+        zenoh_config(CONFIG_DIR / "missing.json5")
