@@ -7,6 +7,7 @@ rest, with a target 10 cm out for the object nearest the centre. Three tables:
   candidates  latency at N = 9 for a fixed sample budget K (no time budget)
   objects     latency at K = 24 for N objects
   default     the default request (2 s time budget, 8 hypotheses, auto mode) at N = 9
+  toy         the planner's own cost: the same pipeline on planner.toy dynamics
 
 Each row is the median over ``--repeats`` seeds. Latency is CPU time of the plan call
 (``time.process_time``, all threads): on a machine shared with other jobs it is the
@@ -32,7 +33,10 @@ import torch
 
 from brdpn.api import BRDPN, BeliefState
 from planner.api import Goal, ObjectTarget, PlanMode, PlanRequest, PlanResult, plan
+from planner.config import OptimiserConfig, PlannerConfig
 from planner.loop import observe_at_rest
+from planner.shell import Scene, plan_scene
+from planner.toy import toy_dynamics
 from planner.ur10 import REST_Q
 from sim.scenes import sparse_scene
 
@@ -66,6 +70,26 @@ def run(
     return res, time.process_time() - c0
 
 
+def run_toy(N: int, K: int, seed: int) -> tuple[PlanResult, float]:
+    """A plan on the toy quasi-static dynamics (the planner's own cost, no model), four
+    populations of K / 4."""
+    scene = sparse_scene(np.random.default_rng(0), N, "mixed")
+    pos = scene.positions
+    belief = np.full((N, N, 4), 0.25)
+    belief[np.arange(N), np.arange(N)] = [1.0, 0.0, 0.0, 0.0]
+    sc = Scene(pos, np.zeros((N, 2)), scene.diameters, 0.1, belief)
+    centre = int(np.argmin(np.linalg.norm(pos, axis=-1)))
+    goal = Goal(targets=(ObjectTarget(centre, (float(pos[centre, 0]) + 0.1, 0.0), 0.03),))
+    req = PlanRequest(
+        q_start=tuple(REST_Q), goal=goal, mode=PlanMode.TASK, time_budget_s=None,
+        sample_budget=K, n_hypotheses=8, seed=seed,
+    )  # fmt: skip
+    c0 = time.process_time()
+    opt = OptimiserConfig(n_candidates=K // 4, first_population=K // 4, patience=8)
+    res = plan_scene(toy_dynamics(scene.diameters, 0.1), sc, req, PlannerConfig(opt=opt))
+    return res, time.process_time() - c0
+
+
 def summarise(results: list[tuple[PlanResult, float]]) -> dict[str, float]:
     """Median CPU time and wall time, candidates scored per CPU second, time shares."""
     lat = np.array([c for _, c in results])
@@ -79,6 +103,7 @@ def summarise(results: list[tuple[PlanResult, float]]) -> dict[str, float]:
         "cpu_s": float(np.median(lat)),
         "cpu_max_s": float(lat.max()),
         "wall_s": float(np.median(wall)),
+        "wall_max_s": float(wall.max()),
         "scored": float(np.median(scored)),
         "candidates_per_s": float(np.median(scored / lat)),
         "ok": float(np.mean([r.ok for r, _ in results])),
@@ -88,14 +113,16 @@ def summarise(results: list[tuple[PlanResult, float]]) -> dict[str, float]:
 
 def table(title: str, key: str, rows: list[dict[str, float]]) -> str:
     head = (
-        f"| {key} | CPU s (median, max) | wall s | scored | cand/CPU s | model | IK | Ruckig "
+        f"| {key} | CPU s (median, max) | wall s (median, max) | scored | cand/CPU s | model "
+        "| IK | Ruckig "
         "| other |"
     )
     lines = [f"### {title}", "", head, "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         other = r["share_sample"] + r["share_score"] + r["share_other"]
         lines.append(
-            f"| {r[key]:g} | {r['cpu_s']:.2f}, {r['cpu_max_s']:.2f} | {r['wall_s']:.2f} "
+            f"| {r[key]:g} | {r['cpu_s']:.2f}, {r['cpu_max_s']:.2f} "
+            f"| {r['wall_s']:.2f}, {r['wall_max_s']:.2f} "
             f"| {r['scored']:.0f} "
             f"| {r['candidates_per_s']:.1f} | {r['share_model']:.0%} | {r['share_ik']:.0%} "
             f"| {r['share_ruckig']:.0%} | {other:.0%} |"

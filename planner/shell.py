@@ -511,8 +511,8 @@ def _layout(scene: Scene, pos: np.ndarray, goal: Goal | None, mode: PlanMode) ->
             for i in g.indices:
                 targets[i] = centre
         moving = [i for i in rel if i not in goal.still]
-        if moving and mode is not PlanMode.EXPLORE:
-            focus = np.full(N, 0.15)
+        if moving:  # push the goal's objects mostly (exploring: their joints matter)
+            focus = np.full(N, 0.3 if mode is PlanMode.EXPLORE else 0.15)
             focus[moving] = 1.0
         for i in goal.still:
             focus[i] = 0.05
