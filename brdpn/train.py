@@ -100,6 +100,9 @@ class TrainConfig:
         window, loss_from: belief windows of ``window`` steps, loss on steps >= loss_from.
         start0_prob: probability that a belief window starts at frame 0.
         class_weighting: weight the belief loss by inverse class frequency (sqrt).
+        init: start from existing weights: "" (random), a training checkpoint stem of the
+            same net kind, or "release:DIR" (the released Keras weights in DIR, with the
+            release architecture and scaler; ``arch`` must be "release").
     """
 
     net: str = "physics"
@@ -131,6 +134,7 @@ class TrainConfig:
     loss_from: int = 10
     start0_prob: float = 0.25
     class_weighting: bool = True
+    init: str = ""
 
     def __post_init__(self) -> None:
         if self.net not in NETS:
@@ -140,6 +144,11 @@ class TrainConfig:
         n_model_classes(self.joints)
         if self.noise not in NOISE_MODES:
             raise ValueError(f"TrainConfig.noise must be one of {NOISE_MODES}, got {self.noise!r}")
+        if self.noise == "release" and self.noise_corrected:
+            raise ValueError(
+                "TrainConfig.noise_corrected: the release's noise (1.5 cm position jumps) is "
+                "meant for uncorrected targets; set noise_corrected=false with noise=release"
+            )
         if self.loss not in ("mse", "l1"):
             raise ValueError(f"TrainConfig.loss must be 'mse' or 'l1', got {self.loss!r}")
         for name in ("batch_size", "rollout_steps", "eval_every", "window", "val_horizon"):
@@ -147,6 +156,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 1")
         if not 0 <= self.loss_from < self.window:
             raise ValueError("TrainConfig.loss_from must be in [0, window)")
+        if self.init.startswith("release:") and self.arch != "release":
+            raise ValueError("TrainConfig.init: release weights need arch='release'")
         if self.budget_min <= 0:
             raise ValueError("TrainConfig.budget_min must be positive")
 
@@ -458,6 +469,22 @@ def load_trained_net(stem: str | os.PathLike) -> tuple[PhysicsNet | BeliefNet, d
     return net, meta
 
 
+def initial_net(tc: TrainConfig) -> PhysicsNet | BeliefNet:
+    """The net a run with ``tc.init`` starts from (see ``TrainConfig.init``)."""
+    if tc.init.startswith("release:"):
+        from brdpn.keras_import import import_belief, import_physics, read_scaler
+
+        root = Path(tc.init.split(":", 1)[1])
+        scaler = read_scaler(root / "scalers.json", tc.joints)
+        if tc.net == "physics":
+            return import_physics(root / f"PN_{tc.joints}.hdf5", scaler, tc.joints)
+        return import_belief(root / f"TPN_{tc.joints}.hdf5", scaler, tc.joints)
+    net, meta = load_trained_net(tc.init)
+    if meta["kind"] != tc.net:
+        raise ValueError(f"init: {tc.init} is a {meta['kind']} checkpoint, not {tc.net}")
+    return net
+
+
 def train(
     tc: TrainConfig,
     train_set: TrajectorySet,
@@ -492,6 +519,11 @@ def train(
         best_score, best_metrics = float(meta["best_score"]), dict(meta["best_metrics"])
         sched_state = meta["scheduler"]
         log.info("resumed %s at step %d (best %.4f)", last_stem, step, best_score)
+    elif tc.init:
+        net = initial_net(tc)
+        opt = torch.optim.AdamW(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        sched_state = None
+        log.info("initialised from %s", tc.init)
     else:
         scaler = fit_scaler(train_set) if tc.data_scaler else None
         net = build_net(net_config(tc, scaler))

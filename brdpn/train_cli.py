@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from brdpn.api import BRDPN
@@ -91,12 +92,20 @@ def _train(args: argparse.Namespace) -> int:
         )
         recipe: dict[str, Any] = {"toy": args.toy}
     else:
-        if not args.data or not args.val:
-            print("brdpn-train: --data and --val are required (or --toy N)", file=sys.stderr)
+        if not args.data or not (args.val or args.val_split > 0):
+            print("brdpn-train: --data and --val (or --val-split) are required", file=sys.stderr)
             return 2
         train_set = _load_sets(args.data, args.allow_partial)
-        val_set = _load_sets([args.val], args.allow_partial)
         recipe = {"train": args.data, "val": args.val, "allow_partial": args.allow_partial}
+        if args.val:
+            val_set = _load_sets([args.val], args.allow_partial)
+        else:  # hold out the last scenes of the training set (trajectories are scene-major)
+            n_val = max(1, round(len(train_set) * args.val_split))
+            n_val = max(4, n_val - n_val % 4)
+            idx = np.arange(len(train_set))
+            val_set, train_set = train_set.subset(idx[-n_val:]), train_set.subset(idx[:-n_val])
+            recipe["val"] = f"last {n_val} trajectories of the training set (held out)"
+        recipe["n_train_trajectories"] = len(train_set)
     result = train(tc, train_set, val_set, args.out, resume=args.resume, data_recipe=recipe)
     print(json.dumps(result, indent=1))
     return 0
@@ -126,6 +135,37 @@ def _package(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    from brdpn.train import evaluate_belief, evaluate_physics
+
+    val = _load_sets([args.val], args.allow_partial)
+    out: dict[str, Any] = {"val": args.val, "n_val": len(val)}
+    for stem in args.checkpoint:
+        if stem.startswith("release:"):
+            from brdpn.keras_import import import_release
+
+            root = Path(stem.split(":", 1)[1])
+            j = args.joints
+            m = import_release(root / f"PN_{j}.hdf5", root / f"TPN_{j}.hdf5", root / "scalers.json")
+            nets: list[Any] = [m.physics, m.belief_net]
+        elif Path(stem).with_suffix(".json").is_file() and "physics_config" in json.loads(
+            Path(stem).with_suffix(".json").read_text()
+        ):
+            m = BRDPN.load(stem)
+            nets = [m.physics, m.belief_net]
+        else:
+            nets = [load_trained_net(stem)[0]]
+        res: dict[str, Any] = {}
+        for net in nets:
+            if isinstance(net, PhysicsNet):
+                res["physics"] = evaluate_physics(net, val, args.horizon, args.max_traj)
+            else:
+                res["belief"] = evaluate_belief(net, val, args.max_traj)
+        out[stem] = res
+    print(json.dumps(out, indent=1))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="brdpn-train", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -135,6 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--joints", choices=("fixed", "mixed"), default="mixed")
         s.add_argument("--data", nargs="+", help="training set path(s)")
         s.add_argument("--val", help="validation set path")
+        s.add_argument(
+            "--val-split", type=float, default=0.0,
+            help="without --val: hold out this fraction of the training scenes (the last ones)",
+        )  # fmt: skip
         s.add_argument("--toy", type=int, default=0, help="train on N toy trajectories instead")
         s.add_argument("--out", required=True, help="run directory (checkpoints, metrics)")
         s.add_argument("--budget-min", type=float, default=10.0)
@@ -146,6 +190,14 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--threads", type=int, default=1, help="torch threads")
         s.add_argument("--set", nargs="*", default=[], help="TrainConfig fields key=value")
         s.add_argument("--override", nargs="*", default=[], help="net config fields key=value")
+    s = sub.add_parser("evaluate", help="validation figures of checkpoints or models")
+    s.add_argument("checkpoint", nargs="+", help="stems, model stems, or release:DIR")
+    s.add_argument("--val", required=True)
+    s.add_argument("--joints", choices=("fixed", "mixed"), default="mixed", help="for release:")
+    s.add_argument("--horizon", type=int, default=100)
+    s.add_argument("--max-traj", type=int, default=10_000)
+    s.add_argument("--allow-partial", action="store_true")
+    s.add_argument("--threads", type=int, default=1)
     s = sub.add_parser("package", help="combine a physics and a belief checkpoint into a model")
     s.add_argument("--physics", required=True)
     s.add_argument("--belief", required=True)
@@ -161,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "package":
         return _package(args)
     torch.set_num_threads(args.threads)
+    if args.command == "evaluate":
+        return _evaluate(args)
     return _train(args)
 
 
