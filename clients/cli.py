@@ -1,0 +1,180 @@
+"""``brdpn-client``: the belief service from the shell; prints JSON, plots predictions.
+
+    brdpn-client info
+    brdpn-client health                       # exit 3 when no instance answers
+    brdpn-client instances
+    brdpn-client create --scene scene.json    # {"object_ids", "diameters", "positions", ...}
+    brdpn-client observe SID --frames frames.json   # {"t", "positions", "pusher"}
+    brdpn-client belief SID
+    brdpn-client predict SID --straight 0,0,0.3,0,0.15 [--straight ...] [--path path.json]
+                         [--n-hypotheses 8] [--seed 0] [--plot out/pred.png]
+    brdpn-client list
+    brdpn-client close SID
+
+Scene, frames and path files are JSON with the fields of docs/PROTOCOL.md (units SI,
+table frame); ``-`` reads standard input. Errors print ``{"error": {code, message,
+field}}`` and exit 2 (3 for no answer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.client import BrdpnClient, ServiceError
+from service import wire
+
+
+def _jsonable(x: Any) -> Any:
+    if is_dataclass(x) and not isinstance(x, type):
+        return {k: _jsonable(v) for k, v in asdict(x).items()}
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _read_json(path: str) -> Any:
+    text = sys.stdin.read() if path == "-" else Path(path).read_text()
+    return json.loads(text)
+
+
+def _scene(obj: dict[str, Any]) -> wire.Scene:
+    priors = tuple(
+        wire.Prior(p["a"], p["b"], p.get("known"), tuple(p.get("forbidden", ())))
+        for p in obj.get("priors", ())
+    )
+    return wire.Scene(
+        tuple(obj["object_ids"]),
+        np.asarray(obj["diameters"], float),
+        np.asarray(obj["positions"], float),
+        float(obj.get("pusher_diameter", 0.10)),
+        priors,
+    )
+
+
+def _straight(spec: str) -> wire.StraightPush:
+    try:
+        x0, y0, x1, y1, v = (float(s) for s in spec.split(","))
+    except ValueError:
+        raise SystemExit(f"--straight: expected x0,y0,x1,y1,speed, got {spec!r}") from None
+    return wire.StraightPush((x0, y0), (x1, y1), v)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="brdpn-client", description="BRDPN belief service client")
+    p.add_argument("--connect", action="append", help="endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file of this client")
+    p.add_argument("--prefix", default=wire.PROTOCOL)
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds per query")
+    p.add_argument("--instance", help="address one instance (info, health, create)")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("info")
+    sub.add_parser("health")
+    sub.add_parser("instances")
+    sub.add_parser("list")
+    c = sub.add_parser("create")
+    c.add_argument("--scene", required=True, help="scene JSON file or -")
+    for name in ("observe", "belief", "predict", "close"):
+        s = sub.add_parser(name)
+        s.add_argument("session_id")
+        if name == "observe":
+            s.add_argument("--frames", required=True, help="frames JSON file or -")
+        if name == "predict":
+            s.add_argument("--straight", action="append", default=[], help="x0,y0,x1,y1,speed")
+            s.add_argument(
+                "--path", action="append", default=[], help='JSON {"t": [...], "xy": [...]}'
+            )
+            s.add_argument("--n-hypotheses", type=int, default=8)
+            s.add_argument("--seed", type=int, default=0)
+            s.add_argument("--plot", help="save a PNG of the prediction here")
+            s.add_argument(
+                "--summary", action="store_true", help="print final positions only, not every frame"
+            )
+    return p
+
+
+def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
+    """Execute one parsed command; returns what to print."""
+    if args.cmd == "info":
+        return c.info(args.instance)
+    if args.cmd == "health":
+        return c.health(args.instance)
+    if args.cmd == "instances":
+        return {"instances": c.instances()}
+    if args.cmd == "list":
+        return {"sessions": c.list_sessions()}
+    if args.cmd == "create":
+        return c.create(_scene(_read_json(args.scene)), args.instance)
+    if args.cmd == "observe":
+        f = _read_json(args.frames)
+        return c.observe(
+            args.session_id,
+            wire.Frames(
+                np.asarray(f["t"], float),
+                np.asarray(f["positions"], float),
+                np.asarray(f["pusher"], float),
+            ),
+        )
+    if args.cmd == "belief":
+        return c.belief(args.session_id)
+    if args.cmd == "close":
+        return c.close_session(args.session_id)
+    cands: list[wire.Candidate] = [_straight(s) for s in args.straight]
+    for path in args.path:
+        d = _read_json(path)
+        cands.append(wire.TimedPath(np.asarray(d["t"], float), np.asarray(d["xy"], float)))
+    if not cands:
+        raise SystemExit("predict: give at least one --straight or --path")
+    reply = c.predict(args.session_id, cands, args.n_hypotheses, args.seed)
+    if args.plot:
+        from clients.plotting import plot_prediction
+
+        plot_prediction(reply, args.plot, title=args.session_id[:8])
+    if args.summary:
+        return {
+            "session_id": reply.session_id,
+            "object_ids": reply.object_ids,
+            "final_mean": [cp.mean[-1] for cp in reply.candidates],
+            "final_std": [cp.std[-1] for cp in reply.candidates],
+            "plot": args.plot,
+        }
+    return reply
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``brdpn-client``."""
+    args = _parser().parse_args(argv)
+    try:
+        with BrdpnClient(
+            connect=args.connect,
+            zenoh_config=args.zenoh_config,
+            prefix=args.prefix,
+            timeout=args.timeout,
+        ) as c:
+            out = run(args, c)
+    except ServiceError as e:
+        print(json.dumps({"error": {"code": e.code, "message": e.message, "field": e.field}}))
+        return 3 if e.code in ("unavailable", "timeout") else 2
+    except Exception as e:  # zenoh.open failures (bad config, refused credentials)
+        print(json.dumps({"error": {"code": "unavailable", "message": str(e), "field": ""}}))
+        return 3
+    print(json.dumps(_jsonable(out), indent=1))
+    if args.cmd == "health" and getattr(out, "status", "") not in ("ok", "degraded"):
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

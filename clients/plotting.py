@@ -1,0 +1,67 @@
+"""Plots of service replies (matplotlib, Agg backend: files only, no display).
+
+Shapes: N objects, T frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from service import wire
+
+
+def _draw_prediction(
+    ax: plt.Axes,
+    c: wire.CandidatePrediction,
+    object_ids: Sequence[str],
+    diameters: np.ndarray | None,
+    actual: np.ndarray | None = None,
+) -> None:
+    """One candidate: pusher path, mean object tracks with a 2-sigma spread, actual tracks."""
+    ax.plot(c.pusher[:, 0], c.pusher[:, 1], "k--", lw=1, label="pusher")
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, oid in enumerate(object_ids):
+        col = colors[i % len(colors)]
+        m, s = c.mean[:, i], c.std[:, i]
+        ax.plot(m[:, 0], m[:, 1], color=col, lw=1.5, label=f"{oid} predicted")
+        r = 2 * np.hypot(s[:, 0], s[:, 1])
+        ax.scatter(m[::5, 0], m[::5, 1], s=(r[::5] * 400) ** 2 + 1, color=col, alpha=0.15, lw=0)
+        if diameters is not None:
+            ax.add_patch(plt.Circle(tuple(m[-1]), diameters[i] / 2, color=col, fill=False, lw=1))
+        if actual is not None:
+            ax.plot(actual[:, i, 0], actual[:, i, 1], color=col, lw=1, ls=":")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def plot_prediction(
+    reply: wire.PredictReply,
+    path: str | Path,
+    diameters: np.ndarray | None = None,
+    actual: np.ndarray | None = None,
+    title: str = "",
+) -> Path:
+    """Save one panel per candidate (at most 6): predicted tracks and their spread.
+
+    Shapes: diameters (N,); actual (T, N, 2) observed tracks of candidate 0 (dotted).
+    """
+    cands = reply.candidates[:6]
+    fig, axes = plt.subplots(1, len(cands), figsize=(5 * len(cands), 5), squeeze=False)
+    for k, (ax, c) in enumerate(zip(axes[0], cands, strict=True)):
+        _draw_prediction(ax, c, reply.object_ids, diameters, actual if k == 0 else None)
+        ax.set_title(f"{title} candidate {k}".strip())
+    axes[0][0].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

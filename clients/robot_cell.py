@@ -1,0 +1,269 @@
+"""A simulated robot cell that uses the belief service the way a real cell would.
+
+The PyBullet world (sim/) plays the robot and the camera: the UR10 executes straight
+pushes; each push's frames (object and pusher positions, with timestamps) are streamed
+to the service by ``put`` on the session's frames key, as a perception node would. Before
+the frames of a push are sent, the cell asks the service to predict that push (the
+realised pusher track, under the belief held before it) and compares the prediction
+with what happened. So the printed table shows, push after push, the belief converging
+on the true joints and the predictions improving.
+
+Timestamps: the cell's clock runs on; the arm's approach between pushes is not filmed,
+so the first frame of a push follows the last frame of the previous one by one frame
+(the pusher jumps once, objects are at rest).
+
+Shapes: N objects, T frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from clients.client import BrdpnClient
+from service import wire
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """Settings of one cell run.
+
+    Attributes:
+        n_objects, variant, seed: the scene (``sim.scenes.sparse_scene``).
+        n_pushes, push_length, speed: the straight pushes (m, m/s), toward random objects.
+        arm: push with the simulated UR10 (else a kinematic pusher, faster).
+        chunk: frames per ``put`` (a camera delivering a few frames at a time).
+        n_hypotheses: joint hypotheses per prediction.
+        plot: where to save the figure (None: no figure).
+    """
+
+    n_objects: int = 5
+    variant: str = "mixed"
+    seed: int = 0
+    n_pushes: int = 5
+    push_length: float = 0.25
+    speed: float = 0.15
+    arm: bool = True
+    chunk: int = 5
+    n_hypotheses: int = 8
+    plot: Path | None = None
+
+
+@dataclass(frozen=True)
+class PushRow:
+    """What one push showed (errors in metres, over the objects that moved > 1 cm)."""
+
+    push: int
+    frames: int
+    moved: int
+    pred_final_err: float
+    pred_mean_err: float
+    static_final_err: float
+    accuracy: float  # fraction of object pairs whose most likely joint is the true one
+    p_true: float  # mean probability of the true joint type over pairs
+    entropy_bits: float  # mean entropy over pairs
+
+
+@dataclass(frozen=True)
+class CellReport:
+    """The whole run: one row per push (row 0 is the belief before any push)."""
+
+    session_id: str
+    model: wire.ModelInfo
+    rows: tuple[PushRow, ...] = field(default_factory=tuple)
+    plot: Path | None = None
+
+
+def _belief_scores(b: wire.BeliefReply, truth: np.ndarray) -> tuple[float, float, float]:
+    n = len(b.object_ids)
+    iu, ju = np.triu_indices(n, 1)
+    if len(iu) == 0:
+        return 1.0, 1.0, 0.0
+    acc = float(np.mean(b.most_likely[iu, ju] == truth[iu, ju]))
+    p_true = float(np.mean(b.probabilities[iu, ju, truth[iu, ju]]))
+    return acc, p_true, float(np.mean(b.entropy_bits[iu, ju]))
+
+
+def _wait_frames(client: BrdpnClient, sid: str, n: int, timeout: float = 60.0) -> wire.BeliefReply:
+    deadline = time.monotonic() + timeout
+    while True:
+        b = client.belief(sid)
+        if b.frames_received >= n:
+            return b
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the service saw {b.frames_received} of {n} streamed frames")
+        time.sleep(0.02)
+
+
+def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
+    """Run the cell against the service reachable through ``client``."""
+    from sim.pushes import straight_push
+    from sim.scenes import Scene, sparse_scene
+    from sim.world import World, WorldConfig
+
+    rng = np.random.default_rng(cfg.seed)
+    scene = sparse_scene(rng, cfg.n_objects, cfg.variant)
+    truth = scene.relation_arrays()[0].astype(int)
+    ids = tuple(f"o{i}" for i in range(scene.n))
+    model = client.info().models[0]
+    rows: list[PushRow] = []
+    last_pred: tuple[wire.PredictReply, np.ndarray] | None = None
+    with World(WorldConfig(arm=cfg.arm, speed=cfg.speed)) as world:
+        world.reset(scene)
+        wscene = wire.Scene(ids, scene.diameters, scene.positions, world.config.pusher_diameter)
+        sid = client.create(wscene).session.session_id
+        b = client.belief(sid)
+        rows.append(
+            PushRow(0, 0, 0, float("nan"), float("nan"), float("nan"), *_belief_scores(b, truth))
+        )
+        t_clock, sent = 0.0, 0
+        for k in range(1, cfg.n_pushes + 1):
+            xyz, _, _ = world.object_states()
+            now = Scene(scene.diameters, xyz[:, :2], scene.joints, scene.physics)
+            path = straight_push(now, rng, cfg.push_length)
+            rec = world.execute_push(path, cfg.speed, approach="lift" if cfg.arm else "teleport")
+            t = t_clock + rec.t
+            # predict this push under the belief held before it (frame 0: pusher at its start)
+            pred = client.predict(sid, [wire.TimedPath(t, rec.hand)], cfg.n_hypotheses, seed=k)
+            mean = pred.candidates[0].mean  # (T-1, N, 2), frames 1..T-1 of rec
+            actual = rec.pos[1 : 1 + len(mean)]
+            disp = np.linalg.norm(rec.pos[-1] - rec.pos[0], axis=-1)
+            moved = disp > 0.01
+            sel = moved if moved.any() else np.ones_like(moved)
+            err_t = np.linalg.norm(mean - actual, axis=-1)[:, sel]  # (T-1, n_moved)
+            static_final = float(np.mean(disp[sel]))
+            last_pred = (pred, rec.pos)
+            for i in range(0, len(t), cfg.chunk):  # the camera streams
+                sl = slice(i, i + cfg.chunk)
+                client.put_frames(sid, wire.Frames(t[sl], rec.pos[sl], rec.hand[sl]))
+            sent += len(t)
+            b = _wait_frames(client, sid, sent)
+            rows.append(
+                PushRow(
+                    k,
+                    len(t),
+                    int(moved.sum()),
+                    float(np.mean(err_t[-1])),
+                    float(np.mean(err_t)),
+                    static_final,
+                    *_belief_scores(b, truth),
+                )
+            )
+            log.debug("push %d: %s", k, rows[-1])
+            t_clock = float(t[-1]) + 0.05
+    plot = _plot(rows, last_pred, scene.diameters, model, cfg.plot) if cfg.plot else None
+    return CellReport(sid, model, tuple(rows), plot)
+
+
+def format_table(report: CellReport) -> str:
+    """The run as a fixed-width text table (errors in cm)."""
+    lines = [
+        f"session {report.session_id}  model {report.model.name} "
+        f"({'trained' if report.model.trained else 'UNTRAINED'}, {report.model.version})",
+        "push  frames  moved  pred_final_cm  pred_mean_cm  static_cm  belief_acc  p_true  "
+        "entropy_bits",
+    ]
+    for r in report.rows:
+
+        def cm(x: float) -> str:
+            return "    -" if np.isnan(x) else f"{100 * x:5.1f}"
+
+        lines.append(
+            f"{r.push:4d}  {r.frames:6d}  {r.moved:5d}  {cm(r.pred_final_err):>13}  "
+            f"{cm(r.pred_mean_err):>12}  {cm(r.static_final_err):>9}  {r.accuracy:10.2f}  "
+            f"{r.p_true:6.2f}  {r.entropy_bits:12.2f}"
+        )
+    return "\n".join(lines)
+
+
+def _plot(
+    rows: list[PushRow],
+    last: tuple[wire.PredictReply, np.ndarray] | None,
+    diameters: np.ndarray,
+    model: wire.ModelInfo,
+    path: Path,
+) -> Path:
+    from clients.plotting import _draw_prediction, plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    k = [r.push for r in rows]
+    axes[0].plot(k, [r.accuracy for r in rows], "o-", label="most likely = true")
+    axes[0].plot(k, [r.p_true for r in rows], "s-", label="p(true joint)")
+    axes[0].plot(k, [r.entropy_bits / 2 for r in rows], "^-", label="entropy / 2 bits")
+    axes[0].set_xlabel("pushes observed")
+    axes[0].set_ylim(0, 1.05)
+    axes[0].legend(fontsize=8)
+    axes[0].set_title("belief over object pairs")
+    kp = [r.push for r in rows[1:]]
+    axes[1].plot(kp, [100 * r.pred_final_err for r in rows[1:]], "o-", label="BRDPN, final")
+    axes[1].plot(kp, [100 * r.pred_mean_err for r in rows[1:]], "s-", label="BRDPN, mean over push")
+    axes[1].plot(kp, [100 * r.static_final_err for r in rows[1:]], "x--", label="objects stay put")
+    axes[1].set_xlabel("push (predicted before its frames were sent)")
+    axes[1].set_ylabel("error of moved objects [cm]")
+    axes[1].legend(fontsize=8)
+    axes[1].set_title("prediction error")
+    if last is not None:
+        pred, actual = last
+        _draw_prediction(axes[2], pred.candidates[0], pred.object_ids, diameters, actual[1:])
+        axes[2].set_title("last push: predicted (solid) vs actual (dotted)")
+    fig.suptitle(
+        f"simulated robot cell, model {model.name}{'' if model.trained else ' (UNTRAINED)'}"
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="brdpn-cell", description="simulated robot cell client")
+    p.add_argument(
+        "--connect", action="append", help="service endpoint (default tcp/127.0.0.1:7447)"
+    )
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config of this client")
+    p.add_argument("--prefix", default=wire.PROTOCOL)
+    p.add_argument("--objects", type=int, default=CellConfig.n_objects)
+    p.add_argument("--variant", default=CellConfig.variant, choices=("fixed", "mixed"))
+    p.add_argument("--pushes", type=int, default=CellConfig.n_pushes)
+    p.add_argument("--length", type=float, default=CellConfig.push_length)
+    p.add_argument("--speed", type=float, default=CellConfig.speed)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-arm", action="store_true", help="kinematic pusher instead of the UR10")
+    p.add_argument("--plot", default="out/robot_cell.png")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``brdpn-cell``: run against a running service, print the table."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    cfg = CellConfig(
+        n_objects=args.objects,
+        variant=args.variant,
+        seed=args.seed,
+        n_pushes=args.pushes,
+        push_length=args.length,
+        speed=args.speed,
+        arm=not args.no_arm,
+        plot=Path(args.plot) if args.plot else None,
+    )
+    with BrdpnClient(connect=args.connect, zenoh_config=args.zenoh_config, prefix=args.prefix) as c:
+        c.wait_ready()
+        report = run_cell(c, cfg)
+    print(format_table(report))
+    if report.plot:
+        print(f"plot saved to {report.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
