@@ -167,10 +167,16 @@ def main(threads: int, repeats: int, out: Path, model_name: str | None) -> None:
     }
     print()
     print(table("Default request (N = 9, auto, 2 s budget, 8 hypotheses)", "budget_s", [default]))
+    toy = []
+    for K in (96, 384):
+        res = [run_toy(N=9, K=K, seed=s) for s in range(repeats)]
+        toy.append({"K": K, **summarise(res)})
+    report["toy"] = toy
+    print()
+    print(table("The planner without the model: toy dynamics (N = 9, 8 hypotheses)", "K", toy))
     report["load_after"] = os.getloadavg()[0]
-    print(
-        f"\nload average (1 min) before {report['load_before']:.1f}, after {os.getloadavg()[0]:.1f}"
-    )
+    before, after = report["load_before"], report["load_after"]
+    print(f"\nload average (1 min) before {before:.1f}, after {after:.1f}")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
     log.info("wrote %s", out)

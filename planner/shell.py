@@ -111,7 +111,7 @@ def model_dynamics(
         rel = one_hot(hypotheses, model.n_classes)  # (H, N, N, C)
         out = np.empty((H, K, T1, N, 2))
         out[:, :, 0] = pos0[:, None]
-        shared = np.allclose(pos0, pos0[:1]) and np.allclose(vel0, vel0[:1])
+        shared = bool((pos0 == pos0[:1]).all() and (vel0 == vel0[:1]).all())
         if shared:
             hp = np.broadcast_to(hand[None], (H, K, T1, 2)).reshape(H * K, T1, 2)
             rr = np.repeat(rel, K, axis=0)  # (H*K, N, N, C), hypothesis-major
