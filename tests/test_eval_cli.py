@@ -1,0 +1,150 @@
+"""``brdpn-eval`` end to end on tiny data sets made here with the real simulator, with
+untrained models (and the released weights when they are present)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from brdpn import eval_cli
+from sim.generate import GenConfig, generate
+
+RELEASE = Path("/work/shared/reference/brdpn-original")
+
+
+@pytest.fixture(scope="module")
+def test_sets(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("test_sets")
+    cfgs = {
+        "sparse-fixed-4": GenConfig("sparse", "fixed", objects=4, scenes=1, seed=1,
+                                    trajectories=2, frames=40),
+        "dense-mixed-2x3": GenConfig("dense", "mixed", grid="2x3", scenes=1, seed=1,
+                                     trajectories=1, frames=20),
+        "shifted-fixed": GenConfig("shifted", "fixed", scenes=1, seed=1),
+    }  # fmt: skip
+    for name, cfg in cfgs.items():
+        generate(cfg, root / name, workers=1)
+    (root / "not-a-set").mkdir()  # ignored by name
+    return root
+
+
+def _run(test_sets: Path, out: Path, *extra: str) -> int:
+    return eval_cli.main([
+        "--models", "untrained-fixed,untrained-mixed", "--data", str(test_sets),
+        "--out", str(out / "RESULTS.md"), "--figures", str(out / "figures"), "--seed", "0",
+        "--quick", "--gifs", "1", "--json", str(out / "summary.json"), *extra,
+    ])  # fmt: skip
+
+
+def _table_rows(md: str, header_start: str) -> list[list[str]]:
+    lines = md.splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith(header_start))
+    rows = []
+    for line in lines[k + 2 :]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip("|").split("|")])
+    return rows
+
+
+def test_report_structure_and_finite_numbers(test_sets: Path, tmp_path: Path) -> None:
+    assert _run(test_sets, tmp_path) == 0
+    md = (tmp_path / "RESULTS.md").read_text()
+    sections = (
+        "## Targets",
+        "## Physics predictor with true joints",
+        "## Belief accuracy",
+        "## Relation choices at query frames, sparse",
+        "## Relation choices at query frames, dense",
+        "## Sim-to-real stand-in",
+        "## Predicted against true trajectories",
+    )
+    for section in sections:
+        assert section in md, section
+    assert "brdpn-eval --models untrained-fixed,untrained-mixed" in md
+    # physics table: one row per (matching model, set), finite errors, RMSE >= mean
+    rows = _table_rows(md, "| set | model | mean [cm]")
+    assert {(r[0], r[1]) for r in rows} == {
+        ("sparse-fixed-4", "untrained-fixed"),
+        ("dense-mixed-2x3", "untrained-mixed"),
+        ("shifted-fixed", "untrained-fixed"),
+    }
+    for r in rows:
+        mean, rmse = float(r[2]), float(r[3])
+        assert math.isfinite(mean) and mean > 0 and rmse >= mean
+    assert rows[[r[0] for r in rows].index("dense-mixed-2x3")][6] == "3.8"  # paper column
+    # belief table: accuracies in [0, 1]
+    for r in _table_rows(md, "| set | model | at first contact"):
+        assert 0.0 <= float(r[4]) <= 1.0 and 0.0 <= float(r[5]) <= 1.0
+    # every figure the report links exists, and they stay small
+    for link in re.findall(r"\(figures/([^)]+)\)", md):
+        assert (tmp_path / "figures" / link).is_file(), link
+    figs = list((tmp_path / "figures").iterdir())
+    assert any(f.suffix == ".gif" for f in figs) and any(f.suffix == ".png" for f in figs)
+    assert sum(f.stat().st_size for f in figs) < 600_000
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary) == {"untrained-fixed/sparse-fixed-4", "untrained-mixed/dense-mixed-2x3",
+                            "untrained-fixed/shifted-fixed"}  # fmt: skip
+    for v in summary.values():
+        assert all(np.isfinite(x) for x in v["queries"].values()) and v["queries"]
+        assert np.isfinite(v["physics_gt_mean_cm"]) and 0 <= v["belief_final"] <= 1
+
+
+def test_seeded_runs_agree_and_parallel_equals_serial(test_sets: Path, tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _run(test_sets, a, "--sets", "sparse-fixed-4,shifted-fixed", "--gifs", "0") == 0
+    assert _run(test_sets, b, "--sets", "sparse-fixed-4,shifted-fixed", "--gifs", "0",
+                "--workers", "2") == 0  # fmt: skip
+    sa = json.loads((a / "summary.json").read_text())
+    sb = json.loads((b / "summary.json").read_text())
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert sa[k]["physics_gt_mean_cm"] == pytest.approx(sb[k]["physics_gt_mean_cm"])
+        assert sa[k]["queries"] == pytest.approx(sb[k]["queries"])
+
+
+@pytest.mark.skipif(not (RELEASE / "PN_fixed.hdf5").exists(), reason="released weights absent")
+def test_released_weights_beat_an_untrained_net(test_sets: Path, tmp_path: Path) -> None:
+    rc = eval_cli.main([
+        "--models", "release-fixed,untrained-fixed", "--release-dir", str(RELEASE),
+        "--data", str(test_sets), "--sets", "sparse-fixed-4", "--out", str(tmp_path / "R.md"),
+        "--figures", str(tmp_path / "f"), "--quick", "--gifs", "0",
+        "--json", str(tmp_path / "s.json"),
+    ])  # fmt: skip
+    assert rc == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    rel, unt = s["release-fixed/sparse-fixed-4"], s["untrained-fixed/sparse-fixed-4"]
+    assert rel["physics_gt_mean_cm"] < unt["physics_gt_mean_cm"]
+
+
+def test_bad_input_is_refused_and_nothing_is_written(test_sets: Path, tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    assert _run(test_sets, out, "--sets", "sparse-fixed-99") == 2
+    assert not (out / "RESULTS.md").exists()
+    assert _run(tmp_path / "nowhere", out) == 2
+    rc = eval_cli.main(["--models", "release-fixed", "--data", str(test_sets),
+                        "--out", str(out / "RESULTS.md")])  # fmt: skip
+    assert rc == 2  # a release model without --release-dir
+    rc = eval_cli.main(["--models", "no/such/model", "--data", str(test_sets),
+                        "--out", str(out / "RESULTS.md")])  # fmt: skip
+    assert rc == 2
+    assert not out.exists() or not (out / "RESULTS.md").exists()
+
+
+def test_set_names_and_subsampling() -> None:
+    assert eval_cli.parse_set_name("sparse-mixed-12") == ("sparse", "mixed", "12")
+    assert eval_cli.parse_set_name("dense-fixed-2x4") == ("dense", "fixed", "2x4")
+    assert eval_cli.parse_set_name("shifted-fixed") == ("shifted", "fixed", "")
+    assert eval_cli.parse_set_name("train") is None
+    a = eval_cli.subsample(100, 8, 0, "sparse-fixed-9")
+    assert len(a) == 8 and np.all(np.diff(a) > 0)
+    np.testing.assert_array_equal(a, eval_cli.subsample(100, 8, 0, "sparse-fixed-9"))
+    assert not np.array_equal(a, eval_cli.subsample(100, 8, 1, "sparse-fixed-9"))
+    np.testing.assert_array_equal(eval_cli.subsample(5, 8, 0, "x"), np.arange(5))
