@@ -77,4 +77,5 @@ class PlannerConfig:
     score: ScoreConfig = field(default_factory=ScoreConfig)
     traj_dt: float = 0.008  # fixed step of the returned joint trajectory (UR CB3: 125 Hz)
     max_verify: int = 24  # candidates tried through IK + Ruckig, best first
+    budget_margin: float = 0.1  # share of the time budget the search leaves unplanned
     rollout_chunk: int = 1024  # rollouts per model call

@@ -616,7 +616,8 @@ def plan_scene(
         if budget is None:
             stage_deadline = np.inf
         else:
-            left = clock.deadline - now - reserve * (req.n_pushes - p)
+            margin = cfg.budget_margin * budget  # for the estimates' error (shared CPUs)
+            left = clock.deadline - margin - now - reserve * (req.n_pushes - p)
             stage_deadline = now + max(left, 0.0) * shares[p] / shares[p:].sum()
         sample_budget = None
         if req.sample_budget is not None:

@@ -239,3 +239,8 @@ def test_rescored_prediction_is_the_rollout_of_the_chosen_push_alone() -> None:
     )
     w = res.hypothesis_weights[:, None, None, None]
     np.testing.assert_allclose(res.pred_mean, (w * alone[:, 0]).sum(0), atol=1e-12)
+
+
+def test_mode_may_be_given_as_its_wire_string() -> None:
+    res = plan_scene(DYN, _scene(), _req(mode="task", sample_budget=24))
+    assert res.ok and res.mode is PlanMode.TASK
