@@ -13,7 +13,8 @@
 
 Scene, frames and path files are JSON with the fields of docs/PROTOCOL.md (units SI,
 table frame); ``-`` reads standard input. Errors print ``{"error": {code, message,
-field}}`` and exit 2 (3 for no answer).
+field}}`` and exit 2 (3 for no answer). Write ``--straight=-0.2,0,...`` (with ``=``)
+when the first number is negative.
 """
 
 from __future__ import annotations

@@ -1,0 +1,110 @@
+"""``brdpn-client`` against a real service on loopback: JSON out, exit codes, PNG plot."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.cli import main
+from service.local import endpoint, free_port
+from service.model import load_backend
+from service.server import Service
+from service.settings import ServiceConfig
+
+
+@pytest.fixture(scope="module")
+def port(tmp_path_factory: pytest.TempPathFactory):
+    p = free_port()
+    cfg = ServiceConfig(
+        state_dir=tmp_path_factory.mktemp("state"), model="untrained", listen=(endpoint(p),)
+    )
+    with Service(cfg, load_backend("untrained")):
+        yield p
+
+
+def cli(port: int, *args: str, capsys: pytest.CaptureFixture) -> tuple[int, dict]:
+    rc = main(["--connect", endpoint(port), "--timeout", "30", *args])
+    return rc, json.loads(capsys.readouterr().out)
+
+
+def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    scene = {
+        "object_ids": ["box", "can"],
+        "diameters": [0.1, 0.08],
+        "positions": [[0.0, 0.0], [0.2, 0.1]],
+        "pusher_diameter": 0.1,
+        "priors": [{"a": "box", "b": "can", "forbidden": ["revolute"]}],
+    }
+    (tmp_path / "scene.json").write_text(json.dumps(scene))
+    rc, out = cli(port, "health", capsys=capsys)
+    assert rc == 0 and out["status"] == "degraded"
+    rc, out = cli(port, "info", capsys=capsys)
+    assert rc == 0 and out["limits"]["max_objects"] == 32
+    rc, out = cli(port, "create", "--scene", str(tmp_path / "scene.json"), capsys=capsys)
+    sid = out["session"]["session_id"]
+    t = np.arange(8) * 0.05
+    frames = {
+        "t": t.tolist(),
+        "positions": [scene["positions"]] * 8,
+        "pusher": np.stack([-0.2 + t * 0.1, 0 * t], 1).tolist(),
+    }
+    (tmp_path / "frames.json").write_text(json.dumps(frames))
+    rc, out = cli(port, "observe", sid, "--frames", str(tmp_path / "frames.json"), capsys=capsys)
+    assert rc == 0 and out["n_frames"] == 8 and out["pairs"][0]["probabilities"][3] == 0.0
+    rc, out = cli(port, "belief", sid, capsys=capsys)
+    assert len(out["probabilities"]) == 2 and out["pairs"][0]["a"] == "box"
+    png = tmp_path / "pred.png"
+    rc, out = cli(
+        port,
+        "predict",
+        sid,
+        "--straight=-0.2,0,0.1,0,0.1",
+        "--straight=-0.2,0,-0.1,0.05,0.2",
+        "--plot",
+        str(png),
+        "--summary",
+        capsys=capsys,
+    )
+    assert rc == 0 and len(out["final_mean"]) == 2 and np.shape(out["final_mean"][0]) == (2, 2)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rc, out = cli(port, "list", capsys=capsys)
+    assert [s["session_id"] for s in out["sessions"]] == [sid]
+    rc, out = cli(port, "close", sid, capsys=capsys)
+    assert out["closed"] is True
+    rc, out = cli(port, "belief", sid, capsys=capsys)
+    assert rc == 2 and out["error"]["code"] == "not_found"
+
+
+def test_cli_reports_service_errors(
+    port: int, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    (tmp_path / "bad.json").write_text(
+        json.dumps({"object_ids": ["a"], "diameters": [5.0], "positions": [[0, 0]]})
+    )
+    rc, out = cli(port, "create", "--scene", str(tmp_path / "bad.json"), capsys=capsys)
+    assert rc == 2 and out["error"] == {
+        "code": "out_of_range",
+        "field": "scene.diameters[0]",
+        "message": out["error"]["message"],
+    }
+
+
+def test_cli_health_exit_code_when_nothing_answers(capsys: pytest.CaptureFixture) -> None:
+    rc = main(["--connect", endpoint(free_port()), "--timeout", "1", "health"])
+    assert rc == 3 and json.loads(capsys.readouterr().out)["error"]["code"] == "unavailable"
+
+
+def test_console_script_module_runs() -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "clients.cli", "--help"],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=60,
+    )
+    assert res.returncode == 0 and "predict" in res.stdout

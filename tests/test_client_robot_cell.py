@@ -1,0 +1,39 @@
+"""The simulated robot cell against a real service: frames streamed by put, table, plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from clients.client import BrdpnClient
+from clients.robot_cell import CellConfig, format_table, run_cell
+from service.local import endpoint, free_port
+from service.model import load_backend
+from service.server import Service
+from service.settings import ServiceConfig
+
+
+def test_cell_streams_every_frame_and_reports_each_push(tmp_path: Path) -> None:
+    port = free_port()
+    cfg = ServiceConfig(state_dir=tmp_path / "state", model="untrained", listen=(endpoint(port),))
+    with (
+        Service(cfg, load_backend("untrained")) as svc,
+        BrdpnClient(connect=[endpoint(port)], timeout=60) as c,
+    ):
+        report = run_cell(
+            c, CellConfig(n_objects=4, n_pushes=2, arm=True, seed=1, plot=tmp_path / "cell.png")
+        )
+        sess = svc.sessions[report.session_id]
+        n_sent = sum(r.frames for r in report.rows)
+        assert sess.snapshot.frames_received == n_sent and sess.put_errors == 0
+        # 20 Hz recordings land one to one on the model's frame grid
+        assert sess.snapshot.n_frames == n_sent
+    assert [r.push for r in report.rows] == [0, 1, 2]
+    for r in report.rows[1:]:
+        assert r.frames > 10 and r.moved >= 1
+        assert np.isfinite([r.pred_final_err, r.pred_mean_err, r.static_final_err]).all()
+        assert 0 <= r.accuracy <= 1 and 0 <= r.p_true <= 1 and 0 <= r.entropy_bits <= 2
+    table = format_table(report)
+    assert "UNTRAINED" in table and len(table.splitlines()) == 2 + 3
+    assert report.plot is not None and report.plot.read_bytes()[:4] == b"\x89PNG"
