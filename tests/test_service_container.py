@@ -1,0 +1,124 @@
+"""What can be checked of the container without a Docker engine: its commands and files."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service.local import endpoint, free_port
+from service.model import load_backend
+from service.server import Service
+from service.settings import ServiceConfig
+from service.zconf import CONFIG_DIR, zenoh_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _dockerfile() -> dict[str, list[str]]:
+    text = (ROOT / "Dockerfile").read_text().replace("\\\n", " ")
+    out: dict[str, list[str]] = {}
+    for line in text.splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            word, _, rest = line.strip().partition(" ")
+            out.setdefault(word, []).append(rest.strip())
+    return out
+
+
+def _env(df: dict[str, list[str]]) -> dict[str, str]:
+    env: dict[str, str] = {}
+    for line in df["ENV"]:
+        for k, v in re.findall(r'(\w+)=("[^"]*"|\S+)', line):
+            env[k] = v.strip('"')
+    return env
+
+
+def test_dockerfile_shape() -> None:
+    df = _dockerfile()
+    assert df["FROM"][0].startswith("python:3.11")
+    assert any("torch==2.13.0" in r and "/whl/cpu" in r for r in df["RUN"])
+    assert df["USER"] == ["brdpn"] and any("useradd" in r for r in df["RUN"])
+    assert json.loads(df["VOLUME"][0]) == [_env(df)["BRDPN_STATE_DIR"]]
+    assert json.loads(df["ENTRYPOINT"][0]) == ["brdpn-service"]
+    assert "health" in df["HEALTHCHECK"][0].split()
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert {"state", "data", "runs", "out", ".git"} <= set(ignored)
+
+
+def test_entrypoint_command_runs_and_reads_the_baked_config(tmp_path: Path) -> None:
+    df = _dockerfile()
+    env = _env(df)
+    # the image copies service/config/docker.json5 to BRDPN_ZENOH_CONFIG
+    assert any("service/config/docker.json5 " + env["BRDPN_ZENOH_CONFIG"] in r for r in df["RUN"])
+    run_env = {
+        **os.environ,
+        **env,
+        "BRDPN_ZENOH_CONFIG": str(CONFIG_DIR / "docker.json5"),
+        "BRDPN_STATE_DIR": str(tmp_path / "state"),
+    }
+    entry = json.loads(df["ENTRYPOINT"][0]) + json.loads(df["CMD"][0])
+    exe = shutil.which(entry[0])
+    cmd = [exe] if exe else [sys.executable, "-m", "service.server"]
+    res = subprocess.run(
+        [*cmd, *entry[1:], "--check"],
+        env=run_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert res.returncode == 0, res.stderr
+    eff = json.loads(res.stdout)
+    assert eff["model"] == "default-mixed" and eff["allow_untrained_fallback"] is False
+    assert eff["zenoh_config"].endswith("docker.json5") and eff["state_dir"] == str(
+        tmp_path / "state"
+    )
+    conf = zenoh_config(CONFIG_DIR / "docker.json5")
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+    bad = subprocess.run(
+        [*cmd, "--check", "--zenoh-config", str(tmp_path / "nope.json5")],
+        env=run_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert bad.returncode == 2 and "zenoh_config" in bad.stderr
+
+
+def test_healthcheck_command_queries_health(tmp_path: Path) -> None:
+    df = _dockerfile()
+    hc = df["HEALTHCHECK"][0]
+    cmd = shlex.split(hc[hc.index("CMD") + 3 :])
+    port = free_port()
+    args = _env(df)["BRDPN_HEALTH_ARGS"].replace("7447", str(port))
+    cmd = [a for c in cmd for a in (shlex.split(args) if c == "$BRDPN_HEALTH_ARGS" else [c])]
+    exe = shutil.which(cmd[0])
+    base = [exe] if exe else [sys.executable, "-m", "clients.cli"]
+    down = subprocess.run(
+        [*base, *cmd[1:]], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert down.returncode != 0  # nothing listens yet: unhealthy
+    cfg = ServiceConfig(state_dir=tmp_path, model="untrained", listen=(endpoint(port),))
+    with Service(cfg, load_backend("untrained")):
+        up = subprocess.run(
+            [*base, *cmd[1:]], capture_output=True, text=True, timeout=60, check=False
+        )
+    assert up.returncode == 0, up.stdout + up.stderr
+    assert json.loads(up.stdout)["status"] in ("ok", "degraded")
+
+
+@pytest.mark.parametrize("name", ["peer-loopback.json5", "client-router.json5"])
+def test_default_configs_stay_on_loopback(name: str) -> None:
+    conf = zenoh_config(CONFIG_DIR / name)
+    eps = [json.loads(conf.get_json(k)) for k in ("listen/endpoints", "connect/endpoints")]
+    flat = [e for v in eps for e in (v if isinstance(v, list) else [])]  # per-mode defaults: dicts
+    assert flat and all("127.0.0.1" in e for e in flat)
