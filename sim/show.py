@@ -45,10 +45,17 @@ def _draw_frame(ax: plt.Axes, traj: Trajectory, k: int, alpha: float = 1.0) -> N
                         alpha=0.9 * alpha, lw=1))  # fmt: skip
 
 
-def _setup(ax: plt.Axes, title: str) -> None:
+def _extent(trajs: Sequence[Trajectory]) -> float:
+    """Half-width of a view that shows every object and the pusher [m]."""
+    reach = [np.abs(t.pos).max() + t.diameters.max() / 2 for t in trajs]
+    reach += [np.abs(t.hand).max() + t.hand_diameter / 2 for t in trajs]
+    return max(0.5, float(max(reach)) + 0.02)
+
+
+def _setup(ax: plt.Axes, title: str, lim: float = 0.5) -> None:
     ax.set_aspect("equal")
-    ax.set_xlim(-0.5, 0.5)
-    ax.set_ylim(-0.5, 0.5)
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
     ax.add_patch(Circle((0, 0), 0.45, fill=False, ls=":", ec="grey", lw=0.8))
     ax.set_title(title, fontsize=9)
     ax.set_xlabel("x [m]")
@@ -60,14 +67,15 @@ def render_scene(trajs: Sequence[Trajectory], out: str | Path) -> Path:
     out = Path(out)
     t0 = trajs[0]
     fig, axes = plt.subplots(1, 2, figsize=(10, 5))
-    _setup(axes[0], f"{t0.family}/{t0.joints} scene {t0.scene_id}: start and hand tracks")
+    lim = _extent(trajs)
+    _setup(axes[0], f"{t0.family}/{t0.joints} scene {t0.scene_id}: start and hand tracks", lim)
     _draw_frame(axes[0], t0, 0)
     for k, tr in enumerate(trajs):
         c = _TRACK_COLORS[k % len(_TRACK_COLORS)]
         axes[0].plot(tr.hand[:, 0], tr.hand[:, 1], color=c, lw=1, label=f"traj {k}")
         axes[0].plot(*tr.hand[0], "o", color=c, ms=4)
     axes[0].legend(fontsize=7, loc="upper right")
-    _setup(axes[1], f"trajectory 0, last frame (T={t0.n_frames})")
+    _setup(axes[1], f"trajectory 0, last frame (T={t0.n_frames})", lim)
     _draw_frame(axes[1], t0, 0, alpha=0.15)
     _draw_frame(axes[1], t0, t0.n_frames - 1)
     for i in range(t0.n_objects):
@@ -84,9 +92,10 @@ def render_gif(traj: Trajectory, out: str | Path, stride: int = 2, fps: int = 10
     out = Path(out)
     frames = []
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    lim = _extent([traj])
     for k in range(0, traj.n_frames, max(1, stride)):
         ax.clear()
-        _setup(ax, f"{traj.family}/{traj.joints} scene {traj.scene_id}  t={k * 0.05:.2f} s")
+        _setup(ax, f"{traj.family}/{traj.joints} scene {traj.scene_id}  t={k * 0.05:.2f} s", lim)
         ax.plot(traj.hand[: k + 1, 0], traj.hand[: k + 1, 1], color="tab:orange", lw=0.8)
         _draw_frame(ax, traj, k)
         fig.canvas.draw()
