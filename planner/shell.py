@@ -352,8 +352,12 @@ def _search_push(
     )
     if n_search == len(stage.weights) or search.best < 0:
         return search
-    top = _ranked(search, cfg.opt.rescore, space)
     H = len(stage.weights)
+    n_top = cfg.opt.rescore
+    if per and np.isfinite(deadline):  # as many as the rest of the budget allows, at least 1
+        each = per[-1] * H / n_search
+        n_top = int(np.clip((deadline - time.perf_counter()) // each, 1, n_top))
+    top = _ranked(search, n_top, space)
     full = _score_fn(dynamics, stage, H, layout, objective, cfg, req.speed, clock, cache)
     vals = full(search.params[top])
     values = {k: v.copy() for k, v in search.values.items()}
