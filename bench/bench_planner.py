@@ -8,6 +8,7 @@ rest, with a target 10 cm out for the object nearest the centre. Three tables:
   objects     latency at K = 24 for N objects
   default     the default request (2 s time budget, 8 hypotheses, auto mode) at N = 9
   toy         the planner's own cost: the same pipeline on planner.toy dynamics
+  closed loop (with --release-dir) plan/push/observe on the simulated UR10, released weights
 
 Each row is the median over ``--repeats`` seeds. Latency is CPU time of the plan call
 (``time.process_time``, all threads): on a machine shared with other jobs it is the
@@ -15,7 +16,7 @@ robust figure, and with one thread and an idle core it equals the wall time. Wal
 (``PlanResult.planning_time_s``) and the shares (of wall time) are reported too. Writes
 JSON to ``bench/out/planner.json`` and prints markdown tables.
 
-    python bench/bench_planner.py --threads 1
+    python bench/bench_planner.py --threads 1 --release-dir /work/shared/reference/brdpn-original
 """
 
 from __future__ import annotations
@@ -90,6 +91,42 @@ def run_toy(N: int, K: int, seed: int) -> tuple[PlanResult, float]:
     return res, time.process_time() - c0
 
 
+def closed_loop_table(release_dir: Path, scenes: int, budget_s: float) -> list[dict[str, float]]:
+    """Closed loop on the simulated UR10 with the released (trained) mixed weights: 5
+    unjointed objects, the one nearest the centre to go 12 cm out, up to 3 pushes."""
+    from brdpn.keras_import import import_release
+    from planner.loop import closed_loop
+    from sim.world import World, WorldConfig
+
+    m = import_release(
+        release_dir / "PN_mixed.hdf5", release_dir / "TPN_mixed.hdf5", release_dir / "scalers.json"
+    )
+    rows = []
+    for seed in range(scenes):
+        sc = sparse_scene(np.random.default_rng(seed), 5, "mixed", n_joints=0)
+        pos = sc.positions
+        c = int(np.argmin(np.linalg.norm(pos, axis=-1)))
+        tgt = pos[c] + 0.12 * pos[c] / max(np.linalg.norm(pos[c]), 1e-6)
+        state = observe_at_rest(m, m.new_belief(sc.diameters, 0.1), pos)
+        goal = Goal(targets=(ObjectTarget(c, tuple(map(float, tgt)), 0.03),))
+        req = PlanRequest(q_start=tuple(REST_Q), goal=goal, mode=PlanMode.TASK,
+                          time_budget_s=budget_s, seed=seed)  # fmt: skip
+        with World(WorldConfig(arm=True)) as world:
+            world.reset(sc)
+            steps, _ = closed_loop(m, world, state, req, max_pushes=3)
+        done = [s for s in steps if s.result.ok]
+        rows.append({
+            "scene": seed,
+            "start_m": float(np.linalg.norm(pos[c] - tgt)),
+            "after_m": [float(np.linalg.norm(s.pos[-1, c] - tgt)) for s in done],
+            "predicted_m": [float(np.linalg.norm(s.result.pred_mean[-1, c] - tgt)) for s in done],
+            "prediction_error_m": [s.prediction_error_m for s in done],
+            "goal_met": bool(done and done[-1].goal_met),
+            "wall_s": [s.result.planning_time_s for s in done],
+        })  # fmt: skip
+    return rows
+
+
 def summarise(results: list[tuple[PlanResult, float]]) -> dict[str, float]:
     """Median CPU time and wall time, candidates scored per CPU second, time shares."""
     lat = np.array([c for _, c in results])
@@ -130,7 +167,9 @@ def table(title: str, key: str, rows: list[dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-def main(threads: int, repeats: int, out: Path, model_name: str | None) -> None:
+def main(
+    threads: int, repeats: int, out: Path, model_name: str | None, release_dir: Path | None
+) -> None:
     torch.set_num_threads(threads)
     model = BRDPN.load(model_name) if model_name else BRDPN.untrained("mixed", seed=0)
     report: dict[str, object] = {
@@ -174,6 +213,18 @@ def main(threads: int, repeats: int, out: Path, model_name: str | None) -> None:
     report["toy"] = toy
     print()
     print(table("The planner without the model: toy dynamics (N = 9, 8 hypotheses)", "K", toy))
+    if release_dir is not None:
+        loop = closed_loop_table(release_dir, 3, 2.0)
+        report["closed_loop_release"] = loop
+        print("\n### Closed loop, released mixed weights, simulated UR10 (2 s budget per plan)\n")
+        print("| scene | start m | after each push m (predicted) | mean pred. error m | met |")
+        print("|---|---|---|---|---|")
+        for r in loop:
+            after = ", ".join(
+                f"{a:.3f} ({p:.3f})" for a, p in zip(r["after_m"], r["predicted_m"], strict=True)
+            )
+            err = np.mean(r["prediction_error_m"]) if r["prediction_error_m"] else float("nan")
+            print(f"| {r['scene']} | {r['start_m']:.3f} | {after} | {err:.3f} | {r['goal_met']} |")
     report["load_after"] = os.getloadavg()[0]
     before, after = report["load_before"], report["load_after"]
     print(f"\nload average (1 min) before {before:.1f}, after {after:.1f}")
@@ -188,6 +239,10 @@ if __name__ == "__main__":
     ap.add_argument("--repeats", type=int, default=3, help="seeds per row")
     ap.add_argument("--out", type=Path, default=Path("bench/out/planner.json"))
     ap.add_argument("--model", default=None, help="checkpoint name/path (default: untrained)")
+    ap.add_argument(
+        "--release-dir", type=Path, default=None,
+        help="folder of the released Keras weights: adds a closed-loop table on the simulator",
+    )  # fmt: skip
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    main(args.threads, args.repeats, args.out, args.model)
+    main(args.threads, args.repeats, args.out, args.model, args.release_dir)
