@@ -78,6 +78,7 @@ class EvalConfig:
         figures: directory for the PNG/GIF figures.
         seed: seeds the subsampling and the untrained models.
         max_trajectories: per set, at most this many trajectories (seeded subsample).
+        family_max: per-family overrides of ``max_trajectories``, e.g. (("dense", 16),).
         sets: only these set names (empty: every set found).
         release_dir: where ``PN_*.hdf5``, ``TPN_*.hdf5`` and ``scalers.json`` live.
         gifs: how many trajectory GIFs to write.
@@ -94,6 +95,7 @@ class EvalConfig:
     figures: Path
     seed: int = 0
     max_trajectories: int = 12
+    family_max: tuple[tuple[str, int], ...] = ()
     sets: tuple[str, ...] = ()
     release_dir: Path | None = None
     gifs: int = 2
@@ -108,6 +110,15 @@ class EvalConfig:
             raise ValueError("models: give at least one model")
         if self.max_trajectories < 1:
             raise ValueError(f"max_trajectories must be >= 1, got {self.max_trajectories}")
+        for fam, k in self.family_max:
+            if fam not in ev.PROTOCOLS or k < 1:
+                raise ValueError(
+                    f"max_trajectories: {fam}={k}: need a family of {tuple(ev.PROTOCOLS)} and >= 1"
+                )
+
+    def limit(self, family: str) -> int:
+        """Trajectories to evaluate per set of this family."""
+        return dict(self.family_max).get(family, self.max_trajectories)
         if self.gifs < 0:
             raise ValueError(f"gifs must be >= 0, got {self.gifs}")
         if self.workers < 1:
@@ -123,6 +134,27 @@ class TestSet:
     family: str
     variant: str
     size: str
+
+
+def parse_limits(text: str) -> tuple[int, tuple[tuple[str, int], ...]]:
+    """ "8" or "8,dense=16,shifted=24" -> (8, (("dense", 16), ("shifted", 24))).
+
+    Raises:
+        ValueError: naming ``max_trajectories`` if the text is malformed.
+    """
+    default, overrides = None, []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        fam, eq, num = part.partition("=")
+        try:
+            if eq:
+                overrides.append((fam.strip(), int(num)))
+            else:
+                default = int(part)
+        except ValueError:
+            raise ValueError(f"max_trajectories: cannot read {part!r}") from None
+    if default is None:
+        raise ValueError(f"max_trajectories: {text!r} gives no default count")
+    return default, tuple(overrides)
 
 
 def parse_set_name(name: str) -> tuple[str, str, str] | None:
@@ -322,10 +354,12 @@ def render_report(run: Run) -> str:
         add(f"| {m} | {run.joints[m]} | {run.versions[m]} |")
     add("")
     add("## Data and protocol\n")
+    limits = ", ".join(f"{f} {c.limit(f)}" for f in ev.PROTOCOLS)
     add(
         f"Test sets under `{c.data}` (our simulator; the paper's data set was never released). "
-        f"Each set is subsampled to at most {c.max_trajectories} trajectories, seeded by "
-        f"(seed, set name); the counts used are below.\n"
+        f"Each set is subsampled to at most this many trajectories ({limits}), seeded by "
+        f"(seed, set name), to keep the run within minutes on 2 CPU cores; the counts used "
+        f"are below.\n"
     )
     add("| set | trajectories in set | evaluated |\n|---|---|---|")
     for s in run.sets:
@@ -522,39 +556,30 @@ def make_figures(run: Run) -> list[Path]:
 
 
 def _gifs(run: Run, plots: Any) -> list[Path]:
-    """GIFs of the first example trajectory of the first few (model, set) results."""
+    """One GIF for each of the first ``gifs`` models: its first example trajectory on its
+    sparse 9-object set (or its first set), at the third query frame."""
     written: list[Path] = []
-    for (m, n), r in run.results.items():
-        if len(written) >= run.config.gifs:
-            break
-        qs = sorted({k[0] for k in r.examples})
-        if not qs:
+    for m, j in list(run.joints.items())[: run.config.gifs]:
+        mine = [(n, r) for (mm, n), r in run.results.items() if mm == m and r.examples]
+        mine.sort(key=lambda nr: nr[0] != f"sparse-{j}-9")
+        if not mine:
             continue
+        n, r = mine[0]
+        qs = sorted({k[0] for k in r.examples})
         q = qs[min(2, len(qs) - 1)]  # a query after some interaction
-        pred = {
-            lab: r.examples[(q, v, 0)]
-            for lab, v in (("BRDPN", "brdpn"), ("PropNet_gt", "propnet_gt"))
-            if (q, v, 0) in r.examples
-        }
+        pred = {lab: r.examples[(q, v, 0)] for lab, v in (("BRDPN", "brdpn"),
+                ("PropNet_gt", "propnet_gt")) if (q, v, 0) in r.examples}  # fmt: skip
         if not pred:
             continue
         d = r.data
         nobj, L = int(d.counts[0]), int(d.lengths[0])
         t0 = L - 1 - next(iter(pred.values())).shape[0]
-        true = d.pos[0, t0:L, :nobj]
         safe = re.sub(r"[^A-Za-z0-9_-]", "_", f"{m}_{n}")
-        written.append(
-            plots.trajectory_gif(
-                true,
-                pred,
-                d.hand[0, t0:L],
-                d.diameters[0, :nobj],
-                float(d.hand_diameter[0]),
-                run.config.figures / f"traj_{safe}.gif",
-                title=f"{m} {n} t0={t0}",
-                joints=d.joint_type[0, :nobj, :nobj],
-            )
-        )
+        written.append(plots.trajectory_gif(
+            d.pos[0, t0:L, :nobj], pred, d.hand[0, t0:L], d.diameters[0, :nobj],
+            float(d.hand_diameter[0]), run.config.figures / f"traj_{safe}.gif",
+            title=f"{m} {n} t0={t0}", joints=d.joint_type[0, :nobj, :nobj],
+        ))  # fmt: skip
     return written
 
 
@@ -570,6 +595,11 @@ def _job_cost(spec: str, s: TestSet) -> float:
     return fam * size * (2.5 if spec.startswith("release") else 1.0)
 
 
+def _init_worker(threads: int, level: int) -> None:
+    torch.set_num_threads(threads)
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s[%(process)d] %(message)s")
+
+
 def _run_job(config: EvalConfig, spec: str, s: TestSet) -> tuple[str, str, int, ev.SetResult]:
     """Evaluate one model on one set (in this process or a worker)."""
     if ("model", spec) not in _CACHE:
@@ -577,7 +607,7 @@ def _run_job(config: EvalConfig, spec: str, s: TestSet) -> tuple[str, str, int, 
     if ("data", s.name) not in _CACHE:
         _CACHE[("data", s.name)] = load_set(s, config.allow_partial)
     model, data = _CACHE[("model", spec)], _CACHE[("data", s.name)]
-    idx = subsample(len(data), config.max_trajectories, config.seed, s.name)
+    idx = subsample(len(data), config.limit(s.family), config.seed, s.name)
     t0 = time.time()
     result = ev.evaluate_set(model, data, protocol_for(s, config.quick), idx)
     log.info("%s on %s: %d trajectories in %.1f s", spec, s.name, len(idx), time.time() - t0)
@@ -603,9 +633,10 @@ def run_eval(config: EvalConfig) -> Run:
         done = [_run_job(config, spec, s) for spec, s in jobs]
     else:
         ctx = mp.get_context("spawn")
+        level = logging.getLogger().getEffectiveLevel()
         with ProcessPoolExecutor(
-            config.workers, mp_context=ctx, initializer=torch.set_num_threads,
-            initargs=(config.threads,),
+            config.workers, mp_context=ctx, initializer=_init_worker,
+            initargs=(config.threads, level),
         ) as pool:  # fmt: skip
             futures = [pool.submit(_run_job, config, spec, s) for spec, s in jobs]
             done = [f.result() for f in futures]
@@ -658,7 +689,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("docs/RESULTS.md"))
     ap.add_argument("--figures", type=Path, default=Path("docs/figures"))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-trajectories", type=int, default=12, help="per set (seeded subsample)")
+    ap.add_argument("--max-trajectories", default="12",
+                    help='per set (seeded subsample): "8" or "8,dense=16,shifted=24"')  # fmt: skip
     ap.add_argument("--sets", default="", help="comma-separated set names (default: all)")
     ap.add_argument(
         "--release-dir",
@@ -681,13 +713,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(max(1, a.threads))
     args = list(sys.argv[1:] if argv is None else argv)
     try:
+        max_default, family_max = parse_limits(a.max_trajectories)
         config = EvalConfig(
             models=tuple(x for x in a.models.split(",") if x),
             data=a.data,
             out=a.out,
             figures=a.figures,
             seed=a.seed,
-            max_trajectories=a.max_trajectories,
+            max_trajectories=max_default,
+            family_max=family_max,
             sets=tuple(x for x in a.sets.split(",") if x),
             release_dir=a.release_dir,
             gifs=a.gifs,

@@ -128,40 +128,41 @@ def query_grid(
     path: str | os.PathLike,
     xlabel: str = "query frame",
     title: str = "Error of the remaining trajectory",
+    ncols: int = 3,
 ) -> Path:
-    """Rows = models, columns = data sets; each panel: error against query frame per variant.
+    """One panel per (model, set): mean error against query frame, one line per variant.
+
+    The error axis is logarithmic (a diverging baseline would otherwise flatten the rest).
 
     Args:
-        panels: {(model, set): {(query, variant): ErrorStats}}.
+        panels: {(model, set): {(query, variant): ErrorStats}}, drawn in this order.
     """
-    models = list(dict.fromkeys(m for m, _ in panels))
-    sets = list(dict.fromkeys(s for _, s in panels))
+    keys = list(panels)
+    ncols = max(1, min(ncols, len(keys)))
+    nrows = -(-len(keys) // ncols)
     fig, axes = plt.subplots(
-        len(models), len(sets), figsize=(2.6 * len(sets) + 0.5, 2.2 * len(models) + 0.4),
-        squeeze=False, sharex=True,
-    )  # fmt: skip
-    variants = list(VARIANT_LABELS)
-    for i, m in enumerate(models):
-        for j, s in enumerate(sets):
-            ax = axes[i, j]
-            stats = panels.get((m, s), {})
-            for k, v in enumerate(variants):
-                pts = sorted((q, st.mean_cm) for (q, vv), st in stats.items() if vv == v)
-                if pts:
-                    q, e = zip(*pts, strict=True)
-                    ax.plot(q, e, marker="o", ms=2.5, lw=1, color=_COLORS[k % 10],
-                            label=VARIANT_LABELS[v])  # fmt: skip
-            ax.set_title(f"{m} / {s}", fontsize=7)
-            ax.tick_params(labelsize=6)
-            ax.grid(alpha=0.3)
-            if j == 0:
-                ax.set_ylabel("mean error [cm]", fontsize=7)
-            if i == len(models) - 1:
-                ax.set_xlabel(xlabel, fontsize=7)
-    handles, labels = axes[0, 0].get_legend_handles_labels()
+        nrows, ncols, figsize=(2.6 * ncols + 0.4, 2.1 * nrows + 0.6), squeeze=False
+    )
+    for ax in axes.flat[len(keys) :]:
+        ax.set_visible(False)
+    for ax, (m, s) in zip(axes.flat, keys, strict=False):
+        for k, v in enumerate(VARIANT_LABELS):
+            pts = sorted((q, st.mean_cm) for (q, vv), st in panels[(m, s)].items() if vv == v)
+            pts = [(q, e) for q, e in pts if np.isfinite(e) and e > 0]
+            if pts:
+                q, e = zip(*pts, strict=True)
+                ax.plot(q, e, marker="o", ms=2.5, lw=1, color=_COLORS[k % 10],
+                        label=VARIANT_LABELS[v])  # fmt: skip
+        ax.set_yscale("log")
+        ax.set_title(f"{m} / {s}", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.grid(alpha=0.3, which="both")
+        ax.set_ylabel("mean error [cm]", fontsize=6)
+        ax.set_xlabel(xlabel, fontsize=6)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="upper center", ncol=4, fontsize=6, frameon=False)
-    fig.suptitle(title, fontsize=9, y=1.04)
-    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    fig.suptitle(title, fontsize=9, y=1.0)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / (2.1 * nrows + 0.6)))
     return _save(fig, path)
 
 

@@ -148,3 +148,13 @@ def test_set_names_and_subsampling() -> None:
     np.testing.assert_array_equal(a, eval_cli.subsample(100, 8, 0, "sparse-fixed-9"))
     assert not np.array_equal(a, eval_cli.subsample(100, 8, 1, "sparse-fixed-9"))
     np.testing.assert_array_equal(eval_cli.subsample(5, 8, 0, "x"), np.arange(5))
+    assert eval_cli.parse_limits("8") == (8, ())
+    assert eval_cli.parse_limits("8, dense=16,shifted=24") == (8, (("dense", 16), ("shifted", 24)))
+    for bad in ("dense=4", "x", "8,dense=y"):
+        with pytest.raises(ValueError, match="max_trajectories"):
+            eval_cli.parse_limits(bad)
+    cfg = eval_cli.EvalConfig(("m",), Path("d"), Path("o"), Path("f"), max_trajectories=8,
+                              family_max=(("dense", 16),))  # fmt: skip
+    assert cfg.limit("dense") == 16 and cfg.limit("sparse") == 8
+    with pytest.raises(ValueError, match="max_trajectories"):
+        eval_cli.EvalConfig(("m",), Path("d"), Path("o"), Path("f"), family_max=(("nope", 1),))
