@@ -56,12 +56,12 @@ def session_belief_config(joints: str, scaler: Scaler | None = None) -> BeliefCo
     """The belief net trained on CPU in a session."""
     return BeliefConfig(
         n_classes=n_model_classes(joints),
-        relation_encoder=(96, 96),
-        object_encoder=(64, 64),
-        relation_propagator=(96, 64),
-        object_propagator=(96, 64),
-        steps=3,
-        lstm_size=64,
+        relation_encoder=(64, 64),
+        object_encoder=(48, 48),
+        relation_propagator=(64, 48),
+        object_propagator=(64, 48),
+        steps=2,
+        lstm_size=48,
         dropout=0.1,
         layernorm=True,
         edge_extra=True,

@@ -130,8 +130,8 @@ class TrainConfig:
     noise_corrected: bool = True
     val_horizon: int = 100
     val_max_traj: int = 48
-    window: int = 40
-    loss_from: int = 10
+    window: int = 30
+    loss_from: int = 6
     start0_prob: float = 0.25
     class_weighting: bool = True
     init: str = ""
