@@ -412,6 +412,9 @@ def _verify(
     if len(order) == 0:
         reasons = search.values.get("reason", np.zeros(0)).astype(int)
         counts = {cand.REASONS[r]: int((reasons == r).sum()) for r in np.unique(reasons)}
+        if counts.get("ok", 0):  # feasible pushes whose predictions could not be scored
+            msg = f"the model's predictions were not finite for {counts['ok']} candidates"
+            return None, PlanStatus.PLANNING_FAILED, msg
         return None, PlanStatus.NO_REACHABLE_CANDIDATE, f"no feasible candidate ({counts})"
     paths, _ = cand.contact_paths(search.params[order], space)
     chosen: list[tuple[int, RobotPlan]] = []

@@ -244,3 +244,14 @@ def test_rescored_prediction_is_the_rollout_of_the_chosen_push_alone() -> None:
 def test_mode_may_be_given_as_its_wire_string() -> None:
     res = plan_scene(DYN, _scene(), _req(mode="task", sample_budget=24))
     assert res.ok and res.mode is PlanMode.TASK
+
+
+def test_non_finite_predictions_fail_the_plan_with_a_clear_status() -> None:
+    def broken(pos0: np.ndarray, vel0: np.ndarray, hand: np.ndarray, hyps: np.ndarray):
+        out = DYN(pos0, vel0, hand, hyps)
+        out[:, :, 1:] = np.nan
+        return out
+
+    res = plan_scene(broken, _scene(), _req(sample_budget=24))
+    assert res.status is PlanStatus.PLANNING_FAILED and res.trajectory is None
+    assert "not finite" in res.message
