@@ -254,7 +254,8 @@ class PlanResult:
         push: the first push (its contact path at table height and speed).
         sequence: every planned push, first included (later ones are re-planned anyway).
         limits: the limits applied.
-        pred_t: (T+1,) times of the predicted frames from contact start, s.
+        pred_t: (T+1,) times of the predicted frames on the trajectory's clock, s (frame 0
+            at the start of the contact phase, then every 50 ms).
         pred_hand: (T+1, 2) pusher positions fed to the model.
         pred_mean, pred_std: (T+1, N, 2) predicted object positions (frame 0: now) and
             their spread across the belief's hypotheses.
