@@ -255,3 +255,19 @@ def test_non_finite_predictions_fail_the_plan_with_a_clear_status() -> None:
     res = plan_scene(broken, _scene(), _req(sample_budget=24))
     assert res.status is PlanStatus.PLANNING_FAILED and res.trajectory is None
     assert "not finite" in res.message
+
+
+@pytest.mark.parametrize("top", [-0.12, -0.06])
+def test_plans_keep_objects_and_the_pusher_out_of_keep_out_regions(top: float) -> None:
+    """A box below object 0: with its top at -0.12 the straight push up from just below
+    the object still fits; at -0.06 every start behind the object is inside it."""
+    box = Region((-0.08, -0.3), (0.08, top))
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), keep_out=(box,))
+    res = plan_scene(DYN, _scene(), _req(goal=goal, sample_budget=240))
+    assert res.ok
+    lo, hi = np.asarray(box.lo), np.asarray(box.hi)
+    for pts in (res.pred_hand, res.pred_mean.reshape(-1, 2), res.push.path_xy):
+        assert not ((pts > lo) & (pts < hi)).all(-1).any()
+    assert res.expected_cost <= 0.15  # never worse than leaving object 0 where it is
+    if top < -0.1:
+        assert np.linalg.norm(res.pred_mean[-1, 0] - [0.0, 0.15]) <= 0.02 + 1e-9
