@@ -130,9 +130,8 @@ class BeliefNet(nn.Module):
         x = base
         for step in range(c.steps):
             ps, pr = p @ w_s.T, p @ w_r.T
-            x = torch.relu(
-                self.relation_propagator(None, first=base + a * (ps[senders] + pr[receivers]))
-            )
+            msg = torch.add(ps.index_select(0, senders), pr.index_select(0, receivers)).mul_(a)
+            x = torch.relu(self.relation_propagator(None, first=base + msg))
             if step == c.steps - 1:
                 break  # the last object update does not reach the LSTM
             agg = x.new_zeros(V, x.shape[1]).index_add_(0, receivers, a * x)

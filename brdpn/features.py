@@ -118,8 +118,9 @@ def edge_features(
         diameter (V,), is_hand (V,), pos (V, 2), disp (V, 2), senders (E,), receivers (E,),
         relations (E, C) or None -> (E, C + 8 [+ 2])
     """
-    dpos = (pos[receivers] - pos[senders]) * scaler.position
-    dvel = (disp[receivers] - disp[senders]) * scaler.velocity
+    pr, ps = pos.index_select(0, receivers), pos.index_select(0, senders)
+    dpos = (pr - ps) * scaler.position
+    dvel = (disp.index_select(0, receivers) - disp.index_select(0, senders)) * scaler.velocity
     d = diameter * scaler.diameter
     h = is_hand.to(pos.dtype)
     parts = [] if relations is None else [relations.to(pos.dtype)]
@@ -132,7 +133,7 @@ def edge_features(
         h[senders].unsqueeze(-1),
     ]
     if extra:
-        dist = torch.linalg.vector_norm(pos[receivers] - pos[senders], dim=-1, keepdim=True)
+        dist = torch.linalg.vector_norm(pr - ps, dim=-1, keepdim=True)
         gap = dist - 0.5 * (diameter[receivers] + diameter[senders]).unsqueeze(-1)
         parts += [dist * scaler.position, gap * scaler.position]
     return torch.cat(parts, dim=-1)

@@ -123,7 +123,8 @@ class PhysicsNet(nn.Module):
         out = object_in.new_zeros(V, 2 + c.state_size)
         for _ in range(c.steps):
             ps, pr = p @ w_s.T, p @ w_r.T  # (V, H) per node, then gathered per edge
-            e = self.relation_propagator(None, first=base + ps[senders] + pr[receivers])
+            first = torch.add(base, ps.index_select(0, senders)).add_(pr.index_select(0, receivers))
+            e = self.relation_propagator(None, first=first)
             agg = torch.tanh(e.new_zeros(V, e.shape[1]).index_add_(0, receivers, e))
             out = self.object_propagator(torch.cat([c_o, agg, p], dim=-1))
             p = torch.tanh(out[:, 2:] + p)
