@@ -142,27 +142,37 @@ def risk(
     return mean, std, mean + aversion * std
 
 
-def info_gain(traj: np.ndarray, weights: np.ndarray, sigma: float, n_frames: int) -> np.ndarray:
+def info_gain(
+    traj: np.ndarray,
+    weights: np.ndarray,
+    sigma: float,
+    n_frames: int,
+    lengths: np.ndarray | None = None,
+) -> np.ndarray:
     """Expected information (nats) a push gives about which hypothesis holds.
 
     The outcome under hypothesis h is modelled as the predicted positions of every object at
-    ``n_frames`` evenly spaced frames (the last included) plus isotropic Gaussian noise of
-    std ``sigma``; the mutual information between the hypothesis and that observation is
-    estimated with the pairwise Bhattacharyya bound of Kolchinsky & Tracey (2017):
+    ``n_frames`` evenly spaced frames of the push's own horizon (``lengths[k]`` frames, the
+    last included; default the whole T+1) plus isotropic Gaussian noise of std ``sigma``;
+    the mutual information between the hypothesis and that observation is estimated with
+    the pairwise Bhattacharyya bound of Kolchinsky & Tracey (2017):
 
         I_k = -sum_h w_h log sum_h' w_h' exp(-|y_kh - y_kh'|^2 / (8 sigma^2))
 
     It is 0 when every hypothesis predicts the same outcome (a certain belief), and reaches
     the hypotheses' entropy -sum w log w when every pair of outcomes is well separated.
 
-    Shapes: traj (H, K, T+1, N, 2), weights (H,) -> (K,).
+    Shapes: traj (H, K, T+1, N, 2), weights (H,), lengths (K,) int -> (K,).
     """
     traj = np.asarray(traj, dtype=float)
     H, K, T1 = traj.shape[:3]
     if H == 1:
         return np.zeros(K)
-    frames = np.unique(np.linspace(0, T1 - 1, n_frames + 1).round().astype(int)[1:])
-    y = traj[:, :, frames].transpose(1, 0, 2, 3, 4).reshape(K, H, -1)  # (K, H, F*N*2)
+    L = np.full(K, T1) if lengths is None else np.asarray(lengths, dtype=int)
+    frac = np.linspace(0.0, 1.0, n_frames + 1)[1:]
+    idx = np.round(frac[None] * (L[:, None] - 1)).astype(int)  # (K, F)
+    y = traj[:, np.arange(K)[:, None], idx]  # (H, K, F, N, 2)
+    y = y.transpose(1, 0, 2, 3, 4).reshape(K, H, -1)  # (K, H, F*N*2)
     d2 = ((y[:, :, None] - y[:, None, :]) ** 2).sum(-1)  # (K, H, H), exact zeros kept
     w = np.asarray(weights, dtype=float)
     kernel = (w[None, None, :] * np.exp(-d2 / (8.0 * sigma**2))).sum(-1)  # (K, H)

@@ -197,13 +197,22 @@ class _Objective:
         self.task_weight = cfg.score.explore_task_weight
 
     def __call__(
-        self, traj: np.ndarray, hand: np.ndarray, length: np.ndarray, w: np.ndarray
+        self,
+        traj: np.ndarray,
+        hand: np.ndarray,
+        length: np.ndarray,
+        w: np.ndarray,
+        frames: np.ndarray,
     ) -> dict[str, np.ndarray]:
-        """Shapes: traj (H, K, T+1, N, 2), hand (K, T+1, 2), length (K,), w (H,) -> (K,) each."""
+        """Score each push on its own horizon (``frames``; `_hold` the padding first).
+
+        Shapes: traj (H, K, T+1, N, 2), hand (K, T+1, 2), length (K,) m, w (H,), frames (K,)
+        int -> (K,) each.
+        """
         sc = self.cfg.score
         cost, met = task_cost(traj, hand, length, self.goal, sc)
         mean, std, risky = risk(cost, w, self.aversion)
-        info = info_gain(traj, w, sc.info_sigma, sc.info_frames)
+        info = info_gain(traj, w, sc.info_sigma, sc.info_frames, frames)
         if self.mode is PlanMode.TASK:
             score = risky
         elif self.mode is PlanMode.EXPLORE:
@@ -221,7 +230,20 @@ class _Objective:
 
 
 Cache = dict[bytes, tuple[np.ndarray, np.ndarray]]
-"""Push vector bytes -> (its hand frames (T+1, 2), its outcomes (H, T+1, N, 2))."""
+"""Push vector bytes -> (its hand frames (T+1, 2), its outcomes (H', T+1, N, 2)), both cut
+to the push's own horizon: rollouts are causal, so the cut is exactly what a rollout of
+that push alone gives, whatever batch it was rolled out in."""
+
+
+def _hold(traj: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Hold each push's last own frame over the batch padding (in place), so that a push's
+    score does not depend on the batch it was scored in.
+
+    Shapes: traj (H, K, T+1, N, 2), frames (K,) int -> traj.
+    """
+    for k, n in enumerate(frames):
+        traj[:, k, n:] = traj[:, k, n - 1 : n]
+    return traj
 
 
 def _score_fn(
@@ -233,13 +255,10 @@ def _score_fn(
     cfg: PlannerConfig,
     speed: float,
     clock: _Clock,
-    cache: Cache | None = None,
+    cache: Cache,
 ) -> Callable[[np.ndarray], dict[str, np.ndarray]]:
-    """The optimiser's ``score(U)``: cheap checks, then the model under n_hyp hypotheses.
-
-    With a ``cache``, every candidate's predicted outcomes are kept (cut to its own length:
-    rollouts are causal, so the cut is exactly what a rollout of that push alone gives).
-    """
+    """The optimiser's ``score(U)``: cheap checks, then the model under the first n_hyp
+    hypotheses; every feasible candidate's outcomes go into ``cache``."""
     w = stage.weights[:n_hyp] / stage.weights[:n_hyp].sum()
     space = cfg.push
 
@@ -257,19 +276,54 @@ def _score_fn(
             t0 = clock.add("sample", t0)
             traj = dynamics(stage.pos0[:n_hyp], stage.vel0[:n_hyp], hand, stage.hyps[:n_hyp])
             t0 = clock.add("model", t0)
-            vals = objective(traj, hand, length[ok], w)
+            vals = objective(_hold(traj, frames), hand, length[ok], w, frames)
             for k, v in vals.items():
                 out[k][ok] = v
             out["score"][ok] = np.where(np.isfinite(vals["score"]), vals["score"], np.inf)
-            if cache is not None:
-                for j, i in enumerate(ok):
-                    n = frames[j]
-                    cache[U[i].tobytes()] = (hand[j, :n], traj[:, j, :n])
+            for j, i in enumerate(ok):
+                cache[U[i].tobytes()] = (hand[j, : frames[j]], traj[:, j, : frames[j]])
             clock.add("score", t0)
         clock.scored += K
         return out
 
     return score
+
+
+def _rescore(
+    U: np.ndarray,
+    dynamics: Dynamics,
+    stage: _Stage,
+    partial: Cache,
+    full: Cache,
+    objective: _Objective,
+    cfg: PlannerConfig,
+    clock: _Clock,
+) -> dict[str, np.ndarray]:
+    """Score candidates already rolled out under the first H' hypotheses (in ``partial``)
+    under all H: only the other H - H' are rolled out. Results go into ``full``.
+
+    Shapes: U (K, P) -> (K,) each value.
+    """
+    t0 = time.perf_counter()
+    entries = [partial[u.tobytes()] for u in U]
+    frames = np.array([len(h) for h, _ in entries])
+    T1, n_done = int(frames.max()), entries[0][1].shape[0]
+    hand = np.stack([np.concatenate([h, np.repeat(h[-1:], T1 - len(h), 0)]) for h, _ in entries])
+    H, N = len(stage.weights), stage.pos0.shape[1]
+    traj = np.empty((H, len(U), T1, N, 2))
+    for k, (_, tr) in enumerate(entries):
+        traj[:n_done, k, : frames[k]] = tr
+    t0 = clock.add("score", t0)
+    traj[n_done:] = dynamics(stage.pos0[n_done:], stage.vel0[n_done:], hand, stage.hyps[n_done:])
+    t0 = clock.add("model", t0)
+    _, length = cand.contact_paths(U, cfg.push)
+    vals = objective(_hold(traj, frames), hand, length, stage.weights, frames)
+    vals["score"] = np.where(np.isfinite(vals["score"]), vals["score"], np.inf)
+    for k, u in enumerate(U):
+        full[u.tobytes()] = (hand[k, : frames[k]], traj[:, k, : frames[k]])
+    clock.add("score", t0)
+    clock.scored += len(U)
+    return vals
 
 
 def _allowance(
@@ -321,10 +375,8 @@ def _search_push(
     ``cache`` receives the outcomes of every candidate scored under all hypotheses."""
     space = cfg.push
     n_search = min(cfg.opt.search_hypotheses, len(stage.weights))
-    full_cache = cache if n_search == len(stage.weights) else None
-    base = _score_fn(
-        dynamics, stage, n_search, layout, objective, cfg, req.speed, clock, full_cache
-    )
+    partial: Cache = cache if n_search == len(stage.weights) else {}
+    base = _score_fn(dynamics, stage, n_search, layout, objective, cfg, req.speed, clock, partial)
     per: list[float] = []
 
     def timed(U: np.ndarray) -> dict[str, np.ndarray]:
@@ -346,7 +398,7 @@ def _search_push(
             sample_budget,
             per,
             cfg.opt.first_population,
-            cfg.opt.rescore * len(stage.weights) / n_search,
+            cfg.opt.rescore * (len(stage.weights) - n_search) / n_search,
         ),
         warm=warm,
     )
@@ -355,11 +407,10 @@ def _search_push(
     H = len(stage.weights)
     n_top = cfg.opt.rescore
     if per and np.isfinite(deadline):  # as many as the rest of the budget allows, at least 1
-        each = per[-1] * H / n_search
+        each = per[-1] * (H - n_search) / n_search
         n_top = int(np.clip((deadline - time.perf_counter()) // each, 1, n_top))
     top = _ranked(search, n_top, space)
-    full = _score_fn(dynamics, stage, H, layout, objective, cfg, req.speed, clock, cache)
-    vals = full(search.params[top])
+    vals = _rescore(search.params[top], dynamics, stage, partial, cache, objective, cfg, clock)
     values = {k: v.copy() for k, v in search.values.items()}
     for k, v in vals.items():
         values[k][top] = v
@@ -453,7 +504,7 @@ def _verify(
         hand, _ = cand.hand_frames(paths[r0][None], length, req.speed, space, FRAME_DT)
         traj = dynamics(stage.pos0, stage.vel0, hand, stage.hyps)  # (H, 1, T+1, N, 2)
         cache[key] = (hand[0], traj[:, 0])
-        refreshed = objective(traj, hand, length, stage.weights)
+        refreshed = objective(traj, hand, length, stage.weights, np.array([hand.shape[1]]))
         clock.add("model", t0)
     hand, traj = cache[key]  # (T+1, 2), (H, T+1, N, 2)
     status = PlanStatus.SUCCESS
