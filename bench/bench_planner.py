@@ -8,7 +8,8 @@ rest, with a target 10 cm out for the object nearest the centre. Three tables:
   objects     latency at K = 24 for N objects
   default     the default request (2 s time budget, 8 hypotheses, auto mode) at N = 9
   toy         the planner's own cost: the same pipeline on planner.toy dynamics
-  closed loop (with --release-dir) plan/push/observe on the simulated UR10, released weights
+  closed loop (with --release-dir) plan/push/observe on the simulated UR10, released weights:
+              a task table and an exploration table (explore vs random object-centred pushes)
 
 Each row is the median over ``--repeats`` seeds. Latency is CPU time of the plan call
 (``time.process_time``, all threads): on a machine shared with other jobs it is the
@@ -127,6 +128,49 @@ def closed_loop_table(release_dir: Path, scenes: int, budget_s: float) -> list[d
     return rows
 
 
+def explore_table(release_dir: Path, scenes: int) -> dict[str, dict[str, float]]:
+    """Exploration in closed loop with the released mixed weights: 5 objects with 2 joints,
+    2 pushes chosen by `explore` (2 s) or a random object-centred push (the planner's prior,
+    one sample, no search); summed pair entropy of the belief and argmax accuracy after."""
+    from brdpn.keras_import import import_release
+    from planner.hypotheses import pair_entropy
+    from planner.loop import closed_loop
+    from sim.world import World, WorldConfig
+
+    m = import_release(
+        release_dir / "PN_mixed.hdf5", release_dir / "TPN_mixed.hdf5", release_dir / "scalers.json"
+    )
+    iu = np.triu_indices(5, 1)
+    ways = {
+        "explore": {"time_budget_s": 2.0},
+        "random": {"time_budget_s": None, "sample_budget": 1},
+    }
+    out = {}
+    for name, kw in ways.items():
+        ent, acc, before = [], [], []
+        for seed in range(scenes):
+            sc = sparse_scene(np.random.default_rng(100 + seed), 5, "mixed", n_joints=2)
+            truth = np.zeros((5, 5), dtype=int)
+            for j in sc.joints:
+                truth[j.i, j.j] = truth[j.j, j.i] = int(j.type)
+            state = observe_at_rest(m, m.new_belief(sc.diameters, 0.1), sc.positions)
+            before.append(pair_entropy(m.belief(state))[iu].sum())
+            req = PlanRequest(q_start=tuple(REST_Q), mode=PlanMode.EXPLORE, seed=seed, **kw)
+            with World(WorldConfig(arm=True)) as world:
+                world.reset(sc)
+                _, final = closed_loop(m, world, state, req, max_pushes=2)
+            b = m.belief(final)
+            ent.append(pair_entropy(b)[iu].sum())
+            acc.append((b.argmax(-1) == truth)[iu].mean())
+        out[name] = {
+            "entropy_before": float(np.mean(before)),
+            "entropy_after": float(np.mean(ent)),
+            "accuracy_after": float(np.mean(acc)),
+            "scenes": scenes,
+        }
+    return out
+
+
 def summarise(results: list[tuple[PlanResult, float]]) -> dict[str, float]:
     """Median CPU time and wall time, candidates scored per CPU second, time shares."""
     lat = np.array([c for _, c in results])
@@ -225,6 +269,17 @@ def main(
             )
             err = np.mean(r["prediction_error_m"]) if r["prediction_error_m"] else float("nan")
             print(f"| {r['scene']} | {r['start_m']:.3f} | {after} | {err:.3f} | {r['goal_met']} |")
+    if release_dir is not None:
+        ex = explore_table(release_dir, 6)
+        report["explore_release"] = ex
+        print("\n### Exploration, released mixed weights, simulated UR10 (6 scenes, 2 pushes)\n")
+        print("| pushes | summed pair entropy before -> after (nats) | argmax accuracy after |")
+        print("|---|---|---|")
+        for name, r in ex.items():
+            print(
+                f"| {name} | {r['entropy_before']:.2f} -> {r['entropy_after']:.2f} "
+                f"| {r['accuracy_after']:.2f} |"
+            )
     report["load_after"] = os.getloadavg()[0]
     before, after = report["load_before"], report["load_after"]
     print(f"\nload average (1 min) before {before:.1f}, after {after:.1f}")
