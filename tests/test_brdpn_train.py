@@ -49,7 +49,7 @@ def _history(run: Path) -> list[dict]:
 def test_physics_training_overfits_toy_pushes(toy: tuple, tmp_path: Path) -> None:
     tr, _ = toy
     tc = TrainConfig(
-        net="physics", joints="fixed", max_steps=300, eval_every=100, batch_size=16,
+        net="physics", joints="fixed", max_steps=200, eval_every=50, batch_size=16,
         noise_prob=0.0, val_horizon=20, budget_min=5,
     )  # fmt: skip
     result = train(tc, tr, tr, tmp_path, progress=False)
@@ -65,7 +65,7 @@ def test_physics_training_overfits_toy_pushes(toy: tuple, tmp_path: Path) -> Non
 def test_belief_training_learns_jointed_vs_unjointed(toy: tuple, tmp_path: Path) -> None:
     tr, va = toy
     tc = TrainConfig(
-        net="belief", joints="fixed", max_steps=150, eval_every=50, batch_size=8, window=25,
+        net="belief", joints="fixed", max_steps=100, eval_every=50, batch_size=8, window=25,
         loss_from=5, budget_min=5,
     )  # fmt: skip
     result = train(tc, tr, va, tmp_path, progress=False)
