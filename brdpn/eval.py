@@ -635,6 +635,7 @@ class SetResult:
             ``contact_offsets`` protocols a frame offset from first contact.
         examples: {(query, variant, m): (H, n, 2) predicted positions} for the plots.
         trajectories: indices into the loaded set that were evaluated.
+        n_query: how many of them (the first) ran the relation comparison.
         data: the evaluated trajectories (``examples`` index into it).
         contact: (M,) first-contact frame of each evaluated trajectory.
     """
@@ -645,6 +646,7 @@ class SetResult:
     queries: dict[tuple, ErrorStats]
     examples: dict[tuple, np.ndarray]
     trajectories: np.ndarray
+    n_query: int
     data: TrajectorySet = field(repr=False)
     contact: np.ndarray = field(repr=False)
 
@@ -692,12 +694,16 @@ def evaluate_set(
     trajectories: Sequence[int] | None = None,
     variants: Sequence[str] = VARIANTS,
     example_trajectories: int = 1,
+    query_trajectories: int | None = None,
 ) -> SetResult:
     """Run every protocol of the paper on one data set with one model.
 
     Args:
         trajectories: indices of the trajectories to evaluate (None: all).
         example_trajectories: how many of them keep their predicted positions for plots.
+        query_trajectories: only the first this many of ``trajectories`` run the relation
+            comparison (the costly part); None: all. The true-joint physics test and the
+            belief metrics always use all of them.
 
     Raises:
         ValueError: if the data holds joints the model cannot represent.
@@ -726,7 +732,8 @@ def evaluate_set(
     rows: list[RolloutRow] = []
     keep: set[tuple] = set()
     queries = protocol.contact_offsets if protocol.contact_offsets else protocol.query_frames
-    for m in range(M):
+    n_query = M if query_trajectories is None else max(0, min(M, query_trajectories))
+    for m in range(n_query):
         L = int(sub.lengths[m])
         for q in queries:
             t = int(contact[m]) + q if protocol.contact_offsets else q
@@ -746,6 +753,7 @@ def evaluate_set(
         queries=q_stats,
         examples=examples,
         trajectories=idx,
+        n_query=n_query,
         data=sub,
         contact=contact,
     )

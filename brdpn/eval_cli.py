@@ -79,6 +79,9 @@ class EvalConfig:
         seed: seeds the subsampling and the untrained models.
         max_trajectories: per set, at most this many trajectories (seeded subsample).
         family_max: per-family overrides of ``max_trajectories``, e.g. (("dense", 16),).
+        query_max: of those, at most this many run the relation comparison (the costly
+            rollouts at several query frames); 0: all.
+        query_family_max: per-family overrides of ``query_max``.
         sets: only these set names (empty: every set found).
         release_dir: where ``PN_*.hdf5``, ``TPN_*.hdf5`` and ``scalers.json`` live.
         gifs: how many trajectory GIFs to write.
@@ -96,6 +99,8 @@ class EvalConfig:
     seed: int = 0
     max_trajectories: int = 12
     family_max: tuple[tuple[str, int], ...] = ()
+    query_max: int = 0
+    query_family_max: tuple[tuple[str, int], ...] = ()
     sets: tuple[str, ...] = ()
     release_dir: Path | None = None
     gifs: int = 2
@@ -110,7 +115,9 @@ class EvalConfig:
             raise ValueError("models: give at least one model")
         if self.max_trajectories < 1:
             raise ValueError(f"max_trajectories must be >= 1, got {self.max_trajectories}")
-        for fam, k in self.family_max:
+        if self.query_max < 0:
+            raise ValueError(f"query_trajectories must be >= 0, got {self.query_max}")
+        for fam, k in self.family_max + self.query_family_max:
             if fam not in ev.PROTOCOLS or k < 1:
                 raise ValueError(
                     f"max_trajectories: {fam}={k}: need a family of {tuple(ev.PROTOCOLS)} and >= 1"
@@ -119,6 +126,11 @@ class EvalConfig:
     def limit(self, family: str) -> int:
         """Trajectories to evaluate per set of this family."""
         return dict(self.family_max).get(family, self.max_trajectories)
+
+    def query_limit(self, family: str) -> int | None:
+        """Trajectories per set of this family that run the relation comparison (None: all)."""
+        k = dict(self.query_family_max).get(family, self.query_max)
+        return None if k == 0 else k
         if self.gifs < 0:
             raise ValueError(f"gifs must be >= 0, got {self.gifs}")
         if self.workers < 1:
@@ -136,11 +148,13 @@ class TestSet:
     size: str
 
 
-def parse_limits(text: str) -> tuple[int, tuple[tuple[str, int], ...]]:
+def parse_limits(
+    text: str, name: str = "max_trajectories"
+) -> tuple[int, tuple[tuple[str, int], ...]]:
     """ "8" or "8,dense=16,shifted=24" -> (8, (("dense", 16), ("shifted", 24))).
 
     Raises:
-        ValueError: naming ``max_trajectories`` if the text is malformed.
+        ValueError: naming ``name`` (the option) if the text is malformed.
     """
     default, overrides = None, []
     for part in (p.strip() for p in text.split(",") if p.strip()):
@@ -151,9 +165,9 @@ def parse_limits(text: str) -> tuple[int, tuple[tuple[str, int], ...]]:
             else:
                 default = int(part)
         except ValueError:
-            raise ValueError(f"max_trajectories: cannot read {part!r}") from None
+            raise ValueError(f"{name}: cannot read {part!r}") from None
     if default is None:
-        raise ValueError(f"max_trajectories: {text!r} gives no default count")
+        raise ValueError(f"{name}: {text!r} gives no default count")
     return default, tuple(overrides)
 
 
@@ -361,10 +375,11 @@ def render_report(run: Run) -> str:
         f"(seed, set name), to keep the run within minutes on 2 CPU cores; the counts used "
         f"are below.\n"
     )
-    add("| set | trajectories in set | evaluated |\n|---|---|---|")
+    add("| set | trajectories in set | evaluated | of which relation comparison |")
+    add("|---|---|---|---|")
     for s in run.sets:
-        n_eval = max((len(r.trajectories) for (m, n), r in res.items() if n == s.name), default=0)
-        add(f"| {s.name} | {run.sizes.get(s.name, 0)} | {n_eval} |")
+        r = next(r for (m, n), r in res.items() if n == s.name)
+        add(f"| {s.name} | {run.sizes.get(s.name, 0)} | {len(r.trajectories)} | {r.n_query} |")
     add("")
     add(
         "- **Rollouts** start from the true state at the query frame t0 (true positions and "
@@ -609,7 +624,10 @@ def _run_job(config: EvalConfig, spec: str, s: TestSet) -> tuple[str, str, int, 
     model, data = _CACHE[("model", spec)], _CACHE[("data", s.name)]
     idx = subsample(len(data), config.limit(s.family), config.seed, s.name)
     t0 = time.time()
-    result = ev.evaluate_set(model, data, protocol_for(s, config.quick), idx)
+    proto = protocol_for(s, config.quick)
+    result = ev.evaluate_set(
+        model, data, proto, idx, query_trajectories=config.query_limit(s.family)
+    )
     log.info("%s on %s: %d trajectories in %.1f s", spec, s.name, len(idx), time.time() - t0)
     return spec, s.name, len(data), result
 
@@ -691,6 +709,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-trajectories", default="12",
                     help='per set (seeded subsample): "8" or "8,dense=16,shifted=24"')  # fmt: skip
+    ap.add_argument("--query-trajectories", default="0",
+                    help='of those, how many run the relation comparison ("0": all; '
+                    '"6,shifted=24")')  # fmt: skip
     ap.add_argument("--sets", default="", help="comma-separated set names (default: all)")
     ap.add_argument(
         "--release-dir",
@@ -714,6 +735,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     try:
         max_default, family_max = parse_limits(a.max_trajectories)
+        query_default, query_family_max = parse_limits(a.query_trajectories, "query_trajectories")
         config = EvalConfig(
             models=tuple(x for x in a.models.split(",") if x),
             data=a.data,
@@ -722,6 +744,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             seed=a.seed,
             max_trajectories=max_default,
             family_max=family_max,
+            query_max=query_default,
+            query_family_max=query_family_max,
             sets=tuple(x for x in a.sets.split(",") if x),
             release_dir=a.release_dir,
             gifs=a.gifs,

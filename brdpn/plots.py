@@ -21,6 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Circle
+from matplotlib.ticker import NullFormatter, ScalarFormatter
 from PIL import Image
 
 from brdpn.eval import VARIANT_LABELS, BeliefResult, ErrorStats, Reliability
@@ -55,7 +56,7 @@ def physics_bars(
         ours: {model: {set name: mean error cm}}.
         paper: {set name: the paper's error cm} (sets without a paper figure omitted).
     """
-    sets = sorted({s for v in ours.values() for s in v})
+    sets = list(dict.fromkeys(s for v in ours.values() for s in v))
     models = list(ours)
     fig, ax = plt.subplots(figsize=(max(5.0, 0.7 * len(sets) + 2), 3.2))
     w = 0.8 / max(len(models), 1)
@@ -154,15 +155,18 @@ def query_grid(
                 ax.plot(q, e, marker="o", ms=2.5, lw=1, color=_COLORS[k % 10],
                         label=VARIANT_LABELS[v])  # fmt: skip
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(ScalarFormatter())
+        ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_title(f"{m} / {s}", fontsize=7)
-        ax.tick_params(labelsize=6)
+        ax.tick_params(labelsize=6, which="both")
         ax.grid(alpha=0.3, which="both")
         ax.set_ylabel("mean error [cm]", fontsize=6)
         ax.set_xlabel(xlabel, fontsize=6)
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=4, fontsize=6, frameon=False)
-    fig.suptitle(title, fontsize=9, y=1.0)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / (2.1 * nrows + 0.6)))
+    top = 1 - 0.55 / (2.1 * nrows + 0.6)
+    fig.tight_layout(rect=(0, 0, 1, top))
+    fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, top), ncol=7,
+               fontsize=6, frameon=False, title=title, title_fontsize=8)  # fmt: skip
     return _save(fig, path)
 
 

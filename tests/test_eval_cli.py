@@ -55,8 +55,11 @@ def _table_rows(md: str, header_start: str) -> list[list[str]]:
 
 
 def test_report_structure_and_finite_numbers(test_sets: Path, tmp_path: Path) -> None:
-    assert _run(test_sets, tmp_path) == 0
+    assert _run(test_sets, tmp_path, "--query-trajectories", "1,dense=2") == 0
     md = (tmp_path / "RESULTS.md").read_text()
+    counts = {r[0]: r[1:] for r in _table_rows(md, "| set | trajectories in set")}
+    assert counts == {"sparse-fixed-4": ["2", "2", "1"], "dense-mixed-2x3": ["1", "1", "1"],
+                      "shifted-fixed": ["1", "1", "1"]}  # fmt: skip
     sections = (
         "## Targets",
         "## Physics predictor with true joints",
