@@ -329,6 +329,9 @@ class BeliefResult:
         pairs: unordered object pairs per frame, summed over trajectories.
         reliability: calibration over all pairs and frames from first contact on.
         n_trajectories: trajectories evaluated.
+        paper_style: (first frame, last frame) accuracy counted as the paper does, over
+            ordered pairs with the hand included; the hand's pairs (never jointed, not
+            predicted by this API) are counted as right.
     """
 
     offsets: np.ndarray
@@ -339,6 +342,7 @@ class BeliefResult:
     pairs: int
     reliability: Reliability
     n_trajectories: int
+    paper_style: tuple[float, float] = (float("nan"), float("nan"))
 
 
 def belief_metrics(
@@ -361,6 +365,8 @@ def belief_metrics(
     ok_t, n_t = np.zeros(T), np.zeros(T)
     confs, hits = [], []
     final_ok = final_n = 0
+    hand_ok = np.zeros(2)  # (first, last frame), ordered pairs incl. the hand's
+    hand_n = 0
     for m, b in enumerate(beliefs):
         L, n = b.shape[0], b.shape[1]
         iu, ju = np.triu_indices(n, 1)
@@ -380,6 +386,8 @@ def belief_metrics(
         hits.append(correct[after].reshape(-1))
         final_ok += int(correct[-1].sum())
         final_n += len(iu)
+        hand_ok += 2 * correct[[0, -1]].sum(1) + 2 * n
+        hand_n += 2 * len(iu) + 2 * n
     with np.errstate(invalid="ignore", divide="ignore"):
         acc_c = np.where(n_c > 0, ok_c / np.maximum(n_c, 1), np.nan)
         acc_t = np.where(n_t > 0, ok_t / np.maximum(n_t, 1), np.nan)
@@ -397,6 +405,11 @@ def belief_metrics(
         pairs=int(final_n),
         reliability=rel,
         n_trajectories=M,
+        paper_style=(
+            (float(hand_ok[0] / hand_n), float(hand_ok[1] / hand_n))
+            if hand_n
+            else (float("nan"), float("nan"))
+        ),
     )
 
 

@@ -442,15 +442,22 @@ def render_report(run: Run) -> str:
         f"Paper (ordered pairs, hand included, t = 0 -> 240): fixed {PAPER_BELIEF['fixed']}, "
         f"mixed {PAPER_BELIEF['mixed']}.\n"
     )
-    add("| set | model | at first contact | +50 frames | last frame | ECE | pairs |")
-    add("|---|---|---|---|---|---|---|")
+    add(
+        "Object pairs, unordered (ours); *paper-style* = ordered pairs with the hand's pairs "
+        "counted as right, at the first and the last frame (what the paper's 'all pairs, "
+        "t = 0 -> 240' counts).\n"
+    )
+    add("| set | model | at first contact | +50 frames | last frame | ECE | pairs "
+        "| paper-style first -> last |")  # fmt: skip
+    add("|---|---|---|---|---|---|---|---|")
     for s, m, r in _each(run):
         b = r.belief
         k50 = np.nonzero(b.offsets == 50)[0]
         a50 = float(b.accuracy_vs_contact[k50[0]]) if k50.size else float("nan")
         add(
             f"| {s.name} | {m} | {_f(b.at_contact, 3)} | {_f(a50, 3)} | {_f(b.final, 3)} "
-            f"| {_f(b.reliability.ece, 3)} | {b.pairs} |"
+            f"| {_f(b.reliability.ece, 3)} | {b.pairs} "
+            f"| {_f(b.paper_style[0], 3)} -> {_f(b.paper_style[1], 3)} |"
         )
     add("\n![belief](figures/belief_accuracy.png) ![calibration](figures/calibration.png)\n")
     for fam, title in (("sparse", "sparse (Fig. 6)"), ("dense", "dense (Fig. 7)")):
