@@ -29,7 +29,7 @@ from service.zconf import client_config
 
 log = logging.getLogger(__name__)
 
-_READ_ONLY = frozenset({"info", "health", "belief", "predict", "list"})
+_READ_ONLY = frozenset({"info", "health", "belief", "predict", "list", "plan", "explore"})
 
 
 class ServiceError(Exception):
@@ -212,6 +212,18 @@ class BrdpnClient:
         req = wire.PredictRequest(tuple(candidates), n_hypotheses, seed)
         return wire.PredictReply.from_wire(
             self._one(self.keys.session(session_id, "predict"), "predict", req)
+        )
+
+    def plan(self, session_id: str, query: wire.PlanQuery) -> wire.PlanReply:
+        """Plan the next push (``query.mode``: task, explore or auto) under the belief."""
+        return wire.PlanReply.from_wire(
+            self._one(self.keys.session(session_id, "plan"), "plan", query)
+        )
+
+    def explore(self, session_id: str, query: wire.PlanQuery) -> wire.PlanReply:
+        """Plan the most informative push about the joints (mode forced to explore)."""
+        return wire.PlanReply.from_wire(
+            self._one(self.keys.session(session_id, "explore"), "explore", query)
         )
 
     def list_sessions(self) -> list[wire.SessionInfo]:

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from service import wire
+from service import planning, wire
 from service.lanes import Pool
 from service.model import Backend, load_backend
 from service.resample import n_straight_frames, n_timed_frames, straight_path, timed_path
@@ -45,7 +45,7 @@ from service.zconf import zenoh_config
 log = logging.getLogger("brdpn.service")
 
 SERVICE_VERSION = "0.1.0"
-SESSION_OPS = ("observe", "belief", "predict", "close")
+SESSION_OPS = ("observe", "belief", "predict", "plan", "explore", "close")
 GLOBAL_OPS = ("info", "health", "create", "list")
 
 # Replayed logs were validated when written; do not refuse them if limits were lowered since.
@@ -234,6 +234,11 @@ class Service:
                 )
             elif op == "predict":
                 self._submit(query, lambda: self._serve(query, lambda o: self._op_predict(sess, o)))
+            elif op in ("plan", "explore"):
+                ex = op == "explore"
+                self._submit(
+                    query, lambda: self._serve(query, lambda o: self._op_plan(sess, o, ex))
+                )
             else:
                 msg = (
                     f"{op!r} is put-only: publish frames there"
@@ -450,6 +455,15 @@ class Service:
             pred.hypotheses,
             pred.weights,
             req.seed,
+        )
+
+    def _op_plan(self, sess: Session, obj: dict[str, Any], explore: bool) -> wire.PlanReply:
+        self._live(sess)
+        q = wire.PlanQuery.from_wire(obj, sess.scene.object_ids, self.limits)
+        snap = sess.snapshot
+        sess.touch()
+        return planning.run(
+            self.backend, snap.model_state, sess.scene.positions, q, sess.scene.object_ids, explore
         )
 
     def _op_close(self, sess: Session, obj: dict[str, Any]) -> wire.CloseReply:

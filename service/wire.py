@@ -419,6 +419,7 @@ class Limits:
         max_sessions: sessions held by one instance.
         max_coordinate_m: bound on |x| and |y| of every position, metres.
         max_queued: queries waiting for a worker before new ones get OVERLOADED.
+        max_plan_time_s: largest ``time_budget_s`` of a plan or explore query.
     """
 
     max_objects: int = 32
@@ -431,6 +432,7 @@ class Limits:
     max_sessions: int = 256
     max_coordinate_m: float = 10.0
     max_queued: int = 256
+    max_plan_time_s: float = 30.0
 
     def to_wire(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -1218,3 +1220,166 @@ class Keys:
     def liveliness(self, iid: str = "*") -> str:
         """Liveliness token of an instance (``*`` to find them all)."""
         return f"{self.prefix}/instances/{iid}"
+
+
+# --------------------------------------------------------------------------- planning
+
+
+def _region_from_wire(obj: object, path: str, limits: Limits) -> dict[str, list[float]]:
+    f = Fields(obj, path, ("lo", "hi"))
+    m = limits.max_coordinate_m
+    return {
+        "lo": f.array("lo", (2,), max_abs=m).tolist(),
+        "hi": f.array("hi", (2,), max_abs=m).tolist(),
+    }
+
+
+def _id(v: str, path: str, object_ids: Sequence[str]) -> str:
+    if v not in object_ids:
+        raise WireError(ErrorCode.INVALID_FIELD, f"unknown object id {v!r}", path)
+    return v
+
+
+def _ids(v: list, path: str, object_ids: Sequence[str]) -> list[str]:
+    for i, o in enumerate(v):
+        if o not in object_ids:
+            raise WireError(ErrorCode.INVALID_FIELD, f"unknown object id {o!r}", f"{path}[{i}]")
+    return list(v)
+
+
+@dataclass(frozen=True)
+class PlanQuery:
+    """``<prefix>/session/<id>/plan`` and ``.../explore``: plan the next push (planner/).
+
+    Attributes:
+        q_start: (D,) current arm joint positions, radians.
+        goal: plain map (object ids, metres), see docs/PROTOCOL.md; None for none.
+        mode: "task" | "explore" | "auto" (``explore`` forces "explore").
+        the rest: as in `planner.api.PlanRequest`.
+    """
+
+    q_start: tuple[float, ...]
+    goal: dict[str, Any] | None = None
+    mode: str = "auto"
+    time_budget_s: float | None = 2.0
+    sample_budget: int | None = None
+    seed: int = 0
+    n_hypotheses: int = 8
+    n_pushes: int = 1
+    n_alternatives: int = 3
+    risk_aversion: float = 0.5
+    speed: float = 0.15
+
+    def to_wire(self) -> dict[str, Any]:
+        return {
+            "schema_version": SCHEMA_VERSION,
+            **{f.name: getattr(self, f.name) for f in fields(self)},
+        }
+
+    @classmethod
+    def from_wire(cls, obj: object, object_ids: Sequence[str], limits: Limits) -> PlanQuery:
+        f = Fields(obj, "", [fl.name for fl in fields(cls)])
+        q = f.array("q_start", (None,), max_abs=4 * math.pi, max_len=16)
+        goal = None
+        if f.has("goal"):
+            g = Fields(
+                f.raw("goal"), "goal", ("targets", "groups", "keep_out", "still", "still_tolerance")
+            )
+            targets = []
+            for k, t in enumerate(g.list("targets", len(object_ids), default=[])):
+                tf = Fields(t, f"goal.targets[{k}]", ("object", "position", "tolerance"))
+                targets.append(
+                    {
+                        "object": _id(tf.str("object", 64), tf.name("object"), object_ids),
+                        "position": tf.array(
+                            "position", (2,), max_abs=limits.max_coordinate_m
+                        ).tolist(),
+                        "tolerance": tf.float("tolerance", 1e-4, 1.0, default=0.03),
+                    }
+                )
+            groups = []
+            for k, gr in enumerate(g.list("groups", 64, default=[])):
+                gf = Fields(gr, f"goal.groups[{k}]", ("objects", "region"))
+                groups.append(
+                    {
+                        "objects": _ids(
+                            gf.list("objects", len(object_ids)), gf.name("objects"), object_ids
+                        ),
+                        "region": _region_from_wire(gf.raw("region"), gf.name("region"), limits),
+                    }
+                )
+            keep = [
+                _region_from_wire(r, f"goal.keep_out[{k}]", limits)
+                for k, r in enumerate(g.list("keep_out", 64, default=[]))
+            ]
+            still = _ids(g.list("still", len(object_ids), default=[]), "goal.still", object_ids)
+            goal = {
+                "targets": targets,
+                "groups": groups,
+                "keep_out": keep,
+                "still": still,
+                "still_tolerance": g.float("still_tolerance", 1e-4, 1.0, default=0.01),
+            }
+        mode = f.str("mode", 16, default="auto")
+        if mode not in ("task", "explore", "auto"):
+            raise WireError(ErrorCode.INVALID_FIELD, "must be task, explore or auto", "mode")
+        tb = (
+            f.float("time_budget_s", 1e-3, limits.max_plan_time_s)
+            if f.has("time_budget_s")
+            else None
+        )
+        sb = f.int("sample_budget", 1, 100_000) if f.has("sample_budget") else None
+        if tb is None and sb is None:
+            if "time_budget_s" in f.obj:  # explicitly nil, no sample budget
+                raise WireError(
+                    ErrorCode.INVALID_FIELD,
+                    "set time_budget_s, sample_budget or both",
+                    "time_budget_s",
+                )
+            tb = 2.0
+        return cls(
+            tuple(float(x) for x in q),
+            goal,
+            mode,
+            tb,
+            sb,
+            f.int("seed", 0, 2**63 - 1, default=0),
+            f.int("n_hypotheses", 1, limits.max_hypotheses, default=8),
+            f.int("n_pushes", 1, 8, default=1),
+            f.int("n_alternatives", 0, 32, default=3),
+            f.float("risk_aversion", 0.0, 100.0, default=0.5),
+            f.float("speed", 0.01, 0.5, default=0.15),
+        )
+
+
+@dataclass(frozen=True)
+class PlanReply:
+    """Reply of ``plan`` / ``explore``: `planner.api.PlanResult` field by field.
+
+    ``status`` is the planner's outcome code ("success", "no_reachable_candidate", ...): a
+    plan that found nothing is still a reply, not an error. Arrays as in PlanResult:
+    trajectory t (S,), q/qd/qdd (S, D); pusher_xyz (S, 3); pred_t (T+1,), pred_hand
+    (T+1, 2), pred_mean/pred_std (T+1, N, 2) (frame 0: now); hypotheses (H, N, N).
+    """
+
+    body: dict[str, Any]
+
+    def to_wire(self) -> dict[str, Any]:
+        return _reply(self.body)
+
+    @classmethod
+    def from_wire(cls, obj: Mapping[str, Any]) -> PlanReply:
+        def dec(v: Any) -> Any:
+            if _is_ndarray_map(v):
+                return decode_array(v)
+            if isinstance(v, dict):
+                return {k: dec(x) for k, x in v.items()}
+            if isinstance(v, list):
+                return [dec(x) for x in v]
+            return v
+
+        return cls(dec(dict(obj)))
+
+    @property
+    def status(self) -> str:
+        return str(self.body["status"])
