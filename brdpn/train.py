@@ -24,6 +24,7 @@ import math
 import os
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -205,8 +206,14 @@ def build_net(config: PhysicsConfig | BeliefConfig) -> PhysicsNet | BeliefNet:
     return PhysicsNet(config) if isinstance(config, PhysicsConfig) else BeliefNet(config)
 
 
-def _t(x: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    return torch.tensor(x, dtype=dtype)
+def _t(
+    x: np.ndarray, dtype: torch.dtype = torch.float32, device: torch.device | None = None
+) -> torch.Tensor:
+    return torch.tensor(x, dtype=dtype, device=device)
+
+
+def _device(net: nn.Module) -> torch.device:
+    return next(net.parameters()).device
 
 
 def _keep_columns(n_classes: int, extra: bool, with_relations: bool) -> torch.Tensor:
@@ -219,13 +226,15 @@ def _keep_columns(n_classes: int, extra: bool, with_relations: bool) -> torch.Te
 @torch.no_grad()
 def fit_physics_norms(net: PhysicsNet, data: TrajectorySet, rng: np.random.Generator) -> None:
     """Set the physics net's input and target standardisation from training samples."""
+    dev = _device(net)
+    t = partial(_t, device=dev)
     c = net.config
     objs, edges, targets = [], [], []
     for _ in range(8):
         b = physics_batch(data, rng, 64, 1, c.n_classes)
         graph, nodes = prepare_nodes(
-            _t(b.pos0), _t(b.disp0), _t(b.hand), _t(b.diameters), _t(b.hand_diameter),
-            _t(b.relations), _t(b.counts, torch.long),
+            t(b.pos0), t(b.disp0), t(b.hand), t(b.diameters), t(b.hand_diameter),
+            t(b.relations), t(b.counts, torch.long),
         )  # fmt: skip
         obj_in, edge_in, _, _ = physics_features(
             net, graph, nodes["diameter"], nodes["is_hand"], nodes["pos"], nodes["disp"],
@@ -234,24 +243,28 @@ def fit_physics_norms(net: PhysicsNet, data: TrajectorySet, rng: np.random.Gener
         objs.append(obj_in[~nodes["is_hand"].bool()])
         edges.append(edge_in)
         valid = np.arange(b.pos0.shape[1])[None] < b.counts[:, None]  # (S, N)
-        targets.append(_t((b.target[:, 0] - b.pos0)[valid]) * c.scaler.velocity)
-    keep_obj = torch.tensor([f == "is_hand" for f in OBJECT_FIELDS])
+        targets.append(t((b.target[:, 0] - b.pos0)[valid]) * c.scaler.velocity)
+    keep_obj = torch.tensor([f == "is_hand" for f in OBJECT_FIELDS], device=dev)
     net.object_norm.fit(torch.cat(objs), keep=keep_obj)
-    net.edge_norm.fit(torch.cat(edges), keep=_keep_columns(c.n_classes, c.edge_extra, True))
+    net.edge_norm.fit(torch.cat(edges), keep=_keep_columns(c.n_classes, c.edge_extra, True).to(dev))
     net.target_norm.fit(torch.cat(targets), isotropic=True)
 
 
 @torch.no_grad()
 def fit_belief_norms(net: BeliefNet, data: TrajectorySet, rng: np.random.Generator) -> None:
     """Set the belief net's input standardisation from training windows."""
+    dev = _device(net)
+    t = partial(_t, device=dev)
     c = net.config
     b = belief_batch(data, rng, 64, 4)
     obj_in, edge_in, _, big, _ = belief_features(
-        net, _t(b.pos), _t(b.hand), _t(b.diameters), _t(b.hand_diameter), _t(b.counts, torch.long)
+        net, t(b.pos), t(b.hand), t(b.diameters), t(b.hand_diameter), t(b.counts, torch.long)
     )
     objects = big.node_object >= 0
-    net.object_norm.fit(obj_in[objects], keep=torch.tensor([f == "is_hand" for f in OBJECT_FIELDS]))
-    net.edge_norm.fit(edge_in, keep=_keep_columns(0, c.edge_extra, False))
+    net.object_norm.fit(
+        obj_in[objects], keep=torch.tensor([f == "is_hand" for f in OBJECT_FIELDS], device=dev)
+    )
+    net.edge_norm.fit(edge_in, keep=_keep_columns(0, c.edge_extra, False).to(dev))
 
 
 # ---------------------------------------------------------------------- losses
@@ -284,19 +297,21 @@ def physics_loss(
     With ``noise_corrected`` the target of step k is measured from the net's own
     (noisy or predicted) position at step k-1, so the net learns to undo drift.
     """
+    dev = _device(net)
+    t = partial(_t, device=dev)
     pos0, disp0 = _noisy(b, tc, rng, *stds)
-    p0 = _t(pos0)
+    p0 = t(pos0)
     pred = rollout(
-        net, p0, _t(disp0), _t(b.hand), _t(b.diameters), _t(b.hand_diameter),
-        _t(b.relations), _t(b.counts, torch.long),
+        net, p0, t(disp0), t(b.hand), t(b.diameters), t(b.hand_diameter),
+        t(b.relations), t(b.counts, torch.long),
     )  # fmt: skip
-    true = _t(b.target)  # (S, R, N, 2)
+    true = t(b.target)  # (S, R, N, 2)
     prev_pred = torch.cat([p0[:, None], pred[:, :-1]], 1)
-    prev_true = torch.cat([_t(b.pos0)[:, None], true[:, :-1]], 1)
+    prev_true = torch.cat([t(b.pos0)[:, None], true[:, :-1]], 1)
     pred_disp = pred - prev_pred
     ref = prev_pred.detach() if tc.noise_corrected else prev_true
     err = (pred_disp - (true - ref)) * net.config.scaler.velocity / net.target_norm.std
-    mask = _t(np.arange(b.pos0.shape[1])[None] < b.counts[:, None])[:, None, :, None]
+    mask = t(np.arange(b.pos0.shape[1])[None] < b.counts[:, None])[:, None, :, None]
     err = err * mask
     per = err.square() if tc.loss == "mse" else err.abs()
     return per.sum() / (mask.sum() * err.shape[1] * 2)
@@ -306,12 +321,15 @@ def belief_loss(
     net: BeliefNet, b: BeliefBatch, tc: TrainConfig, class_weights: torch.Tensor | None
 ) -> torch.Tensor:
     """Cross-entropy over object pairs on window steps >= loss_from."""
+    dev = _device(net)
+    t = partial(_t, device=dev)
     logits, _, graph = belief_logits(
-        net, _t(b.pos), _t(b.hand), _t(b.diameters), _t(b.hand_diameter),
-        _t(b.counts, torch.long),
+        net, t(b.pos), t(b.hand), t(b.diameters), t(b.hand_diameter),
+        t(b.counts, torch.long),
     )  # fmt: skip
     keep = (graph.pair_i >= 0) & (graph.pair_j >= 0)
-    labels = torch.tensor(b.joint_type)[graph.pair_scene, graph.pair_i, graph.pair_j][keep]
+    joint_type = torch.tensor(b.joint_type, device=dev)
+    labels = joint_type[graph.pair_scene, graph.pair_i, graph.pair_j][keep]
     lg = logits[keep][:, tc.loss_from :]  # (P', W', C)
     lab = labels[:, None].expand(-1, lg.shape[1])
     return nn.functional.cross_entropy(
@@ -329,6 +347,8 @@ def evaluate_physics(
     Returns mean Euclidean error, RMSE, the error at the last frame, and the error of
     predicting that nothing moves (``static_cm``, the reference any useful model beats).
     """
+    dev = _device(net)
+    t = partial(_t, device=dev)
     net.eval()
     idx = np.arange(min(len(val), max_traj))
     H = int(min(horizon, val.lengths[idx].min() - 2))
@@ -336,11 +356,11 @@ def evaluate_physics(
     for s in range(0, len(idx), chunk):
         m = idx[s : s + chunk]
         counts = val.counts[m]
-        rel = _t(val.joint_one_hot(m, net.config.n_classes))
+        rel = t(val.joint_one_hot(m, net.config.n_classes))
         pred = rollout(
-            net, _t(val.pos[m, 1]), _t(val.pos[m, 1] - val.pos[m, 0]), _t(val.hand[m, 1 : H + 2]),
-            _t(val.diameters[m]), _t(val.hand_diameter[m]), rel, _t(counts, torch.long),
-        ).double().numpy()  # fmt: skip
+            net, t(val.pos[m, 1]), t(val.pos[m, 1] - val.pos[m, 0]), t(val.hand[m, 1 : H + 2]),
+            t(val.diameters[m]), t(val.hand_diameter[m]), rel, t(counts, torch.long),
+        ).double().cpu().numpy()  # fmt: skip
         true = val.pos[m, 2 : H + 2]
         mask = (np.arange(val.max_objects)[None] < counts[:, None])[:, None, :]
         d = np.linalg.norm(pred - true, axis=-1) * 100.0  # (S, H, N) cm
@@ -368,6 +388,8 @@ def belief_trajectory_probs(
     Shapes:
         -> probs (P, L-1, C) for the pairs of ``graph`` (one frame of the batch), graph
     """
+    dev = _device(net)
+    t = partial(_t, device=dev)
     L = int(val.lengths[idx].min())
     state = None
     out = []
@@ -375,8 +397,8 @@ def belief_trajectory_probs(
     for t0 in range(0, L - 1, chunk_t):
         t1 = min(L - 1, t0 + chunk_t)
         logits, state, graph = belief_logits(
-            net, _t(val.pos[idx, t0 : t1 + 1]), _t(val.hand[idx, t0 : t1 + 1]),
-            _t(val.diameters[idx]), _t(val.hand_diameter[idx]), _t(val.counts[idx], torch.long),
+            net, t(val.pos[idx, t0 : t1 + 1]), t(val.hand[idx, t0 : t1 + 1]),
+            t(val.diameters[idx]), t(val.hand_diameter[idx]), t(val.counts[idx], torch.long),
             state,
         )  # fmt: skip
         out.append(torch.softmax(logits, -1))
@@ -394,6 +416,7 @@ def evaluate_belief(
     pairs with the hand included (the paper's measure), at the last frame; the hand's
     pairs are known to be unjointed (the API never asks about them) and count as correct.
     """
+    dev = _device(net)
     net.eval()
     idx_all = np.arange(min(len(val), max_traj))
     hit = tot = hit_j = tot_j = hit_f = tot_f = hit_p = tot_p = 0.0
@@ -405,7 +428,7 @@ def evaluate_belief(
         pred = probs.argmax(-1)  # (P, W)
         obj = (graph.pair_i >= 0) & (graph.pair_j >= 0)
         lab = torch.zeros_like(graph.pair_i)
-        lab[obj] = torch.tensor(val.joint_type[idx])[
+        lab[obj] = torch.tensor(val.joint_type[idx], device=dev)[
             graph.pair_scene[obj], graph.pair_i[obj], graph.pair_j[obj]
         ]
         ok = (pred == lab[:, None]).double()
@@ -493,6 +516,7 @@ def train(
     resume: bool = False,
     data_recipe: dict[str, Any] | None = None,
     progress: bool = True,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Train one net within ``tc.budget_min`` minutes; returns the best validation figures."""
     out = Path(out_dir)
@@ -511,6 +535,7 @@ def train(
         cfg_cls = PhysicsConfig if tc.net == "physics" else BeliefConfig
         net = build_net(config_from_dict(cfg_cls, meta["net_config"]))
         net.load_state_dict(checkpoint.unprefixed("net", tensors))
+        net.to(device)
         opt = torch.optim.AdamW(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         checkpoint.optimizer_from_flat(opt, tensors, meta["optimizer"])
         rng.bit_generator.state = meta["numpy_rng"]
@@ -520,7 +545,7 @@ def train(
         sched_state = meta["scheduler"]
         log.info("resumed %s at step %d (best %.4f)", last_stem, step, best_score)
     elif tc.init:
-        net = initial_net(tc)
+        net = initial_net(tc).to(device)
         opt = torch.optim.AdamW(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         sched_state = None
         log.info("initialised from %s", tc.init)
@@ -529,6 +554,7 @@ def train(
         net = build_net(net_config(tc, scaler))
         if net.config.standardise:
             (fit_physics_norms if tc.net == "physics" else fit_belief_norms)(net, train_set, rng)
+        net.to(device)
         opt = torch.optim.AdamW(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         sched_state = None
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -541,7 +567,7 @@ def train(
     class_weights = None
     if tc.net == "belief" and tc.class_weighting:
         w = 1.0 / np.sqrt(np.maximum(class_prior, 1e-3))
-        class_weights = torch.tensor(w / w.mean(), dtype=torch.float32)
+        class_weights = torch.tensor(w / w.mean(), dtype=torch.float32, device=device)
     mask = np.arange(train_set.max_objects)[None] < train_set.counts[:, None]
     pos_std = float(train_set.pos.transpose(0, 2, 1, 3)[mask].std())
     disp_std = float(np.diff(train_set.pos, axis=1).transpose(0, 2, 1, 3)[mask].std())

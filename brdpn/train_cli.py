@@ -106,7 +106,9 @@ def _train(args: argparse.Namespace) -> int:
             val_set, train_set = train_set.subset(idx[-n_val:]), train_set.subset(idx[:-n_val])
             recipe["val"] = f"last {n_val} trajectories of the training set (held out)"
         recipe["n_train_trajectories"] = len(train_set)
-    result = train(tc, train_set, val_set, args.out, resume=args.resume, data_recipe=recipe)
+    result = train(
+        tc, train_set, val_set, args.out, resume=args.resume, data_recipe=recipe, device=args.device
+    )
     print(json.dumps(result, indent=1))
     return 0
 
@@ -188,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--resume", action="store_true", help="continue from OUT/last")
         s.add_argument("--allow-partial", action="store_true", help="use incomplete data sets")
         s.add_argument("--threads", type=int, default=1, help="torch threads")
+        s.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
         s.add_argument("--set", nargs="*", default=[], help="TrainConfig fields key=value")
         s.add_argument("--override", nargs="*", default=[], help="net config fields key=value")
     s = sub.add_parser("evaluate", help="validation figures of checkpoints or models")
