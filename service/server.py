@@ -4,7 +4,7 @@ Keys (``P`` = prefix, default ``brdpn/v1``; docs/PROTOCOL.md has every field):
 
     P/info, P/health, P/sessions/create, P/sessions/list      any instance
     P/instance/<iid>/{info,health,create,list}                one given instance
-    P/session/<sid>/{observe,belief,predict,close}            the session's owner only
+    P/session/<sid>/{observe,belief,predict,plan,explore,close}   the session's owner only
     P/session/<sid>/frames                                    put: stream frames
     P/instances/<iid>                                         liveliness token
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -85,3 +87,70 @@ def test_shipped_zenoh_configs_parse(name: str) -> None:
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     with pytest.raises(ValueError, match="zenoh_config"):
         zenoh_config(CONFIG_DIR / "missing.json5")
+
+
+def _make_certs(d: Path) -> None:
+    """A CA and a service certificate for "localhost" (the commands of docs/SERVICE.md)."""
+
+    def ossl(*a: str) -> None:
+        subprocess.run(["openssl", *a], cwd=d, check=True, capture_output=True, timeout=60)
+
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+    ossl(
+        "req",
+        "-x509",
+        *ec,
+        "-days",
+        "2",
+        "-subj",
+        "/CN=brdpn-ca",
+        "-keyout",
+        "ca-key.pem",
+        "-out",
+        "ca.pem",
+    )
+    ossl("req", *ec, "-subj", "/CN=localhost", "-keyout", "service-key.pem", "-out", "service.csr")
+    (d / "san.ext").write_text("subjectAltName=DNS:localhost\n")
+    ossl(
+        "x509",
+        "-req",
+        "-in",
+        "service.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca-key.pem",
+        "-CAcreateserial",
+        "-days",
+        "2",
+        "-extfile",
+        "san.ext",
+        "-out",
+        "service.pem",
+    )
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
+def test_tls_endpoint_serves_verified_clients_only(tmp_path: Path) -> None:
+    _make_certs(tmp_path)
+    text = (CONFIG_DIR / "tls.json5").read_text().replace("/etc/brdpn/tls", str(tmp_path))
+    port = free_port()
+    text = text.replace("tls/localhost:7447", f"tls/localhost:{port}")
+    (tmp_path / "svc.json5").write_text(text)
+    cfg = ServiceConfig(
+        state_dir=tmp_path / "state", model="untrained", zenoh_config=tmp_path / "svc.json5"
+    )
+    with Service(cfg, load_backend("untrained")) as svc:
+        client = {
+            "mode": "client",
+            "connect": {"endpoints": [f"tls/localhost:{port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": {"root_ca_certificate": str(tmp_path / "ca.pem")}}},
+        }
+        (tmp_path / "client.json5").write_text(json.dumps(client))
+        with BrdpnClient(zenoh_config=str(tmp_path / "client.json5"), timeout=10) as c:
+            assert c.wait_ready(timeout=20).instance_id == svc.instance_id
+        del client["transport"]  # no CA: the service's certificate cannot be verified
+        (tmp_path / "noca.json5").write_text(json.dumps(client))
+        with pytest.raises(zenoh.ZError):
+            BrdpnClient(zenoh_config=str(tmp_path / "noca.json5"), timeout=2)
