@@ -774,6 +774,8 @@ def run_plan(
     model: object, state: object, req: PlanRequest, cfg: PlannerConfig = DEFAULT_CONFIG
 ) -> PlanResult:
     """`planner.api.plan`: BRDPN's rollout as the dynamics, the belief state as the scene."""
+    if abs(float(model.frame_dt) - FRAME_DT) > 1e-9:
+        raise ValueError(f"model.frame_dt: the planner times pushes at {FRAME_DT} s frames")
     scene = scene_from_state(model, state)
     dyn = model_dynamics(model, scene.diameters, scene.hand_diameter, cfg.rollout_chunk)
     return plan_scene(dyn, scene, req, cfg, str(getattr(model, "version", "")))

@@ -56,3 +56,24 @@ def test_two_rounds_with_the_simulated_arm() -> None:
         assert not np.allclose(steps[1].result.q_start, REST_Q)
     assert final.n_frames == state.n_frames + sum(len(s.pos) for s in steps)
     assert q_after.shape == (6,)
+
+
+def test_the_loop_stops_with_the_failed_plan_when_nothing_is_reachable() -> None:
+    pos = np.array([[0.0, 0.6], [0.15, 0.6]])  # beyond the pusher's workspace
+    d = np.array([0.1, 0.1])
+    model = BRDPN.untrained("mixed", seed=0)
+    state = observe_at_rest(model, model.new_belief(d, 0.1), pos)
+    req = PlanRequest(
+        q_start=tuple(REST_Q),
+        goal=Goal(targets=(ObjectTarget(0, (0.0, 0.7), 0.03),)),
+        mode=PlanMode.TASK,
+        time_budget_s=None,
+        sample_budget=12,
+        n_hypotheses=2,
+    )
+    with World(WorldConfig(arm=False)) as world:
+        world.reset(Scene(diameters=d, positions=pos))
+        steps, final = closed_loop(model, world, state, req, max_pushes=3)
+    assert len(steps) == 1 and not steps[0].result.ok
+    assert steps[0].result.status.value == "no_reachable_candidate"
+    assert steps[0].pos.shape == (0, 2, 2) and final.n_frames == state.n_frames
