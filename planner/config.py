@@ -35,23 +35,51 @@ class PushSpace:
     jerk: float = 2.0  # m/s^3 (timing.time_push's default, so the simulator times it alike)
     settle_frames: int = 2  # model frames predicted after the pusher stops
 
+    def __post_init__(self) -> None:
+        if not 0 < self.length_min < self.length_max:
+            raise ValueError(f"length_min: must be in (0, length_max), got {self.length_min}")
+        if not 0 < self.reach_min < self.reach_max:
+            raise ValueError(f"reach_min: must be in (0, reach_max), got {self.reach_min}")
+        for name in ("via_max", "standoff", "workspace_radius", "approach_height"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        for name in ("accel", "jerk"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.n_via < 0 or self.path_points < 2 or self.settle_frames < 1:
+            raise ValueError("n_via, path_points, settle_frames: need >= 0, >= 2, >= 1")
+
 
 @dataclass(frozen=True)
 class OptimiserConfig:
     """Cross-entropy method over push vectors, with elites kept and a seeded generator."""
 
     n_candidates: int = 24  # K per iteration
-    first_population: int = 12  # K of the first iteration, before its cost is measured
+    first_population: int = 12  # K of the first iteration under a time budget (its cost
+    # is not known yet)
     n_elites: int = 4
     max_iterations: int = 8
     fresh_fraction: float = 0.2  # share of each population drawn from the prior again
-    smoothing: float = 0.3  # std <- smoothing * old + (1 - smoothing) * elite std
     init_std: tuple[float, float, float, float, float] = (0.02, 0.02, 0.35, 0.05, 0.02)
     min_std: tuple[float, float, float, float, float] = (0.003, 0.003, 0.03, 0.005, 0.003)
     # (x0, y0, heading, length, every via offset)
     patience: int = 2  # stop after this many iterations without improvement
     search_hypotheses: int = 2  # hypotheses (most likely first) scored during the search
     rescore: int = 4  # best distinct candidates re-scored under all hypotheses at the end
+
+    def __post_init__(self) -> None:
+        for name in (
+            "n_candidates", "first_population", "n_elites", "max_iterations", "patience",
+            "search_hypotheses", "rescore",
+        ):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.fresh_fraction <= 1.0:
+            raise ValueError(f"fresh_fraction: must be in [0, 1], got {self.fresh_fraction}")
+        for name in ("init_std", "min_std"):
+            v = getattr(self, name)
+            if len(v) != 5 or min(v) <= 0:
+                raise ValueError(f"{name}: need 5 positive stds (x0, y0, heading, length, via)")
 
 
 @dataclass(frozen=True)

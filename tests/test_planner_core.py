@@ -293,3 +293,12 @@ def test_optimiser_warm_start_is_scored_first() -> None:
         allowance=lambda n: n, warm=warm,
     )  # fmt: skip
     assert s.best == 0 and s.scores[0] == 0.0
+
+
+def test_configs_refuse_bad_values_naming_the_field() -> None:
+    with pytest.raises(ValueError, match="^n_candidates"):
+        OptimiserConfig(n_candidates=0)
+    with pytest.raises(ValueError, match="^init_std"):
+        OptimiserConfig(init_std=(0.1, 0.1))
+    with pytest.raises(ValueError, match="^length_min"):
+        PushSpace(length_min=0.5)
