@@ -154,3 +154,29 @@ def test_tls_endpoint_serves_verified_clients_only(tmp_path: Path) -> None:
         (tmp_path / "noca.json5").write_text(json.dumps(client))
         with pytest.raises(zenoh.ZError):
             BrdpnClient(zenoh_config=str(tmp_path / "noca.json5"), timeout=2)
+
+
+def test_access_control_example_limits_what_each_user_may_do(tmp_path: Path) -> None:
+    creds = tmp_path / "credentials.txt"
+    creds.write_text("viewer:look\nrobot:push\n")
+    port = free_port()
+    text = (CONFIG_DIR / "access-control.json5").read_text()
+    text = text.replace("/etc/brdpn/credentials.txt", str(creds))
+    (tmp_path / "svc.json5").write_text(text.replace("127.0.0.1:7447", f"127.0.0.1:{port}"))
+    cfg = ServiceConfig(
+        state_dir=tmp_path / "state", model="untrained", zenoh_config=tmp_path / "svc.json5"
+    )
+    sc = wire.Scene(("a",), np.array([0.1]), np.array([[0.0, 0.0]]))
+    with Service(cfg, load_backend("untrained")):
+        for user, pw in (("viewer", "look"), ("robot", "push")):
+            f = _write_config(
+                tmp_path / f"{user}.json5", port, "client", {"user": user, "password": pw}, False
+            )
+            with BrdpnClient(zenoh_config=str(f), timeout=5, retries=0) as c:
+                assert c.wait_ready(timeout=20).status == "degraded"
+                if user == "robot":
+                    assert wire.SESSION_ID_RE.match(c.create(sc).session.session_id)
+                else:
+                    with pytest.raises(ServiceError) as e:
+                        c.create(sc)
+                    assert e.value.code == "unavailable"  # denied: no queryable reached
