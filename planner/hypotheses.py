@@ -57,13 +57,16 @@ def relevant_entropy(belief: np.ndarray, objects: tuple[int, ...] | None) -> flo
 def sample_hypotheses(
     belief: np.ndarray, n: int, rng: np.random.Generator, certain: float = 0.999
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Draw up to ``n`` distinct joint assignments from the belief, most likely first.
+    """Up to ``n`` distinct joint assignments with weights that approximate the belief.
 
-    The first hypothesis is the most likely assignment (argmax per pair); the other n-1 are
-    sampled pair by pair from the belief through ``rng``; pairs whose top class has
-    probability >= ``certain`` always take it. Duplicates are merged, and each distinct
-    assignment is weighted by its probability under the belief, normalised over the set
-    (so a certain belief gives one hypothesis of weight 1).
+    Pairs whose top class has probability >= ``certain`` take it. If the other pairs admit
+    at most ``n`` assignments (classes of non-zero probability), all are enumerated and
+    weighted exactly by their probability (normalised); otherwise ``n`` assignments are
+    drawn pair by pair through ``rng`` and weighted by how often each was drawn (Monte
+    Carlo: unbiased, where weighting draws by their probability would put nearly all the
+    weight on the mode of a wide belief). Either way the result is sorted by weight, most
+    likely first (ties: enumeration or draw order), and a certain belief gives one
+    hypothesis of weight 1.
 
     Shapes: belief (N, N, C) -> hypotheses (H, N, N) int64 (H <= n), weights (H,).
     """
@@ -72,20 +75,33 @@ def sample_hypotheses(
     b = _check_belief(belief)
     N, _, C = b.shape
     iu, ju = np.triu_indices(N, k=1)
-    if len(iu) == 0:  # one object: nothing to be uncertain about
-        return np.zeros((1, N, N), dtype=np.int64), np.ones(1)
     p = b[iu, ju]  # (P, C) upper-triangle pairs
     top = p.argmax(-1)
-    fixed = p.max(-1) >= certain
-    u = rng.random((n - 1, len(iu)))  # one uniform per sampled pair: the only randomness
-    cdf = np.cumsum(p, axis=-1)
-    draws = np.minimum((u[..., None] > cdf[None]).sum(-1), C - 1)  # (n-1, P)
-    draws[:, fixed] = top[fixed]
-    rows = np.concatenate([top[None], draws], axis=0)  # (n, P)
-    _, first = np.unique(rows, axis=0, return_index=True)
-    rows = rows[np.sort(first)]  # distinct, in order of first appearance
-    logp = np.log(np.clip(p[np.arange(len(iu))[None], rows], 1e-300, None)).sum(-1)
-    w = np.exp(logp - logp.max())
+    open_pairs = np.flatnonzero(p.max(-1) < certain)
+    support = [np.flatnonzero(p[k] > 1e-12) for k in open_pairs]
+    count = 1
+    for s in support:
+        count *= len(s)
+        if count > n:
+            break
+    if count <= n:  # few assignments: enumerate them, exact weights
+        rows = np.repeat(top[None], count, axis=0)  # (H, P)
+        if len(open_pairs):
+            grid = np.stack(np.meshgrid(*support, indexing="ij"), -1).reshape(-1, len(support))
+            rows[:, open_pairs] = grid
+        logp = np.log(np.clip(p[np.arange(len(iu))[None], rows], 1e-300, None)).sum(-1)
+        w = np.exp(logp - logp.max()) if len(rows) else np.ones(0)
+    else:  # Monte Carlo: n draws, merged, weighted by their counts
+        u = rng.random((n, len(iu)))  # one uniform per pair and draw: the only randomness
+        cdf = np.cumsum(p, axis=-1)
+        rows = np.minimum((u[..., None] > cdf[None]).sum(-1), C - 1)  # (n, P)
+        fixed = np.setdiff1d(np.arange(len(iu)), open_pairs)
+        rows[:, fixed] = top[fixed]
+        uniq, first, counts = np.unique(rows, axis=0, return_index=True, return_counts=True)
+        order = np.argsort(first)  # order of first appearance
+        rows, w = uniq[order], counts[order].astype(float)
+    order = np.argsort(-w, kind="stable")
+    rows, w = rows[order], w[order]
     hyps = np.zeros((len(rows), N, N), dtype=np.int64)
     hyps[:, iu, ju] = rows
     hyps[:, ju, iu] = rows

@@ -54,6 +54,25 @@ def test_hypotheses_are_seeded_distinct_symmetric_and_most_likely_first() -> Non
     np.testing.assert_allclose(w1 / w1[0], np.asarray(p) / p[0])
 
 
+def test_few_open_pairs_are_enumerated_with_exact_weights() -> None:
+    b = _belief(3, {(0, 1): [0.7, 0.3, 0, 0], (1, 2): [0.0, 0.0, 0.2, 0.8]})
+    hyps, w = sample_hypotheses(b, 4, np.random.default_rng(0))
+    assert len(w) == 4
+    np.testing.assert_allclose(w, [0.7 * 0.8, 0.3 * 0.8, 0.7 * 0.2, 0.3 * 0.2])
+    assert [(h[0, 1], h[1, 2]) for h in hyps] == [(0, 3), (1, 3), (0, 2), (1, 2)]
+
+
+def test_a_wide_belief_is_sampled_with_count_weights_not_collapsed_on_its_mode() -> None:
+    N = 6
+    b = np.broadcast_to(np.array([0.85, 0.05, 0.05, 0.05]), (N, N, 4)).copy()
+    b[np.arange(N), np.arange(N)] = [1.0, 0, 0, 0]
+    _, w = sample_hypotheses(b, 8, np.random.default_rng(1))
+    assert abs(w.sum() - 1) < 1e-12
+    np.testing.assert_allclose(w * 8, np.round(w * 8))  # counts out of 8 draws
+    assert w.max() < 0.5  # the mode's product probability (0.85^15 = 0.09) does not rule
+    assert (np.diff(w) <= 0).all()  # most frequent first
+
+
 def test_relevant_entropy_only_counts_pairs_touching_goal_objects() -> None:
     b = _belief(4, {(2, 3): [0.5, 0.5, 0, 0]})
     assert relevant_entropy(b, (0,)) == 0.0
@@ -296,9 +315,9 @@ def test_optimiser_warm_start_is_scored_first() -> None:
 
 
 def test_configs_refuse_bad_values_naming_the_field() -> None:
-    with pytest.raises(ValueError, match="^n_candidates"):
+    with pytest.raises(ValueError, match=r"^n_candidates"):
         OptimiserConfig(n_candidates=0)
-    with pytest.raises(ValueError, match="^init_std"):
+    with pytest.raises(ValueError, match=r"^init_std"):
         OptimiserConfig(init_std=(0.1, 0.1))
-    with pytest.raises(ValueError, match="^length_min"):
+    with pytest.raises(ValueError, match=r"^length_min"):
         PushSpace(length_min=0.5)
