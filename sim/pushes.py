@@ -141,21 +141,28 @@ def straight_push(
     scene: Scene, rng: np.random.Generator, length: float, target: int | None = None
 ) -> np.ndarray:
     """A straight push of `length` m towards object `target` (random by default), from a
-    random bearing, starting 2-5 cm before contact.
+    random bearing, starting 2-5 cm before contact. With a random target, objects that
+    cannot be pushed from inside the workspace (e.g. pushed out of it) are skipped.
+
+    Raises:
+        ValueError: no clear start for `target` (or for any object).
 
     Shapes: -> (2, 2).
     """
-    k = int(rng.integers(scene.n)) if target is None else target
+    first = int(rng.integers(scene.n)) if target is None else target
+    others = [] if target is not None else [k for k in range(scene.n) if k != first]
     r = scene.diameters / 2
-    for _ in range(100):
-        ang = rng.uniform(0, 2 * np.pi)
-        u = np.array([np.cos(ang), np.sin(ang)])
-        p0 = scene.positions[k] + u * (r[k] + PUSHER_R + rng.uniform(0.02, 0.05))
-        p0 = p0 + np.array([-u[1], u[0]]) * rng.uniform(-0.5, 0.5) * r[k]
-        gap = np.linalg.norm(scene.positions - p0, axis=1) - r - PUSHER_R
-        if np.linalg.norm(p0) < WORKSPACE_RADIUS - 0.02 and np.all(gap > 0.005):
-            return _clip_to_workspace(np.stack([p0, p0 - length * u]))
-    raise ValueError(f"target: no clear straight push found for object {k}")
+    for k in [first, *others]:
+        for _ in range(100):
+            ang = rng.uniform(0, 2 * np.pi)
+            u = np.array([np.cos(ang), np.sin(ang)])
+            p0 = scene.positions[k] + u * (r[k] + PUSHER_R + rng.uniform(0.02, 0.05))
+            p0 = p0 + np.array([-u[1], u[0]]) * rng.uniform(-0.5, 0.5) * r[k]
+            gap = np.linalg.norm(scene.positions - p0, axis=1) - r - PUSHER_R
+            if np.linalg.norm(p0) < WORKSPACE_RADIUS - 0.02 and np.all(gap > 0.005):
+                return _clip_to_workspace(np.stack([p0, p0 - length * u]))
+    raise ValueError(f"target: no clear straight push found for object {first}"
+                     + (" or any other object" if others else ""))  # fmt: skip
 
 
 def _clip_to_workspace(path: np.ndarray) -> np.ndarray:

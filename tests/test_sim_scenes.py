@@ -113,3 +113,15 @@ def test_bad_scene_values_are_refused() -> None:
         scenes.dense_scene(np.random.default_rng(0), "4x4")
     with pytest.raises(ValueError, match="family"):
         GenConfig(family="cluttered")
+
+
+def test_straight_push_skips_objects_out_of_reach() -> None:
+    d = np.array([0.1, 0.1])
+    x = np.array([[0.9, 0.0], [0.0, 0.1]])  # object 0 far outside the workspace
+    sc = scenes.Scene(d, x)
+    for s in range(5):
+        path = pushes.straight_push(sc, np.random.default_rng(s), 0.3)
+        _check_path(sc, path)
+        assert np.linalg.norm(path[0] - x[1]) < 0.16  # aimed at the reachable object
+    with pytest.raises(ValueError, match="object 0"):
+        pushes.straight_push(sc, np.random.default_rng(0), 0.3, target=0)
