@@ -329,7 +329,7 @@ class BeliefResult:
         pairs: unordered object pairs per frame, summed over trajectories.
         reliability: calibration over all pairs and frames from first contact on.
         n_trajectories: trajectories evaluated.
-        paper_style: (first frame, last frame) accuracy counted as the paper does, over
+        paper_style: (first contact, last frame) accuracy counted as the paper does, over
             ordered pairs with the hand included; the hand's pairs (never jointed, not
             predicted by this API) are counted as right.
     """
@@ -365,7 +365,7 @@ def belief_metrics(
     ok_t, n_t = np.zeros(T), np.zeros(T)
     confs, hits = [], []
     final_ok = final_n = 0
-    hand_ok = np.zeros(2)  # (first, last frame), ordered pairs incl. the hand's
+    hand_ok = np.zeros(2)  # (first contact, last frame), ordered pairs incl. the hand's
     hand_n = 0
     for m, b in enumerate(beliefs):
         L, n = b.shape[0], b.shape[1]
@@ -386,7 +386,7 @@ def belief_metrics(
         hits.append(correct[after].reshape(-1))
         final_ok += int(correct[-1].sum())
         final_n += len(iu)
-        hand_ok += 2 * correct[[0, -1]].sum(1) + 2 * n
+        hand_ok += 2 * correct[[min(int(contact[m]), L - 1), -1]].sum(1) + 2 * n
         hand_n += 2 * len(iu) + 2 * n
     with np.errstate(invalid="ignore", divide="ignore"):
         acc_c = np.where(n_c > 0, ok_c / np.maximum(n_c, 1), np.nan)

@@ -330,6 +330,39 @@ def _targets(run: Run) -> list[tuple[str, str, str, str, str]]:
     return rows
 
 
+def _headline(run: Run) -> list[list[str]]:
+    """One row per model (and the paper's figures) of the headline table."""
+    rows = []
+    for model, j in run.joints.items():
+        mine = {n: r for (m, n), r in run.results.items() if m == model}
+        r9 = mine.get(f"sparse-{j}-9")
+        dense = [r.physics_gt for n, r in mine.items() if n.startswith(f"dense-{j}")]
+        shifted = mine.get("shifted-fixed")
+        cells = [model]
+        g = r9.physics_gt if r9 else None
+        cells.append(f"{_f(g.mean_cm)} ({_f(g.rmse_cm)})" if g else "-")
+        d = ev.pool_stats(dense) if dense else None
+        cells.append(f"{_f(d.mean_cm)} ({_f(d.rmse_cm)})" if d else "-")
+        cells.append(_f(r9.belief.final, 3) if r9 else "-")
+        q = [r9.queries.get((50, v)) for v in ("brdpn", "propnet_gt")] if r9 else [None, None]
+        cells.append(" / ".join(_f(s.mean_cm) if s else "-" for s in q))
+        if shifted is not None:
+            pooled = [
+                ev.pool_stats([st for (k, vv), st in shifted.queries.items() if vv == v])
+                for v in ("brdpn", "propnet_gt")
+            ]
+            cells.append(" / ".join(_f(p.mean_cm) for p in pooled)
+                         + f" (motion {_f(shifted.physics_gt.motion_cm, 1)})")  # fmt: skip
+        else:
+            cells.append("-")
+        rows.append(cells)
+    rows.append([
+        "*paper, fixed / mixed*", "5.1 / 8.2", "2.2-2.7 / 3.6-4.1", "0.997 / 0.98 (hand incl.)",
+        "fixed 5.0 / 4.5, mixed 9.8 / 8.3", "6.6 / about 4 (motion 19.5), real robot",
+    ])  # fmt: skip
+    return rows
+
+
 def _met(ok: bool) -> str:
     return "**met**" if ok else "**not met**"
 
@@ -413,6 +446,20 @@ def render_report(run: Run) -> str:
         "friction/mass/damping, 2-4 mm observation noise, one straight 30-60 cm push): "
         "error of the final position only, for queries at first contact + k frames.\n"
     )
+    add("## Headline\n")
+    add(
+        "Mean Euclidean error in cm (RMSE in parentheses). Sparse: 9 objects, 200-frame "
+        "rollouts; dense: pooled over the three grids, 50-frame pushes; belief: unordered object "
+        "pairs at the last frame; t=50: error of the remaining trajectory for a query at "
+        "frame 50 (sparse 9); sim-to-real: final position, pooled over query frames from "
+        "first contact on.\n"
+    )
+    add("| model | physics, true joints, sparse | physics, dense | belief | BRDPN / PropNet_gt "
+        "at t=50 | sim-to-real BRDPN / PropNet_gt |")  # fmt: skip
+    add("|---|---|---|---|---|---|")
+    for row in _headline(run):
+        add("| " + " | ".join(row) + " |")
+    add("")
     add("## Targets\n")
     trows = _targets(run)
     if not trows:
@@ -444,11 +491,11 @@ def render_report(run: Run) -> str:
     )
     add(
         "Object pairs, unordered (ours); *paper-style* = ordered pairs with the hand's pairs "
-        "counted as right, at the first and the last frame (what the paper's 'all pairs, "
-        "t = 0 -> 240' counts).\n"
+        "counted as right, at first contact and at the last frame (what the paper's Fig. 4, "
+        "'t = 0 -> 240' from first contact, counts).\n"
     )
     add("| set | model | at first contact | +50 frames | last frame | ECE | pairs "
-        "| paper-style first -> last |")  # fmt: skip
+        "| paper-style contact -> last |")  # fmt: skip
     add("|---|---|---|---|---|---|---|---|")
     for s, m, r in _each(run):
         b = r.belief

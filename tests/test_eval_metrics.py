@@ -112,7 +112,7 @@ def test_belief_metrics_on_literal_beliefs() -> None:
     np.testing.assert_allclose(r.accuracy_vs_frame, [0, 0, 1, 1])
     assert r.at_contact == 0.0 and r.final == 1.0 and r.pairs == 1
     # paper style: ordered pairs incl. the hand: (0,1), (1,0) + 4 hand pairs counted right
-    assert r.paper_style == pytest.approx((4 / 6, 6 / 6))
+    assert r.paper_style == pytest.approx((4 / 6, 6 / 6))  # wrong at contact (frame 1)
     np.testing.assert_array_equal(r.offsets, np.arange(5) - 1)
     np.testing.assert_allclose(r.accuracy_vs_contact[:4], [0, 0, 1, 1])  # offsets -1..2
     # frames 1..3 from contact: conf 1 wrong, 0.9 right, 0.9 right
