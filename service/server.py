@@ -427,6 +427,14 @@ class Service:
                 else timed_path(c.t, c.xy, dt)
             )
         T = max(len(p) for p in paths) - 1
+        work = len(paths) * (req.n_hypotheses + 1) * T
+        if work > self.limits.max_predict_work:
+            raise wire.WireError(
+                wire.ErrorCode.TOO_LARGE,
+                f"{len(paths)} candidates x {req.n_hypotheses + 1} hypotheses x {T} frames = "
+                f"{work} model steps exceed max_predict_work {self.limits.max_predict_work}",
+                "candidates",
+            )
         batch = np.stack(
             [np.concatenate([p, np.repeat(p[-1:], T + 1 - len(p), axis=0)]) for p in paths]
         )

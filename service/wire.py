@@ -420,6 +420,8 @@ class Limits:
         max_coordinate_m: bound on |x| and |y| of every position, metres.
         max_queued: queries waiting for a worker before new ones get OVERLOADED.
         max_plan_time_s: largest ``time_budget_s`` of a plan or explore query.
+        max_predict_work: bound on K x (H + 1) x T model steps of one predict (the
+            rollouts are K candidates x up to H + 1 distinct hypotheses x T frames).
     """
 
     max_objects: int = 32
@@ -433,6 +435,7 @@ class Limits:
     max_coordinate_m: float = 10.0
     max_queued: int = 256
     max_plan_time_s: float = 30.0
+    max_predict_work: int = 1 << 20
 
     def to_wire(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -24,6 +24,7 @@ LIMITS = wire.Limits(
     max_payload_bytes=200_000,
     max_objects=6,
     max_sessions=4,
+    max_predict_work=20_000,
 )
 
 
@@ -298,6 +299,12 @@ BAD = [
         wire.packb(_pred([{"kind": "timed", "t": [0, 1], "xy": [[0, 0]]}])),
         "invalid_field",
         "candidates[0].xy",
+    ),
+    (
+        "predict",
+        wire.packb(_pred([{**S, "end": [1.0, 0], "speed": 0.2}] * 8, n_hypotheses=64)),
+        "too_large",
+        "candidates",
     ),
     ("belief", wire.packb({"schema_version": 1, "x": 1}), "invalid_field", "x"),
     ("frames", wire.packb(_obs()), "unknown_operation", "key"),
