@@ -113,26 +113,56 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _package(args: argparse.Namespace) -> int:
-    physics, pmeta = load_trained_net(args.physics)
-    belief, bmeta = load_trained_net(args.belief)
-    if not isinstance(physics, PhysicsNet) or not isinstance(belief, BeliefNet):
-        print(
-            "brdpn-train package: --physics/--belief checkpoints are of the wrong kind",
-            file=sys.stderr,
-        )
-        return 2
-    prior = bmeta.get("recipe", {}).get("class_prior")
+def _net_source(spec: str, kind: str, joints: str | None) -> tuple[Any, dict[str, Any]]:
+    """A trained net from a training checkpoint stem or from ``release:DIR``."""
+    if spec.startswith("release:"):
+        from brdpn.keras_import import import_belief, import_physics, read_scaler
+
+        if joints is None:
+            raise SystemExit("brdpn-train package: --joints is needed with release: sources")
+        root = Path(spec.split(":", 1)[1])
+        scaler = read_scaler(root / "scalers.json", joints)
+        if kind == "physics":
+            net = import_physics(root / f"PN_{joints}.hdf5", scaler, joints)
+        else:
+            net = import_belief(root / f"TPN_{joints}.hdf5", scaler, joints)
+        name = f"{'PN' if kind == 'physics' else 'TPN'}_{joints}.hdf5"
+        return net, {"source": f"original release weights {name} (Keras import, unchanged)"}
+    net, meta = load_trained_net(spec)
     keys = ("train_config", "recipe", "metrics", "step")
-    meta = {
+    return net, {"source": spec, **{k: meta.get(k) for k in keys}}
+
+
+def _package(args: argparse.Namespace) -> int:
+    physics, pinfo = _net_source(args.physics, "physics", args.joints)
+    belief, binfo = _net_source(args.belief, "belief", args.joints)
+    if not isinstance(physics, PhysicsNet) or not isinstance(belief, BeliefNet):
+        print("brdpn-train package: --physics/--belief are of the wrong kind", file=sys.stderr)
+        return 2
+    prior = (binfo.get("recipe") or {}).get("class_prior") or (pinfo.get("recipe") or {}).get(
+        "class_prior"
+    )
+    meta: dict[str, Any] = {
         "version": args.version or Path(args.out).name,
         "class_prior": prior,
-        "physics_training": {k: pmeta.get(k) for k in keys},
-        "belief_training": {k: bmeta.get(k) for k in keys},
+        "physics_training": pinfo,
+        "belief_training": binfo,
         "note": args.note,
     }
+    if args.val:
+        from brdpn.train import evaluate_belief, evaluate_physics
+
+        val = _load_sets([args.val], False)
+        meta["validation"] = {
+            "set": args.val,
+            "n_trajectories": len(val),
+            "physics_true_joints": evaluate_physics(physics, val, args.horizon, len(val)),
+            "belief": evaluate_belief(belief, val, len(val)),
+            "command": "brdpn-train " + " ".join(args.argv),
+        }
     model = BRDPN(physics, belief, meta)
     stem = model.save(args.out)
+    print(json.dumps(meta.get("validation", {}), indent=1))
     print(f"wrote {stem}.safetensors and {stem}.json")
     return 0
 
@@ -207,11 +237,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="model stem, e.g. brdpn/models/default-mixed")
     s.add_argument("--version", default=None)
     s.add_argument("--note", default="")
+    s.add_argument("--joints", choices=("fixed", "mixed"), default=None, help="for release:")
+    s.add_argument("--val", default=None, help="embed validation figures on this set")
+    s.add_argument("--horizon", type=int, default=100)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.command == "package":
         return _package(args)
