@@ -1,0 +1,206 @@
+"""Benchmark the belief service over Zenoh on loopback (service in its own process).
+
+Measures round-trip latency (p50/p99) of observe and predict for a 9-object scene after
+100 observed frames, throughput with 8 concurrent clients, and memory per session; also
+times the model alone on the same calls (in this process) to split model time from
+service overhead. Seeded; prints a markdown table and writes JSON.
+
+    python bench/bench_service.py                      # full run (several minutes)
+    python bench/bench_service.py --quick              # fewer repeats
+
+Run it on an otherwise idle machine: the figures in docs/SERVICE.md say how loaded the
+machine was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from clients.client import BrdpnClient
+from service import wire
+from service.local import endpoint, free_port, spawn_service, stop, wait_health
+from service.model import load_backend
+from service.resample import straight_path
+
+
+def _scene(seed: int = 0) -> tuple[wire.Scene, np.ndarray, np.ndarray]:
+    """A 9-object sparse scene from the simulator, and 100 frames of a pusher sweeping it."""
+    from sim.scenes import sparse_scene
+
+    sc = sparse_scene(np.random.default_rng(seed), 9, "mixed")
+    ids = tuple(f"o{i}" for i in range(9))
+    T = 100
+    pos = np.repeat(sc.positions[None], T, 0)
+    hand = np.stack([np.linspace(-0.45, 0.45, T), np.full(T, -0.45)], 1)
+    return wire.Scene(ids, sc.diameters, sc.positions, 0.10), pos, hand
+
+
+def _pct(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs) * 1000
+    return {
+        "p50_ms": round(float(np.percentile(a, 50)), 2),
+        "p99_ms": round(float(np.percentile(a, 99)), 2),
+        "n": len(xs),
+    }
+
+
+def _timed(fn, n: int) -> list[float]:
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def _rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise RuntimeError("no VmRSS")
+
+
+def _cands(k: int, frames: int) -> list[wire.StraightPush]:
+    # 1 cm per frame (0.2 m/s): `frames` frames of push, fanned out in direction
+    length = 0.01 * frames
+    out = []
+    for i in range(k):
+        a = -0.3 + 0.6 * i / max(1, k - 1)
+        out.append(
+            wire.StraightPush(
+                (-0.35, -0.2), (-0.35 + length * np.cos(a), -0.2 + length * np.sin(a)), 0.2
+            )
+        )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", default="default-mixed")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--hypotheses", type=int, default=8)
+    ap.add_argument("--out", default="bench/out/bench_service.json")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    q = args.quick
+    H = args.hypotheses
+    scene, pos, hand = _scene()
+    res: dict[str, object] = {
+        "cpu_count": os.cpu_count(),
+        "loadavg_start": os.getloadavg(),
+        "hypotheses": H,
+    }
+    with tempfile.TemporaryDirectory() as state:
+        port = free_port()
+        proc = spawn_service(
+            Path(state), port, model=args.model, log_path=Path(state) / "service.log"
+        )
+        try:
+            wait_health(port, timeout=120, proc=proc)
+            with BrdpnClient(connect=[endpoint(port)], timeout=600) as c:
+                info = c.info()
+                res["model"] = info.models[0].to_wire()
+                sid = c.create(scene).session.session_id
+                c.observe(sid, wire.Frames(np.arange(100) * 0.05, pos, hand))
+                t_next = [100 * 0.05]
+
+                def obs1() -> None:
+                    c.observe(sid, wire.Frames(np.array(t_next), pos[-1:], hand[-1:]))
+                    t_next[0] += 0.05
+
+                res["observe_1_frame"] = _pct(_timed(obs1, 50 if q else 200))
+                other = c.create(scene).session.session_id
+                t100 = [0.0]
+
+                def obs100() -> None:
+                    c.observe(other, wire.Frames(t100[0] + np.arange(100) * 0.05, pos, hand))
+                    t100[0] += 5.0
+
+                res["observe_100_frames"] = _pct(_timed(obs100, 5 if q else 20))
+                for k, f, n in (
+                    (1, 50, 10 if q else 40),
+                    (64, 50, 2 if q else 5),
+                    (1, 100, 5 if q else 20),
+                    (64, 100, 1 if q else 3),
+                ):
+                    cands = _cands(k, f)
+                    c.predict(sid, cands, H)  # warm-up
+                    res[f"predict_{k}x{f}"] = _pct(
+                        _timed(lambda cands=cands: c.predict(sid, cands, H), n)
+                    )
+                res["belief"] = _pct(_timed(lambda: c.belief(sid), 50))
+                # throughput: 8 clients, each its own Zenoh session and belief session
+                dur = 10.0 if q else 30.0
+                counts, errors = [0] * 8, []
+
+                def client_loop(i: int) -> None:
+                    try:
+                        with BrdpnClient(connect=[endpoint(port)], timeout=600) as ci:
+                            s = ci.create(scene).session.session_id
+                            ci.observe(s, wire.Frames(np.arange(100) * 0.05, pos, hand))
+                            tn, end = 5.0, time.monotonic() + dur
+                            cand = _cands(1, 50)
+                            while time.monotonic() < end:
+                                ci.observe(s, wire.Frames(np.array([tn]), pos[-1:], hand[-1:]))
+                                tn += 0.05
+                                ci.predict(s, cand, H)
+                                counts[i] += 2
+                    except Exception as e:
+                        errors.append(repr(e))
+
+                ths = [threading.Thread(target=client_loop, args=(i,)) for i in range(8)]
+                t0 = time.monotonic()
+                for th in ths:
+                    th.start()
+                for th in ths:
+                    th.join()
+                wall = time.monotonic() - t0
+                res["throughput_8_clients"] = {
+                    "ops_per_s": round(sum(counts) / wall, 1),
+                    "ops": sum(counts),
+                    "wall_s": round(wall, 1),
+                    "mix": "observe 1 frame + predict 1x50, alternating",
+                    "errors": errors,
+                }
+                # memory per session: 100 sessions with 100 observed frames each
+                rss0 = _rss_kib(proc.pid)
+                made = [c.create(scene).session.session_id for _ in range(100)]
+                for s in made:
+                    c.observe(s, wire.Frames(np.arange(100) * 0.05, pos, hand))
+                rss1 = _rss_kib(proc.pid)
+                res["memory_per_session_kib"] = round((rss1 - rss0) / 100, 1)
+                res["disk_per_session_bytes"] = sum(
+                    f.stat().st_size for f in (Path(state) / "sessions" / made[0]).iterdir()
+                )
+        finally:
+            stop(proc)
+    # the model alone, in this process, on the same calls (service overhead = difference)
+    be = load_backend(args.model)
+    st = be.observe(be.new_state(scene), pos, hand)
+    res["model_only_observe_1_frame"] = _pct(
+        _timed(lambda: be.observe(st, pos[-1:], hand[-1:]), 50)
+    )
+    for k, f in ((1, 50), (64, 50)):
+        paths = np.stack([straight_path(cd.start, cd.end, cd.speed, 0.05) for cd in _cands(k, f)])
+        n = 10 if k == 1 else 2
+        res[f"model_only_predict_{k}x{f}"] = _pct(
+            _timed(lambda paths=paths: be.predict(st, paths, H, 0, scene.positions), n)
+        )
+    res["loadavg_end"] = os.getloadavg()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1))
+    print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

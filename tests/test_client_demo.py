@@ -1,0 +1,22 @@
+"""``brdpn-demo``, the README's first command: service process + robot cell, exit 0."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from clients.demo import main
+
+
+def test_demo_runs_end_to_end_and_saves_its_plot(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    rc = main(["--pushes", "2", "--objects", "3", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    lines = out.splitlines()
+    assert lines[1].startswith("push  frames")
+    assert [ln.split()[0] for ln in lines[2:5]] == ["0", "1", "2"]
+    assert (tmp_path / "demo_robot_cell.png").read_bytes()[:4] == b"\x89PNG"
+    assert "brdpn-service ready" in (tmp_path / "demo-service.log").read_text()
