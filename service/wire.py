@@ -384,6 +384,16 @@ def _check_nested_numbers(v: list, path: str, depth: int) -> None:
             raise WireError(ErrorCode.INVALID_FIELD, f"expected a list, got {type(x).__name__}", p)
 
 
+def _increasing(t: np.ndarray, path: str) -> None:
+    """Raise INVALID_FIELD naming the first timestamp not after its predecessor."""
+    bad = np.diff(t) <= 0
+    if bad.any():
+        k = int(np.argmax(bad)) + 1
+        raise WireError(
+            ErrorCode.INVALID_FIELD, "timestamps must strictly increase", f"{path}[{k}]"
+        )
+
+
 def check_schema_version(obj: object) -> None:
     """Raise UNSUPPORTED_SCHEMA unless ``obj`` is a map with our ``schema_version``."""
     if not isinstance(obj, Mapping):
@@ -622,15 +632,7 @@ class Frames:
         T = len(t)
         if T < 1:
             raise WireError(ErrorCode.INVALID_FIELD, "needs at least one frame", f.name("t"))
-        if T > 1:
-            d = np.diff(t)
-            if (d <= 0).any():
-                k = int(np.argmax(d <= 0)) + 1
-                raise WireError(
-                    ErrorCode.INVALID_FIELD,
-                    "timestamps must strictly increase",
-                    f"{f.name('t')}[{k}]",
-                )
+        _increasing(t, f.name("t"))
         pos = f.array("positions", (T, n_objects, 2), max_abs=limits.max_coordinate_m)
         pusher = f.array("pusher", (T, 2), max_abs=limits.max_coordinate_m)
         return cls(t, pos, pusher)
@@ -700,12 +702,7 @@ def _candidate_from_wire(obj: object, path: str, limits: Limits) -> Candidate:
             raise WireError(
                 ErrorCode.INVALID_FIELD, "a timed path needs at least 2 points", f.name("t")
             )
-        d = np.diff(t)
-        if (d <= 0).any():
-            k = int(np.argmax(d <= 0)) + 1
-            raise WireError(
-                ErrorCode.INVALID_FIELD, "timestamps must strictly increase", f"{f.name('t')}[{k}]"
-            )
+        _increasing(t, f.name("t"))
         xy = f.array("xy", (len(t), 2), max_abs=limits.max_coordinate_m)
         return TimedPath(t, xy)
     if kind == "straight":
