@@ -323,6 +323,7 @@ class BeliefResult:
         offsets: (K,) frames relative to first contact.
         accuracy_vs_contact: (K,) pair accuracy at each offset (NaN where no trajectory
             reaches it).
+        pairs_vs_contact: (K,) pairs (summed over trajectories) behind each offset.
         accuracy_vs_frame: (T,) pair accuracy at each absolute frame.
         at_contact: accuracy at the first-contact frame.
         final: accuracy at every trajectory's last frame.
@@ -336,6 +337,7 @@ class BeliefResult:
 
     offsets: np.ndarray
     accuracy_vs_contact: np.ndarray
+    pairs_vs_contact: np.ndarray
     accuracy_vs_frame: np.ndarray
     at_contact: float
     final: float
@@ -399,6 +401,7 @@ def belief_metrics(
     return BeliefResult(
         offsets=np.arange(K) - K0,
         accuracy_vs_contact=acc_c,
+        pairs_vs_contact=n_c.astype(np.int64),
         accuracy_vs_frame=acc_t,
         at_contact=float(acc_c[K0]) if n_c[K0] > 0 else float("nan"),
         final=final_ok / final_n if final_n else float("nan"),

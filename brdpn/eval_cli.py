@@ -296,9 +296,12 @@ class Run:
 
 
 def _targets(run: Run) -> list[tuple[str, str, str, str, str]]:
-    """(target, model, ours, required, met) rows for every model with the results needed."""
+    """(target, model, ours, required, met) rows for every trained model (untrained nets
+    are a floor: they ignore relations, so "within 10% of PropNet_gt" would be vacuous)."""
     rows = []
     for model, j in run.joints.items():
+        if model.startswith("untrained-"):
+            continue
         mine = {n: r for (m, n), r in run.results.items() if m == model}
         r9 = mine.get(f"sparse-{j}-9")
         dense = [r.physics_gt.mean_cm for n, r in mine.items() if n.startswith(f"dense-{j}")]
@@ -462,8 +465,12 @@ def render_report(run: Run) -> str:
     add("")
     add("## Targets\n")
     trows = _targets(run)
+    add(
+        "Targets of issue 3, on our data, checked for every trained model (untrained "
+        "models are shown only as a floor).\n"
+    )
     if not trows:
-        add("No target could be checked (no sparse-9 / dense / sparse results).\n")
+        add("No target could be checked (no trained model with sparse-9 / dense results).\n")
     else:
         add("| target | model | ours | required | |\n|---|---|---|---|---|")
         for t in trows:
@@ -591,9 +598,9 @@ def make_figures(run: Run) -> list[Path]:
             paper[s.name] = PAPER_PHYSICS[key]
     if bars:
         out.append(plots.physics_bars(bars, paper, fig / "physics_gt.png"))
-    curves = {f"{m} {n}": r.belief for (m, n), r in res.items() if n.startswith("sparse")}
+    curves = {(m, n): r.belief for (m, n), r in res.items() if n.startswith("sparse")}
     if not curves:
-        curves = {f"{m} {n}": r.belief for (m, n), r in res.items()}
+        curves = {(m, n): r.belief for (m, n), r in res.items()}
     if curves:
         out.append(plots.belief_curves(curves, fig / "belief_accuracy.png"))
         diagrams = {}

@@ -75,26 +75,42 @@ def physics_bars(
 
 
 def belief_curves(
-    curves: Mapping[str, BeliefResult],
+    curves: Mapping[tuple[str, str], BeliefResult],
     path: str | os.PathLike,
     title: str = "Belief accuracy from first contact",
-    max_offset: int | None = None,
+    min_share: float = 0.5,
 ) -> Path:
-    """Pair accuracy against frames since first contact, one line per (model, set)."""
-    fig, ax = plt.subplots(figsize=(5.5, 3.2))
-    for k, (name, r) in enumerate(curves.items()):
-        keep = np.isfinite(r.accuracy_vs_contact)
-        if max_offset is not None:
-            keep &= r.offsets <= max_offset
-        ax.plot(
-            r.offsets[keep], r.accuracy_vs_contact[keep], label=name, color=_COLORS[k % 10], lw=1.2
-        )
-    ax.axvline(0, color="k", lw=0.6, ls=":")
-    ax.set_xlabel("frames since first contact")
-    ax.set_ylabel("pair accuracy")
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=6, ncol=2)
-    ax.grid(alpha=0.3)
+    """Pair accuracy against frames since first contact: one panel per model, one line
+    per data set. Offsets reached by fewer than ``min_share`` of the pairs seen at the
+    best-covered offset are not drawn (a handful of trajectories would make them noise).
+
+    Args:
+        curves: {(model, set): BeliefResult}.
+    """
+    models = list(dict.fromkeys(m for m, _ in curves))
+    ncols = min(2, len(models))
+    nrows = -(-len(models) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.4 * ncols, 2.4 * nrows + 0.3),
+                             squeeze=False, sharey=True)  # fmt: skip
+    for ax in axes.flat[len(models) :]:
+        ax.set_visible(False)
+    for ax, m in zip(axes.flat, models, strict=False):
+        sets = [s for mm, s in curves if mm == m]
+        for k, s in enumerate(sets):
+            r = curves[(m, s)]
+            n = r.pairs_vs_contact
+            keep = np.isfinite(r.accuracy_vs_contact) & (n >= min_share * n.max())
+            ax.plot(r.offsets[keep], r.accuracy_vs_contact[keep], label=s,
+                    color=_COLORS[k % 10], lw=1.1)  # fmt: skip
+        ax.axvline(0, color="k", lw=0.6, ls=":")
+        ax.set_title(m, fontsize=8)
+        ax.set_xlabel("frames since first contact", fontsize=7)
+        ax.set_ylabel("pair accuracy", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.legend(fontsize=6)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
     return _save(fig, path)
 
 
