@@ -232,6 +232,18 @@ def load_model(spec: str, release_dir: Path | None, seed: int) -> BRDPN:
     return BRDPN.load(spec)
 
 
+def describe_model(spec: str, model: BRDPN) -> str:
+    """One line on where a model comes from (for the report)."""
+    if spec.startswith("untrained-"):
+        return "random initialisation (`BRDPN.untrained`), a floor"
+    if spec.startswith("release-"):
+        return "the authors' released Keras weights, imported by `brdpn.keras_import`"
+    physics = model.physics.config
+    size = "release" if tuple(physics.relation_encoder) == (150, 150, 150, 150) else "session"
+    note = str(model.meta.get("note", "")).replace("|", "/")
+    return f"checkpoint `{spec}` ({size}-size physics net){': ' + note if note else ''}"
+
+
 def load_set(s: TestSet, allow_partial: bool) -> TrajectorySet:
     """Read a test set with the simulator's reader (arm trajectories skipped)."""
     from sim import dataset as sim_dataset  # evaluation-time only
@@ -291,6 +303,7 @@ class Run:
     results: dict[tuple[str, str], ev.SetResult]
     joints: dict[str, str]
     versions: dict[str, str]
+    sources: dict[str, str]
     seconds: float
     figures: list[Path]
 
@@ -399,9 +412,9 @@ def render_report(run: Run) -> str:
         f"{run.seconds:.0f} s on CPU{' (quick mode)' if c.quick else ''}.\n"
     )
     add("## Models\n")
-    add("| name | joints | version |\n|---|---|---|")
+    add("| name | joints | version | what it is |\n|---|---|---|---|")
     for m in models:
-        add(f"| {m} | {run.joints[m]} | {run.versions[m]} |")
+        add(f"| {m} | {run.joints[m]} | {run.versions[m]} | {run.sources.get(m, '')} |")
     add("")
     add("## Data and protocol\n")
     limits = ", ".join(f"{f} {c.limit(f)}" for f in ev.PROTOCOLS)
@@ -491,6 +504,8 @@ def render_report(run: Run) -> str:
             f"| {_f(g.motion_cm, 1)} | {_f(paper, 1) if paper else '-'} |"
         )
     add("\n![physics](figures/physics_gt.png)\n")
+    if any(p.name == "physics_growth.png" for p in run.figures):
+        add("![error growth](figures/physics_growth.png)\n")
     add("## Belief accuracy (paper Fig. 4) and calibration\n")
     add(
         f"Paper (ordered pairs, hand included, t = 0 -> 240): fixed {PAPER_BELIEF['fixed']}, "
@@ -598,6 +613,13 @@ def make_figures(run: Run) -> list[Path]:
             paper[s.name] = PAPER_PHYSICS[key]
     if bars:
         out.append(plots.physics_bars(bars, paper, fig / "physics_gt.png"))
+    growth: dict[str, dict[str, np.ndarray]] = {}
+    for (m, n), r in res.items():
+        parsed = parse_set_name(n)
+        if parsed and parsed[2] in ("9", "3x3") and r.physics_gt.per_step_cm.size:
+            growth.setdefault(f"{n}", {})[m] = r.physics_gt.per_step_cm
+    if growth:
+        out.append(plots.error_growth(growth, fig / "physics_growth.png"))
     curves = {(m, n): r.belief for (m, n), r in res.items() if n.startswith("sparse")}
     if not curves:
         curves = {(m, n): r.belief for (m, n), r in res.items()}
@@ -733,6 +755,7 @@ def run_eval(config: EvalConfig) -> Run:
         results=results,
         joints={k: m.joints for k, m in models.items()},
         versions={k: m.version for k, m in models.items()},
+        sources={k: describe_model(k, m) for k, m in models.items()},
         seconds=0.0,
         figures=[],
     )

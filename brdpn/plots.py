@@ -74,6 +74,31 @@ def physics_bars(
     return _save(fig, path)
 
 
+def error_growth(
+    panels: Mapping[str, Mapping[str, np.ndarray]],
+    path: str | os.PathLike,
+    title: str = "Error against rollout step, true joints",
+) -> Path:
+    """One panel per group (e.g. "sparse 9"), one line per model: mean error at each step.
+
+    Args:
+        panels: {panel title: {model: (T,) mean error per rollout step in cm}}.
+    """
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels), 2.6), squeeze=False)
+    for ax, (name, lines) in zip(axes[0], panels.items(), strict=True):
+        for k, (m, e) in enumerate(lines.items()):
+            ax.plot(np.arange(1, len(e) + 1), e, label=m, color=_COLORS[k % 10], lw=1.1)
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel("rollout step (frames)", fontsize=7)
+        ax.set_ylabel("mean error [cm]", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.legend(fontsize=6)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def belief_curves(
     curves: Mapping[tuple[str, str], BeliefResult],
     path: str | os.PathLike,
