@@ -28,7 +28,7 @@ import torch
 from clients.client import BrdpnClient
 from service import wire
 from service.local import endpoint, free_port, spawn_service, stop, wait_health
-from service.model import load_backend
+from service.model import compile_physics, load_backend
 from service.resample import straight_path
 
 
@@ -88,6 +88,9 @@ def main() -> None:
     ap.add_argument("--model", default="default-mixed")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--hypotheses", type=int, default=8)
+    ap.add_argument(
+        "--compile-model", action="store_true", help="pass --compile-model to the service"
+    )
     ap.add_argument("--out", default="bench/out/bench_service.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -98,14 +101,16 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "loadavg_start": os.getloadavg(),
         "hypotheses": H,
+        "compile_model": args.compile_model,
     }
     with tempfile.TemporaryDirectory() as state:
         port = free_port()
+        extra = ["--compile-model"] if args.compile_model else []
         proc = spawn_service(
-            Path(state), port, model=args.model, log_path=Path(state) / "service.log"
+            Path(state), port, model=args.model, extra=extra, log_path=Path(state) / "service.log"
         )
         try:
-            wait_health(port, timeout=120, proc=proc)
+            wait_health(port, timeout=600, proc=proc)
             with BrdpnClient(connect=[endpoint(port)], timeout=600) as c:
                 info = c.info()
                 res["model"] = info.models[0].to_wire()
@@ -185,6 +190,8 @@ def main() -> None:
             stop(proc)
     # the model alone, in this process, on the same calls (service overhead = difference)
     be = load_backend(args.model)
+    if args.compile_model:
+        compile_physics(be)
     st = be.observe(be.new_state(scene), pos, hand)
     res["model_only_observe_1_frame"] = _pct(
         _timed(lambda: be.observe(st, pos[-1:], hand[-1:]), 50)

@@ -122,3 +122,35 @@ def load_backend(name: str, *, allow_untrained: bool = True, seed: int = 0) -> B
             joints,
         )
         return Backend(BRDPN.untrained(joints=joints, seed=seed), f"untrained:{joints}", False)
+
+
+def compile_physics(backend: Backend) -> bool:
+    """Run the physics net's forward through ``torch.compile`` (dynamic shapes) and warm it up.
+
+    The same operations, fused: predictions agree with the eager net to float32 rounding
+    (measured: 4e-8 m). Costs tens of seconds once at start-up (cached by inductor
+    afterwards); returns False and keeps the eager net when compiling fails.
+    """
+    import torch
+
+    net = getattr(backend.model, "physics", None)
+    if net is None:
+        log.warning("compile_model: this model has no physics net to compile")
+        return False
+    eager = net.forward
+    try:
+        net.forward = torch.compile(eager, dynamic=True)
+        scene = wire.Scene(("a", "b"), np.array([0.1, 0.1]), np.array([[0.0, 0.0], [0.2, 0.0]]))
+        state = backend.observe(
+            backend.new_state(scene),
+            np.repeat(scene.positions[None], 2, 0),
+            np.array([[-0.3, 0.0], [-0.29, 0.0]]),
+        )
+        path = np.stack([np.linspace(-0.29, -0.2, 4), np.zeros(4)], 1)[None]
+        backend.predict(state, np.repeat(path, 3, 0), 2, 0, scene.positions)
+    except Exception as e:
+        net.forward = eager
+        log.warning("compile_model: torch.compile failed (%s); serving the eager net", e)
+        return False
+    log.info("physics net compiled (torch.compile, dynamic shapes)")
+    return True

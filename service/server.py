@@ -35,7 +35,7 @@ import zenoh
 
 from service import planning, wire
 from service.lanes import Pool
-from service.model import Backend, load_backend
+from service.model import Backend, compile_physics, load_backend
 from service.resample import n_straight_frames, n_timed_frames, straight_path, timed_path
 from service.sessions import Session
 from service.settings import ServiceConfig, load_settings, settings_from_dict
@@ -96,6 +96,8 @@ class Service:
         import torch
 
         torch.set_num_threads(self.config.torch_threads)
+        if self.config.compile_model:
+            compile_physics(self.backend)
         conf = zenoh_config(
             self.config.zenoh_config,
             mode=self.config.mode,
@@ -558,6 +560,8 @@ def build_config(args: argparse.Namespace) -> ServiceConfig:
         over["connect"] = args.connect
     if args.no_untrained_fallback:
         over["allow_untrained_fallback"] = False
+    if args.compile_model:
+        over["compile_model"] = True
     limits = {
         k: v
         for k, v in (
@@ -596,6 +600,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", help="Zenoh listen endpoint (repeatable)")
     p.add_argument("--connect", action="append", help="Zenoh connect endpoint (repeatable)")
     p.add_argument("--idle-timeout-s", dest="idle_timeout_s", type=float)
+    p.add_argument(
+        "--compile-model",
+        dest="compile_model",
+        action="store_true",
+        help="torch.compile the physics net at start-up (faster predict, slower start)",
+    )
     p.add_argument("--workers", type=int)
     p.add_argument("--torch-threads", dest="torch_threads", type=int)
     p.add_argument("--instance-id", dest="instance_id")

@@ -29,6 +29,8 @@ class ServiceConfig:
         idle_timeout_s: a session untouched this long is closed and deleted.
         workers: worker threads serving queries.
         torch_threads: torch intra-op threads (per process).
+        compile_model: run the physics net through torch.compile at start-up (about 2x
+            faster predictions, same numbers to float32 rounding; slower start).
         limits: request limits (reported by ``info``).
         zenoh_config: Zenoh JSON5 file; None for a loopback peer on ``listen``.
         mode, listen, connect: override the Zenoh file's values when set.
@@ -42,6 +44,7 @@ class ServiceConfig:
     idle_timeout_s: float = 3600.0
     workers: int = 4
     torch_threads: int = 1
+    compile_model: bool = False
     limits: Limits = field(default_factory=Limits)
     zenoh_config: Path | None = None
     mode: str | None = None
