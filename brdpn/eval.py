@@ -283,22 +283,40 @@ def thresholded_relations(belief: np.ndarray, n_model_classes: int) -> np.ndarra
 
 
 # --------------------------------------------------------------------------- beliefs
-def belief_trace(model: BRDPN, data: TrajectorySet, m: int) -> np.ndarray:
-    """The belief after observing frames 0..t, for every frame t of trajectory ``m``.
+def belief_trace(
+    model: BRDPN,
+    data: TrajectorySet,
+    m: int,
+    stride: int = 1,
+    anchor: int = 0,
+    needed: Sequence[int] = (),
+) -> np.ndarray:
+    """The belief after observing frames 0..t, for frames t of trajectory ``m``.
 
-    Frames are folded in one at a time through ``BRDPN.observe`` (causal, as a robot
-    would see them). Frame 0's belief is the prior.
+    Frames are folded in causally through ``BRDPN.observe``, in chunks that end at every
+    frame ``t`` with ``(t - anchor) % stride == 0``, at every frame in ``needed`` and at
+    the last frame; the belief is read at the end of each chunk (rows of other frames are
+    NaN). ``stride`` 1 reads every frame; larger strides only save the per-call overhead
+    (every frame is still observed). Frame 0's belief is the prior.
 
     Shapes:
         -> (L, n, n, C) with L = data.lengths[m], n = data.counts[m]
     """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
     n, L = int(data.counts[m]), int(data.lengths[m])
     pos, hand = data.pos[m, :L, :n], data.hand[m, :L]
+    ends = np.zeros(L, dtype=bool)
+    ends[(np.arange(L) - anchor) % stride == 0] = True
+    ends[[t for t in needed if 0 <= t < L]] = True
+    ends[L - 1] = True
     state = model.new_belief(data.diameters[m, :n], float(data.hand_diameter[m]))
-    out = np.empty((L, n, n, NUM_JOINT_CLASSES))
-    for t in range(L):
-        state = model.observe(state, pos[t : t + 1], hand[t : t + 1])
+    out = np.full((L, n, n, NUM_JOINT_CLASSES), np.nan)
+    start = 0
+    for t in np.nonzero(ends)[0]:
+        state = model.observe(state, pos[start : t + 1], hand[start : t + 1])
         out[t] = model.belief(state)
+        start = t + 1
     return out
 
 
@@ -356,6 +374,9 @@ def belief_metrics(
 ) -> BeliefResult:
     """Pair accuracy over time (absolute and from first contact) and calibration.
 
+    Frames whose belief rows are NaN (not read, see ``belief_trace``) are left out; the
+    last frame of every trajectory must be read.
+
     Shapes:
         beliefs M x (L_m, n_m, n_m, C), contact (M,) int first-contact frames
     """
@@ -376,19 +397,22 @@ def belief_metrics(
             continue
         truth = data.joint_type[m, :n, :n][iu, ju]  # (U,)
         pu = b[:, iu, ju]  # (L, U, C)
-        correct = pu.argmax(-1) == truth[None]  # (L, U)
-        ok_t[:L] += correct.sum(1)
-        n_t[:L] += len(iu)
+        read = np.isfinite(pu[:, 0, 0])  # (L,) frames whose belief was read
+        correct = np.nan_to_num(pu, nan=-1.0).argmax(-1) == truth[None]  # (L, U)
+        right = np.where(read, correct.sum(1), 0)
+        ok_t[:L] += right
+        n_t[:L] += read * len(iu)
         k = np.arange(L) - int(contact[m]) + K0
-        keep = k >= 0
-        np.add.at(ok_c, k[keep], correct.sum(1)[keep])
+        keep = (k >= 0) & read
+        np.add.at(ok_c, k[keep], right[keep])
         np.add.at(n_c, k[keep], len(iu))
-        after = np.arange(L) >= int(contact[m])
+        after = (np.arange(L) >= int(contact[m])) & read
         confs.append(pu[after].max(-1).reshape(-1))
         hits.append(correct[after].reshape(-1))
         final_ok += int(correct[-1].sum())
         final_n += len(iu)
-        hand_ok += 2 * correct[[min(int(contact[m]), L - 1), -1]].sum(1) + 2 * n
+        at_c = np.nonzero(read & (np.arange(L) >= min(int(contact[m]), L - 1)))[0][0]
+        hand_ok += 2 * correct[[at_c, -1]].sum(1) + 2 * n
         hand_n += 2 * len(iu) + 2 * n
     with np.errstate(invalid="ignore", divide="ignore"):
         acc_c = np.where(n_c > 0, ok_c / np.maximum(n_c, 1), np.nan)
@@ -711,6 +735,7 @@ def evaluate_set(
     variants: Sequence[str] = VARIANTS,
     example_trajectories: int = 1,
     query_trajectories: int | None = None,
+    belief_stride: int = 1,
 ) -> SetResult:
     """Run every protocol of the paper on one data set with one model.
 
@@ -720,6 +745,8 @@ def evaluate_set(
         query_trajectories: only the first this many of ``trajectories`` run the relation
             comparison (the costly part); None: all. The true-joint physics test and the
             belief metrics always use all of them.
+        belief_stride: read the belief every this many frames from first contact (plus
+            the query frames, first contact + 50 and the last frame), see ``belief_trace``.
 
     Raises:
         ValueError: if the data holds joints the model cannot represent.
@@ -735,7 +762,12 @@ def evaluate_set(
         )
     M = len(sub)
     contact = contact_frames(sub)
-    beliefs = [belief_trace(model, sub, m) for m in range(M)]
+    queries = protocol.contact_offsets if protocol.contact_offsets else protocol.query_frames
+    beliefs = []
+    for m in range(M):
+        c = int(contact[m])
+        needed = [c, c + 50, *(c + q if protocol.contact_offsets else q for q in queries)]
+        beliefs.append(belief_trace(model, sub, m, belief_stride, c, needed))
     belief = belief_metrics(beliefs, sub, contact)
 
     gt_rows = [
@@ -747,7 +779,6 @@ def evaluate_set(
     ]  # fmt: skip
     rows: list[RolloutRow] = []
     keep: set[tuple] = set()
-    queries = protocol.contact_offsets if protocol.contact_offsets else protocol.query_frames
     n_query = M if query_trajectories is None else max(0, min(M, query_trajectories))
     for m in range(n_query):
         L = int(sub.lengths[m])

@@ -89,6 +89,8 @@ class EvalConfig:
         quick: shorter protocols (tests and wiring).
         workers: processes evaluating (model, set) jobs in parallel (1: in this process).
         threads: torch CPU threads per process.
+        belief_stride: read the belief every this many frames from first contact (every
+            frame is still observed; the query frames are always read).
         command: the command line recorded in the report.
     """
 
@@ -108,6 +110,7 @@ class EvalConfig:
     quick: bool = False
     workers: int = 1
     threads: int = 1
+    belief_stride: int = 1
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -133,6 +136,8 @@ class EvalConfig:
         return None if k == 0 else k
         if self.gifs < 0:
             raise ValueError(f"gifs must be >= 0, got {self.gifs}")
+        if self.belief_stride < 1:
+            raise ValueError(f"belief_stride must be >= 1, got {self.belief_stride}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
@@ -443,8 +448,10 @@ def render_report(run: Run) -> str:
         "including objects that never move, like the paper's 40 cm / 18 cm).\n"
         "- **Physics with true joints** (Fig. 3): t0 = 0, 200 frames (sparse), 50 frames "
         "(dense; the whole push), the whole push (shifted).\n"
-        "- **Belief accuracy** (Fig. 4): the belief after frames 0..t, fed one frame at a "
-        "time through `BRDPN.observe`; per-pair argmax against the true class over all "
+        "- **Belief accuracy** (Fig. 4): the belief after frames 0..t, fed causally through "
+        f"`BRDPN.observe` and read every {c.belief_stride} frame(s) from first contact (and "
+        "at every query frame, first contact + 50 and the last frame); per-pair argmax "
+        "against the true class over all "
         "*unordered object pairs* (the hand is not included: the paper's figures include "
         "the hand's pairs, which are always unjointed, so its numbers are higher for the "
         "same predictions). Time is aligned on the first contact (the hand's surface within "
@@ -803,6 +810,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="the authors' released weights (PN_*.hdf5, TPN_*.hdf5, scalers.json)",
     )
+    ap.add_argument("--belief-stride", type=int, default=1,
+                    help="read the belief every N frames (all frames are observed)")  # fmt: skip
     ap.add_argument("--gifs", type=int, default=2)
     ap.add_argument("--allow-partial", action="store_true", help="use sets still being generated")
     ap.add_argument("--quick", action="store_true", help="fewer query frames (tests)")
@@ -837,6 +846,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             quick=a.quick,
             workers=a.workers,
             threads=max(1, a.threads),
+            belief_stride=a.belief_stride,
             command="brdpn-eval " + " ".join(args),
         )
         run = run_eval(config)

@@ -176,6 +176,23 @@ def test_batched_rollouts_match_the_public_api() -> None:
     assert final[("gt", 0)].n_entries == int(data.counts[0])  # one frame x n objects
 
 
+def test_belief_trace_with_a_stride_reads_the_same_beliefs() -> None:
+    torch.set_num_threads(1)
+    model = BRDPN.untrained("mixed", seed=2)
+    data = _two_scenes()
+    full = ev.belief_trace(model, data, 0)
+    strided = ev.belief_trace(model, data, 0, stride=3, anchor=1, needed=(6,))
+    read = np.isfinite(strided[:, 0, 0, 0])
+    np.testing.assert_array_equal(np.nonzero(read)[0], [1, 4, 6, 7, 10, 13])
+    np.testing.assert_allclose(strided[read], full[read], atol=1e-5)
+    assert np.all(np.isfinite(full))
+    contact = np.array([1])
+    a = ev.belief_metrics([full], data.subset(np.array([0])), contact)
+    b = ev.belief_metrics([strided], data.subset(np.array([0])), contact)
+    assert a.final == b.final and a.at_contact == b.at_contact
+    assert b.reliability.count.sum() == 3 * read[1:].sum()  # 3 pairs x frames read
+
+
 def test_fixed_model_refuses_mixed_relations_and_data() -> None:
     model = BRDPN.untrained("fixed", seed=0)
     data = _two_scenes()
