@@ -153,11 +153,12 @@ def _package(args: argparse.Namespace) -> int:
         from brdpn.train import evaluate_belief, evaluate_physics
 
         val = _load_sets([args.val], False)
+        n = min(len(val), args.max_traj)
         meta["validation"] = {
             "set": args.val,
-            "n_trajectories": len(val),
-            "physics_true_joints": evaluate_physics(physics, val, args.horizon, len(val)),
-            "belief": evaluate_belief(belief, val, len(val)),
+            "n_trajectories": n,
+            "physics_true_joints": evaluate_physics(physics, val, args.horizon, n),
+            "belief": evaluate_belief(belief, val, n),
             "command": "brdpn-train " + " ".join(args.argv),
         }
     model = BRDPN(physics, belief, meta)
@@ -240,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--joints", choices=("fixed", "mixed"), default=None, help="for release:")
     s.add_argument("--val", default=None, help="embed validation figures on this set")
     s.add_argument("--horizon", type=int, default=100)
+    s.add_argument("--max-traj", type=int, default=10_000, help="first N validation trajectories")
     return p
 
 

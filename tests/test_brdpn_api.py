@@ -119,3 +119,18 @@ def test_predict_shapes_weights_and_determinism(model: BRDPN) -> None:
     np.testing.assert_allclose(p1.mean, p1.samples.mean(1), atol=1e-9)
     assert np.all(p1.std >= 0)
     assert p1.hypotheses.max() < model.model_classes
+
+
+@pytest.mark.parametrize("joints", ["fixed", "mixed"])
+def test_shipped_default_models_load_by_name(joints: str) -> None:
+    from brdpn.api import MODELS_DIR
+
+    if not (MODELS_DIR / f"default-{joints}.json").is_file():
+        pytest.skip(f"no shipped default-{joints} model in {MODELS_DIR}")
+    m = BRDPN.load(f"default-{joints}")
+    assert m.joints == joints
+    assert "validation" in m.meta and m.meta["validation"]["n_trajectories"] > 0
+    d, pos, hand = _scene()
+    b = m.belief(m.observe(m.new_belief(d), pos, hand))
+    assert b.shape == (N, N, 4)
+    np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
