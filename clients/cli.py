@@ -77,8 +77,11 @@ def _straight(spec: str) -> wire.StraightPush:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="brdpn-client", description="BRDPN belief service client")
     p.add_argument("--connect", action="append", help="endpoint (default tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-config", default=os.environ.get("BRDPN_CLIENT_ZENOH_CONFIG"),
-                   help="Zenoh JSON5 config file of this client (env BRDPN_CLIENT_ZENOH_CONFIG)")
+    p.add_argument(
+        "--zenoh-config",
+        default=os.environ.get("BRDPN_CLIENT_ZENOH_CONFIG"),
+        help="Zenoh JSON5 config file of this client (env BRDPN_CLIENT_ZENOH_CONFIG)",
+    )
     p.add_argument("--prefix", default=wire.PROTOCOL)
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per query")
     p.add_argument("--instance", help="address one instance (info, health, create)")
