@@ -252,6 +252,23 @@ class BrdpnClient:
                 out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
         return sorted(set(out))
 
+    def least_loaded_instance(self) -> str:
+        """The live instance holding the fewest sessions (ask its ``health``); for ``create``.
+
+        Raises:
+            ServiceError: ``unavailable`` when no instance answers.
+        """
+        loads = []
+        for iid in self.instances():
+            try:
+                h = self.health(iid)
+            except ServiceError:
+                continue  # died since the liveliness look-up
+            loads.append((h.sessions + h.queued + h.in_flight, iid))
+        if not loads:
+            raise ServiceError(wire.ErrorCode.UNAVAILABLE.value, "no service instance answered")
+        return min(loads)[1]
+
     def watch_instances(self, callback: Callable[[str, bool], None]) -> Any:
         """Call ``callback(instance_id, alive)`` on every appearance and death.
 

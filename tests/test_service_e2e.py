@@ -498,6 +498,8 @@ def test_two_instances_each_own_their_sessions(tmp_path: Path, svc, backend: Bac
             assert a.sessions[sa.session_id].snapshot.n_frames == 0
             listed = {s.session_id: s.instance_id for s in c.list_sessions()}
             assert listed == {sa.session_id: a.instance_id, sb.session_id: b.instance_id}
+            c.create(scene(), instance=a.instance_id)  # a: 2 sessions, b: 1
+            assert c.least_loaded_instance() == b.instance_id
     finally:
         b.close()
 
