@@ -32,6 +32,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pushes", type=int, default=6)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-arm", action="store_true", help="kinematic pusher instead of the UR10")
+    p.add_argument(
+        "--policy",
+        choices=("random", "explore"),
+        default="random",
+        help="how the cell picks pushes (explore: the service's planner)",
+    )
     p.add_argument("--out", default="out", help="folder for the plot and the service log")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(message)s")
@@ -60,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                     seed=args.seed,
                     n_pushes=args.pushes,
                     arm=not args.no_arm,
+                    policy=args.policy,
                     plot=out / "demo_robot_cell.png",
                 )
                 report = run_cell(c, cfg)

@@ -42,6 +42,9 @@ class CellConfig:
         arm: push with the simulated UR10 (else a kinematic pusher, faster).
         chunk: frames per ``put`` (a camera delivering a few frames at a time).
         n_hypotheses: joint hypotheses per prediction.
+        policy: "random" (a straight push toward a random object) or "explore" (the
+            service's ``explore`` operation picks the most informative push).
+        plan_samples: candidate pushes the planner scores per push (policy "explore").
         plot: where to save the figure (None: no figure).
     """
 
@@ -54,6 +57,8 @@ class CellConfig:
     arm: bool = True
     chunk: int = 5
     n_hypotheses: int = 8
+    policy: str = "random"
+    plan_samples: int = 32
     plot: Path | None = None
 
 
@@ -70,6 +75,7 @@ class PushRow:
     accuracy: float  # fraction of object pairs whose most likely joint is the true one
     p_true: float  # mean probability of the true joint type over pairs
     entropy_bits: float  # mean entropy over pairs
+    chosen_by: str = ""  # "random" or "explore" (the push itself; "" for row 0)
 
 
 @dataclass(frozen=True)
@@ -129,6 +135,18 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
             xyz, _, _ = world.object_states()
             now = Scene(scene.diameters, xyz[:, :2], scene.joints, scene.physics)
             path = straight_push(now, rng, cfg.push_length)
+            chosen = "random"
+            if cfg.policy == "explore" and world.arm is not None:
+                q0 = tuple(float(x) for x in world.arm.joint_positions())
+                plan = client.explore(sid, wire.PlanQuery(
+                    q_start=q0, time_budget_s=None, sample_budget=cfg.plan_samples,
+                    seed=cfg.seed + k, n_hypotheses=cfg.n_hypotheses, speed=cfg.speed,
+                ))  # fmt: skip
+                if plan.status == "success":
+                    path = np.asarray(plan.body["push"]["path_xy"], dtype=float)
+                    chosen = "explore"
+                else:
+                    log.warning("explore found no push (%s); pushing at random", plan.status)
             rec = world.execute_push(path, cfg.speed, approach="lift" if cfg.arm else "teleport")
             t = t_clock + rec.t
             # predict this push under the belief held before it (frame 0: pusher at its start)
@@ -155,6 +173,7 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
                     float(np.mean(err_t)),
                     static_final,
                     *_belief_scores(b, truth),
+                    chosen,
                 )
             )
             log.debug("push %d: %s", k, rows[-1])
@@ -168,7 +187,7 @@ def format_table(report: CellReport) -> str:
     lines = [
         f"session {report.session_id}  model {report.model.name} "
         f"({'trained' if report.model.trained else 'UNTRAINED'}, {report.model.version})",
-        "push  frames  moved  pred_final_cm  pred_mean_cm  static_cm  belief_acc  p_true  "
+        "push  by       frames  moved  pred_final_cm  pred_mean_cm  static_cm  belief_acc  p_true  "
         "entropy_bits",
     ]
     for r in report.rows:
@@ -177,7 +196,8 @@ def format_table(report: CellReport) -> str:
             return "    -" if np.isnan(x) else f"{100 * x:5.1f}"
 
         lines.append(
-            f"{r.push:4d}  {r.frames:6d}  {r.moved:5d}  {cm(r.pred_final_err):>13}  "
+            f"{r.push:4d}  {r.chosen_by or '-':7s}  {r.frames:6d}  {r.moved:5d}  "
+            f"{cm(r.pred_final_err):>13}  "
             f"{cm(r.pred_mean_err):>12}  {cm(r.static_final_err):>9}  {r.accuracy:10.2f}  "
             f"{r.p_true:6.2f}  {r.entropy_bits:12.2f}"
         )
@@ -238,6 +258,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=CellConfig.speed)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-arm", action="store_true", help="kinematic pusher instead of the UR10")
+    p.add_argument(
+        "--policy",
+        choices=("random", "explore"),
+        default="random",
+        help="how pushes are chosen (explore: the service's planner)",
+    )
     p.add_argument("--plot", default="out/robot_cell.png")
     return p
 
@@ -254,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         push_length=args.length,
         speed=args.speed,
         arm=not args.no_arm,
+        policy=args.policy,
         plot=Path(args.plot) if args.plot else None,
     )
     with BrdpnClient(connect=args.connect, zenoh_config=args.zenoh_config, prefix=args.prefix) as c:

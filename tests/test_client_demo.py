@@ -16,7 +16,7 @@ def test_demo_runs_end_to_end_and_saves_its_plot(
     out = capsys.readouterr().out
     assert rc == 0
     lines = out.splitlines()
-    assert lines[1].startswith("push  frames")
+    assert lines[1].startswith("push  by")
     assert [ln.split()[0] for ln in lines[2:5]] == ["0", "1", "2"]
     assert (tmp_path / "demo_robot_cell.png").read_bytes()[:4] == b"\x89PNG"
     assert "brdpn-service ready" in (tmp_path / "demo-service.log").read_text()

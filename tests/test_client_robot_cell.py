@@ -30,6 +30,7 @@ def test_cell_streams_every_frame_and_reports_each_push(tmp_path: Path) -> None:
         # 20 Hz recordings land one to one on the model's frame grid
         assert sess.snapshot.n_frames == n_sent
     assert [r.push for r in report.rows] == [0, 1, 2]
+    assert [r.chosen_by for r in report.rows] == ["", "random", "random"]
     for r in report.rows[1:]:
         assert r.frames > 10 and r.moved >= 1
         assert np.isfinite([r.pred_final_err, r.pred_mean_err, r.static_final_err]).all()
@@ -37,3 +38,17 @@ def test_cell_streams_every_frame_and_reports_each_push(tmp_path: Path) -> None:
     table = format_table(report)
     assert "UNTRAINED" in table and len(table.splitlines()) == 2 + 3
     assert report.plot is not None and report.plot.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_cell_can_let_the_service_choose_informative_pushes(tmp_path: Path) -> None:
+    port = free_port()
+    cfg = ServiceConfig(state_dir=tmp_path / "state", model="untrained", listen=(endpoint(port),))
+    with (
+        Service(cfg, load_backend("untrained")) as svc,
+        BrdpnClient(connect=[endpoint(port)], timeout=120) as c,
+    ):
+        report = run_cell(
+            c, CellConfig(n_objects=3, n_pushes=1, policy="explore", plan_samples=8, seed=2)
+        )
+        assert svc.sessions[report.session_id].snapshot.frames_received == report.rows[1].frames
+    assert report.rows[1].chosen_by == "explore" and report.rows[1].frames > 5
