@@ -69,6 +69,18 @@ def _rss_kib(pid: int) -> int:
     raise RuntimeError("no VmRSS")
 
 
+def _state_bytes(state: object) -> int:
+    """Bytes of the arrays and tensors a belief state holds (its share of a session)."""
+    total = 0
+    for v in vars(state).values():
+        for x in v if isinstance(v, tuple) else (v,):
+            if isinstance(x, np.ndarray):
+                total += x.nbytes
+            elif isinstance(x, torch.Tensor):
+                total += x.element_size() * x.nelement()
+    return total
+
+
 def _cands(k: int, frames: int) -> list[wire.StraightPush]:
     # 1 cm per frame (0.2 m/s): `frames` frames of push, fanned out in direction
     length = 0.01 * frames
@@ -193,6 +205,7 @@ def main() -> None:
     if args.compile_model:
         compile_physics(be)
     st = be.observe(be.new_state(scene), pos, hand)
+    res["state_bytes_per_session"] = _state_bytes(st)
     res["model_only_observe_1_frame"] = _pct(
         _timed(lambda: be.observe(st, pos[-1:], hand[-1:]), 50)
     )
