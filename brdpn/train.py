@@ -412,7 +412,8 @@ def evaluate_belief(
     """Accuracy of the causal belief (argmax of the symmetrised probabilities).
 
     ``acc_mean``: object pairs, averaged over all frames; ``acc_final``: at the last
-    frame; ``acc_jointed_mean``: jointed pairs only; ``acc_paper_final``: all ordered
+    frame; ``acc_jointed_mean`` / ``acc_unjointed_mean``: jointed / unjointed pairs only,
+    ``acc_balanced_mean`` their mean; ``acc_paper_final``: all ordered
     pairs with the hand included (the paper's measure), at the last frame; the hand's
     pairs are known to be unjointed (the API never asks about them) and count as correct.
     """
@@ -448,6 +449,9 @@ def evaluate_belief(
         "acc_final": hit_f / tot_f,
         "acc_first": hit0 / tot0,
         "acc_jointed_mean": hit_j / max(tot_j, 1.0),
+        "acc_unjointed_mean": (hit - hit_j) / max(tot - tot_j, 1.0),
+        "acc_balanced_mean": 0.5
+        * (hit_j / max(tot_j, 1.0) + (hit - hit_j) / max(tot - tot_j, 1.0)),
         "acc_paper_final": hit_p / tot_p,
     }
 
