@@ -8,6 +8,8 @@
     brdpn-client belief SID
     brdpn-client predict SID --straight 0,0,0.3,0,0.15 [--straight ...] [--path path.json]
                          [--n-hypotheses 8] [--seed 0] [--plot out/pred.png]
+    brdpn-client plan SID [--mode task|explore|auto] [--goal goal.json] [--q-start q0,...,q5]
+                      [--sample-budget 32 | --time-budget 2] [--seed 0]   # prints a summary
     brdpn-client list
     brdpn-client close SID
 
@@ -92,11 +94,19 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("list")
     c = sub.add_parser("create")
     c.add_argument("--scene", required=True, help="scene JSON file or -")
-    for name in ("observe", "belief", "predict", "close"):
+    for name in ("observe", "belief", "predict", "plan", "close"):
         s = sub.add_parser(name)
         s.add_argument("session_id")
         if name == "observe":
             s.add_argument("--frames", required=True, help="frames JSON file or -")
+        if name == "plan":
+            s.add_argument("--mode", choices=("task", "explore", "auto"), default="auto")
+            s.add_argument("--goal", help="goal JSON file (object ids, metres) or -")
+            s.add_argument("--q-start", help="arm joints, radians, comma-separated (default: rest)")
+            s.add_argument("--sample-budget", type=int)
+            s.add_argument("--time-budget", type=float)
+            s.add_argument("--seed", type=int, default=0)
+            s.add_argument("--full", action="store_true", help="print the whole result")
         if name == "predict":
             s.add_argument("--straight", action="append", default=[], help="x0,y0,x1,y1,speed")
             s.add_argument(
@@ -137,6 +147,8 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
         return c.belief(args.session_id)
     if args.cmd == "close":
         return c.close_session(args.session_id)
+    if args.cmd == "plan":
+        return _plan(args, c)
     cands: list[wire.Candidate] = [_straight(s) for s in args.straight]
     for path in args.path:
         d = _read_json(path)
@@ -157,6 +169,45 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
             "plot": args.plot,
         }
     return reply
+
+
+def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
+    if args.q_start:
+        q0 = tuple(float(x) for x in args.q_start.split(","))
+    else:
+        from planner.ur10 import REST_Q
+
+        q0 = tuple(float(x) for x in REST_Q)
+    budget = args.time_budget if args.time_budget or args.sample_budget is None else None
+    q = wire.PlanQuery(
+        q_start=q0,
+        goal=_read_json(args.goal) if args.goal else None,
+        mode=args.mode,
+        time_budget_s=budget,
+        sample_budget=args.sample_budget,
+        seed=args.seed,
+    )
+    reply = c.plan(args.session_id, q)
+    if args.full:
+        return reply.body
+    b = reply.body
+    keys = (
+        "status",
+        "message",
+        "mode",
+        "mode_reason",
+        "expected_cost",
+        "info_gain",
+        "goal_probability",
+        "planning_time_s",
+        "n_scored",
+        "model_version",
+        "seed",
+    )
+    out = {k: b.get(k) for k in keys}
+    out["push"] = b["push"]
+    out["trajectory_samples"] = None if b["trajectory"] is None else len(b["trajectory"]["t"])
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -72,6 +72,9 @@ def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.Captur
     )
     assert rc == 0 and len(out["final_mean"]) == 2 and np.shape(out["final_mean"][0]) == (2, 2)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rc, out = cli(port, "plan", sid, "--mode", "explore", "--sample-budget", "8", capsys=capsys)
+    assert rc == 0 and out["mode"] == "explore" and out["n_scored"] >= 1
+    assert out["status"] == "success" and len(out["push"]["path_xy"][0]) == 2
     rc, out = cli(port, "list", capsys=capsys)
     assert [s["session_id"] for s in out["sessions"]] == [sid]
     rc, out = cli(port, "close", sid, capsys=capsys)
