@@ -1,8 +1,10 @@
 """A simulated robot cell that uses the belief service the way a real cell would.
 
 The PyBullet world (sim/) plays the robot and the camera: the UR10 executes straight
-pushes; each push's frames (object and pusher positions, with timestamps) are streamed
-to the service by ``put`` on the session's frames key, as a perception node would. Before
+pushes toward random objects (``policy="random"``) or the pushes the service's planner
+finds most informative (``policy="explore"``, the ``explore`` operation). Each push's
+frames (object and pusher positions, with timestamps) are streamed to the service by
+``put`` on the session's frames key, as a perception node would. Before
 the frames of a push are sent, the cell asks the service to predict that push (the
 realised pusher track, under the belief held before it) and compares the prediction
 with what happened. So the printed table shows, push after push, the belief converging
