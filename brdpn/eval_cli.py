@@ -664,6 +664,8 @@ def _gifs(run: Run, plots: Any) -> list[Path]:
     """One GIF for each of the first ``gifs`` models: its first example trajectory on its
     sparse 9-object set (or its first set), at the third query frame."""
     written: list[Path] = []
+    for old in run.config.figures.glob("traj_*.gif"):  # GIFs of an earlier run's models
+        old.unlink()
     for m, j in list(run.joints.items())[: run.config.gifs]:
         mine = [(n, r) for (mm, n), r in run.results.items() if mm == m and r.examples]
         mine.sort(key=lambda nr: nr[0] != f"sparse-{j}-9")

@@ -103,9 +103,12 @@ def test_report_structure_and_finite_numbers(test_sets: Path, tmp_path: Path) ->
 
 def test_seeded_runs_agree_and_parallel_equals_serial(test_sets: Path, tmp_path: Path) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
+    (a / "figures").mkdir(parents=True)
+    (a / "figures" / "traj_old-model_x.gif").write_bytes(b"GIF89a")  # an earlier run's GIF
     assert _run(test_sets, a, "--sets", "sparse-fixed-4,shifted-fixed", "--gifs", "0") == 0
     assert _run(test_sets, b, "--sets", "sparse-fixed-4,shifted-fixed", "--gifs", "0",
                 "--workers", "2") == 0  # fmt: skip
+    assert not (a / "figures" / "traj_old-model_x.gif").exists()
     sa = json.loads((a / "summary.json").read_text())
     sb = json.loads((b / "summary.json").read_text())
     assert sa.keys() == sb.keys()
