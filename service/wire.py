@@ -29,6 +29,7 @@ import msgpack
 import numpy as np
 
 from brdpn.joints import JOINT_NAMES
+from planner.api import PlanRequest as _PlannerRequest  # one source for plan defaults
 
 SCHEMA_VERSION = 1
 """Version of the message schema; bumped on any incompatible change."""
@@ -1263,12 +1264,12 @@ class PlanQuery:
     mode: str = "auto"
     time_budget_s: float | None = 2.0
     sample_budget: int | None = None
-    seed: int = 0
-    n_hypotheses: int = 8
-    n_pushes: int = 1
-    n_alternatives: int = 3
-    risk_aversion: float = 0.5
-    speed: float = 0.15
+    seed: int = _PlannerRequest.seed
+    n_hypotheses: int = _PlannerRequest.n_hypotheses
+    n_pushes: int = _PlannerRequest.n_pushes
+    n_alternatives: int = _PlannerRequest.n_alternatives
+    risk_aversion: float = _PlannerRequest.risk_aversion
+    speed: float = _PlannerRequest.speed
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -1343,12 +1344,12 @@ class PlanQuery:
             mode,
             tb,
             sb,
-            f.int("seed", 0, 2**63 - 1, default=0),
-            f.int("n_hypotheses", 1, limits.max_hypotheses, default=8),
-            f.int("n_pushes", 1, 8, default=1),
-            f.int("n_alternatives", 0, 32, default=3),
-            f.float("risk_aversion", 0.0, 100.0, default=0.5),
-            f.float("speed", 0.01, 0.5, default=0.15),
+            f.int("seed", 0, 2**63 - 1, default=_PlannerRequest.seed),
+            f.int("n_hypotheses", 1, limits.max_hypotheses, default=_PlannerRequest.n_hypotheses),
+            f.int("n_pushes", 1, 8, default=_PlannerRequest.n_pushes),
+            f.int("n_alternatives", 0, 32, default=_PlannerRequest.n_alternatives),
+            f.float("risk_aversion", 0.0, 100.0, default=_PlannerRequest.risk_aversion),
+            f.float("speed", 0.01, 0.5, default=_PlannerRequest.speed),
         )
 
 
