@@ -17,7 +17,7 @@ import json
 import logging
 import multiprocessing as mp
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -243,34 +243,26 @@ def generate(
              total - len(todo), workers)  # fmt: skip
     n_traj_new = 0
     t_sim = t_cpu = 0.0
+
+    def consume(results: Iterable[tuple[int, int, float, float]]) -> None:
+        # one tally for the serial and the pooled path: trajectories, worker wall/CPU s
+        nonlocal n_traj_new, t_sim, t_cpu, done
+        for _, k, dt, dc in results:
+            n_traj_new, t_sim, t_cpu, done = n_traj_new + k, t_sim + dt, t_cpu + dc, done + 1
+            if progress:
+                progress(done, total)
+
     if todo:
         if workers <= 1:
             _init_worker(cfg, str(out))
             try:
-                results = map(_work, todo)
-                for _, k, dt, dc in results:
-                    n_traj_new, t_sim, t_cpu, done = (
-                        n_traj_new + k,
-                        t_sim + dt,
-                        t_cpu + dc,
-                        done + 1,
-                    )
-                    if progress:
-                        progress(done, total)
+                consume(map(_work, todo))
             finally:
                 _WORKER["world"].close()
         else:
             ctx = mp.get_context("fork")
             with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg, str(out))) as pool:
-                for _, k, dt, dc in pool.imap_unordered(_work, todo, chunksize=1):
-                    n_traj_new, t_sim, t_cpu, done = (
-                        n_traj_new + k,
-                        t_sim + dt,
-                        t_cpu + dc,
-                        done + 1,
-                    )
-                    if progress:
-                        progress(done, total)
+                consume(pool.imap_unordered(_work, todo, chunksize=1))
     manifest["last_run"] = {"new_scenes": len(todo), "new_trajectories": n_traj_new,
                             "wall_s": round(time.time() - t_start, 2),
                             "worker_s": round(t_sim, 2), "worker_cpu_s": round(t_cpu, 2),
