@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from clients.client import BrdpnClient
-from clients.robot_cell import CellConfig, format_table, run_cell
+from clients.robot_cell import CellConfig, add_cell_options, format_table, run_cell
 from service.local import endpoint, free_port, spawn_service, stop, wait_health
 
 log = logging.getLogger("brdpn.demo")
@@ -28,16 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``brdpn-demo``."""
     p = argparse.ArgumentParser(prog="brdpn-demo", description=__doc__.splitlines()[0])
     p.add_argument("--model", default="default-mixed")
-    p.add_argument("--objects", type=int, default=5)
-    p.add_argument("--pushes", type=int, default=6)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-arm", action="store_true", help="kinematic pusher instead of the UR10")
-    p.add_argument(
-        "--policy",
-        choices=("random", "explore"),
-        default="random",
-        help="how the cell picks pushes (explore: the service's planner)",
-    )
+    add_cell_options(p, objects=5, pushes=6)
     p.add_argument("--out", default="out", help="folder for the plot and the service log")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(message)s")

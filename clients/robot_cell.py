@@ -253,11 +253,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config of this client")
     p.add_argument("--prefix", default=wire.PROTOCOL)
-    p.add_argument("--objects", type=int, default=CellConfig.n_objects)
+    add_cell_options(p, objects=CellConfig.n_objects, pushes=CellConfig.n_pushes)
     p.add_argument("--variant", default=CellConfig.variant, choices=("fixed", "mixed"))
-    p.add_argument("--pushes", type=int, default=CellConfig.n_pushes)
     p.add_argument("--length", type=float, default=CellConfig.push_length)
     p.add_argument("--speed", type=float, default=CellConfig.speed)
+    p.add_argument("--plot", default="out/robot_cell.png")
+    return p
+
+
+def add_cell_options(p: argparse.ArgumentParser, objects: int, pushes: int) -> None:
+    """The options ``brdpn-cell`` and ``brdpn-demo`` share: size, pushes, seed, arm, policy."""
+    p.add_argument("--objects", type=int, default=objects)
+    p.add_argument("--pushes", type=int, default=pushes)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-arm", action="store_true", help="kinematic pusher instead of the UR10")
     p.add_argument(
@@ -266,8 +273,6 @@ def _parser() -> argparse.ArgumentParser:
         default="random",
         help="how pushes are chosen (explore: the service's planner)",
     )
-    p.add_argument("--plot", default="out/robot_cell.png")
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
