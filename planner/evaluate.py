@@ -1,0 +1,666 @@
+"""The planner's evaluation (issue 5): closed-loop push-to-goal tasks and exploration.
+
+One seeded command runs both suites on the simulator, writes every episode as it ends
+(JSON lines, so a cut-off run resumes where it stopped), and the report
+(`planner.eval_report`): a block of docs/RESULTS.md and planner-*.png figures.
+
+    python -m planner.evaluate --seed 0            # the default, small, configuration
+
+Task suite. Scenes from `sim.scenes` (sparse and dense families, fixed and mixed joints,
+the joints unknown to the BRDPN planner); one object per scene gets a target position
+``target_distance`` away (tolerance ``tolerance``); the UR10 of `sim.world.World` executes
+each chosen push ("lift" approach), the planner re-plans from what was observed, up to
+``max_pushes`` pushes or until the goal is met. Planners, on the same scenes and seeds:
+
+    random      a uniformly random object-centred push (the planner's prior: any object,
+                any heading), checked for reach, IK and timing like a plan
+    brdpn       the planner on BRDPN under its belief (joints inferred from what it saw)
+    propnet_n   the same planner and physics net, every pair assumed unjointed
+    propnet_f   ... every pair whose surfaces are within 2.5 cm fixed (brdpn.eval's rule)
+    propnet_gt  ... the true joints
+    oracle      the same planner with PyBullet itself (a copy of the world, true joints,
+                kinematic pusher) as the dynamics
+
+All model planners run `planner.shell.plan_scene` with the same request (task mode, a
+sample budget, so every plan is reproducible and gets the same search), so only the
+predictor and the joints it is told differ.
+
+Exploration suite. Mixed-joint scenes; after each push the BRDPN belief's per-pair argmax
+is compared with the true joints (accuracy over unordered pairs, and the summed pair
+entropy), for pushes chosen by `planner.api.explore` and for random pushes.
+
+Shapes: N objects, T frames, K candidates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from brdpn.api import BRDPN
+from brdpn.eval import contact_fixed_relations, no_joint_relations, pair_accuracy, true_relations
+from planner import candidates as cand
+from planner.api import Goal, ObjectTarget, PlanMode, PlanRequest, explore
+from planner.config import PlannerConfig
+from planner.hypotheses import pair_entropy
+from planner.loop import observe_at_rest
+from planner.oracle import PyBulletDynamics
+from planner.scoring import goal_met_now
+from planner.shell import DEFAULT_CONFIG, Scene, model_dynamics, plan_scene
+from planner.trajectory import UnreachableError, build_trajectory
+from planner.ur10 import BASE_XY, REST_Q
+from sim.scenes import Scene as SimScene
+from sim.scenes import dense_scene, sparse_scene
+from sim.world import FRAME_DT, World, WorldConfig
+
+__all__ = [
+    "PLANNERS",
+    "EvalConfig",
+    "Outcome",
+    "Task",
+    "explore_episode",
+    "make_task",
+    "run",
+    "task_episode",
+]
+
+log = logging.getLogger(__name__)
+
+PLANNERS: tuple[str, ...] = ("random", "brdpn", "propnet_n", "propnet_f", "propnet_gt", "oracle")
+PLANNER_LABELS: dict[str, str] = {
+    "random": "random pushes",
+    "brdpn": "BRDPN (belief)",
+    "propnet_n": "PropNet_n",
+    "propnet_f": "PropNet_f",
+    "propnet_gt": "PropNet_gt (true joints)",
+    "oracle": "PyBullet oracle",
+}
+EXPLORERS: tuple[str, ...] = ("explore", "random")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Sizes of the evaluation (the defaults fit ~35 min on one shared core: small).
+
+    Attributes:
+        seed: seeds every scene, goal and plan.
+        scenes: task scenes per family and joint variant.
+        families, variants: scene families ("sparse", "dense") and joint variants.
+        n_objects: objects of a sparse scene (N - 3 joints); dense scenes use ``grid``.
+        max_pushes: push budget per task episode.
+        target_distance, tolerance: how far the goal object's target is, and its radius [m].
+        sample_budget: candidates scored per plan (no time budget: reproducible plans).
+        n_hypotheses: joint hypotheses of the BRDPN planner.
+        planners: which planners of `PLANNERS` to run.
+        explore_scenes, explore_pushes, explore_families: the exploration suite (mixed
+            joints), and explorer sample budget ``explore_budget``.
+        arm: execute with the simulated UR10 (False: kinematic pusher, a fallback only).
+        models: BRDPN model per joint variant (name or path stem).
+    """
+
+    seed: int = 0
+    scenes: int = 8
+    families: tuple[str, ...] = ("sparse", "dense")
+    variants: tuple[str, ...] = ("fixed", "mixed")
+    n_objects: int = 6
+    grid: str = "2x3"
+    max_pushes: int = 4
+    target_distance: float = 0.12
+    tolerance: float = 0.03
+    sample_budget: int = 48
+    n_hypotheses: int = 8
+    planners: tuple[str, ...] = PLANNERS
+    explore_scenes: int = 8
+    explore_pushes: int = 10
+    explore_families: tuple[str, ...] = ("sparse", "dense")
+    explore_budget: int = 48
+    arm: bool = True
+    models: tuple[tuple[str, str], ...] = (("fixed", "default-fixed"), ("mixed", "default-mixed"))
+
+    def __post_init__(self) -> None:
+        for name in ("scenes", "max_pushes", "sample_budget", "n_hypotheses", "n_objects"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("explore_scenes", "explore_pushes", "explore_budget"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if not (self.target_distance > 0 and self.tolerance > 0):
+            raise ValueError("target_distance, tolerance: must be > 0")
+        for p in self.planners:
+            if p not in PLANNERS:
+                raise ValueError(f"planners: unknown planner {p!r}; expected some of {PLANNERS}")
+        for f in (*self.families, *self.explore_families):
+            if f not in ("sparse", "dense"):
+                raise ValueError(f"families: expected 'sparse' or 'dense', got {f!r}")
+        for v in self.variants:
+            if v not in ("fixed", "mixed"):
+                raise ValueError(f"variants: expected 'fixed' or 'mixed', got {v!r}")
+
+    def model_name(self, variant: str) -> str:
+        return dict(self.models)[variant]
+
+    def fingerprint(self) -> str:
+        """Short hash of the configuration (episodes of another configuration are not reused)."""
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+
+
+# --------------------------------------------------------------------------- tasks
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """One push-to-goal task: a scene, the goal object, its target (x, y) and tolerance."""
+
+    scene: SimScene
+    index: int
+    target: tuple[float, float]
+    tolerance: float
+    family: str
+    variant: str
+    number: int
+    seed: int
+
+    @property
+    def goal(self) -> Goal:
+        return Goal(targets=(ObjectTarget(self.index, self.target, self.tolerance),))
+
+
+def _seed(*parts: int) -> int:
+    """A 32-bit seed derived from integers (stable across runs and processes)."""
+    return int(np.random.SeedSequence(list(parts)).generate_state(1)[0])
+
+
+def _family_scene(rng: np.random.Generator, family: str, variant: str, cfg: EvalConfig) -> SimScene:
+    if family == "dense":
+        return dense_scene(rng, cfg.grid, variant)
+    return sparse_scene(rng, cfg.n_objects, variant)
+
+
+def _connected(scene: SimScene, i: int) -> set[int]:
+    """Objects in i's jointed group (i included)."""
+    group, frontier = {i}, [i]
+    while frontier:
+        a = frontier.pop()
+        for j in scene.joints:
+            for u, v in ((j.i, j.j), (j.j, j.i)):
+                if u == a and v not in group:
+                    group.add(v)
+                    frontier.append(v)
+    return group
+
+
+def make_task(
+    family: str, variant: str, number: int, cfg: EvalConfig, scene: SimScene | None = None
+) -> Task:
+    """The seeded task ``number`` of a family and variant: a random object and a target
+    ``cfg.target_distance`` away in a random direction, inside the table's inner disc
+    (0.35 m), within the arm's reach and clear of every object outside its group."""
+    fam = ("sparse", "dense").index(family)
+    var = ("fixed", "mixed").index(variant)
+    seed = _seed(cfg.seed, 1, fam, var, number)
+    rng = np.random.default_rng(seed)
+    sc = scene if scene is not None else _family_scene(rng, family, variant, cfg)
+    pos, r = sc.positions, sc.diameters / 2
+    best = None
+    for _ in range(200):
+        i = int(rng.integers(sc.n))
+        ang = rng.uniform(-np.pi, np.pi)
+        tgt = pos[i] + cfg.target_distance * np.array([np.cos(ang), np.sin(ang)])
+        others = [k for k in range(sc.n) if k not in _connected(sc, i)]
+        gap = np.linalg.norm(pos[others] - tgt, axis=1) - r[others] - r[i]
+        reach = np.linalg.norm(tgt - np.asarray(BASE_XY))
+        if np.linalg.norm(tgt) <= 0.35 and 0.45 <= reach <= 1.05:
+            best = (i, tgt)
+            if gap.size == 0 or gap.min() >= 0.01:
+                break
+    if best is None:
+        raise ValueError(f"scene {number}: no target inside the table's inner disc")
+    i, tgt = best
+    return Task(sc, i, (float(tgt[0]), float(tgt[1])), cfg.tolerance, family, variant, number,
+                seed)  # fmt: skip
+
+
+def tasks(cfg: EvalConfig) -> Iterator[Task]:
+    """Every task of the suite, family-major."""
+    for family in cfg.families:
+        for variant in cfg.variants:
+            for k in range(cfg.scenes):
+                yield make_task(family, variant, k, cfg)
+
+
+# --------------------------------------------------------------------------- policies
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """A policy's choice: the contact path to execute (None: nothing reachable), its speed,
+    the planning time, a status word, candidates scored and the predicted goal distance."""
+
+    path: np.ndarray | None
+    speed: float
+    planning_s: float
+    status: str
+    n_scored: int = 0
+    predicted_m: float = float("nan")
+
+
+def random_push(
+    rng: np.random.Generator,
+    pos: np.ndarray,
+    diameters: np.ndarray,
+    q_start: np.ndarray,
+    speed: float,
+    cfg: PlannerConfig = DEFAULT_CONFIG,
+    tries: int = 32,
+) -> Outcome:
+    """A uniformly random object-centred push (the planner's prior with any object and any
+    heading), redrawn until it passes the cheap checks and IK + Ruckig.
+
+    Shapes: pos (N, 2), diameters (N,), q_start (D,).
+    """
+    t0 = time.perf_counter()
+    N = len(diameters)
+    targets = np.full((N, 2), np.nan)
+    layout = cand.Layout(pos, diameters / 2, 0.05, np.ones(N), targets, BASE_XY)
+    for _ in range(tries):
+        U = cand.prior_sample(rng, 1, layout, cfg.push)
+        paths, _ = cand.contact_paths(U, cfg.push)
+        if cand.feasible(paths, layout, cfg.push)[0] != cand.FEASIBLE:
+            continue
+        try:
+            build_trajectory(paths[0], q_start, speed, cfg.push, cfg.traj_dt)
+        except UnreachableError:
+            continue
+        return Outcome(paths[0], speed, time.perf_counter() - t0, "success", 1)
+    return Outcome(None, speed, time.perf_counter() - t0, "no_reachable_candidate", tries)
+
+
+class Policy:
+    """Chooses pushes for one task episode; ``observe`` sees each executed push."""
+
+    name = ""
+
+    def choose(
+        self, world: World, pos: np.ndarray, vel: np.ndarray, q: np.ndarray, round_: int
+    ) -> Outcome:
+        """The push of round ``round_`` from observed positions and velocities, arm at q.
+
+        Shapes: pos (N, 2), vel (N, 2) m/s, q (D,).
+        """
+        raise NotImplementedError
+
+    def observe(self, rec_pos: np.ndarray, rec_hand: np.ndarray) -> None:
+        """Shapes: rec_pos (T, N, 2), rec_hand (T, 2)."""
+
+    def close(self) -> None:
+        """Release what the policy holds (the oracle's PyBullet client)."""
+
+
+class RandomPolicy(Policy):
+    name = "random"
+
+    def __init__(self, task: Task, speed: float) -> None:
+        self.task, self.speed = task, speed
+        self.rng = np.random.default_rng(_seed(task.seed, 7))
+
+    def choose(
+        self, world: World, pos: np.ndarray, vel: np.ndarray, q: np.ndarray, round_: int
+    ) -> Outcome:
+        return random_push(self.rng, pos, self.task.scene.diameters, q, self.speed)
+
+
+class PlannerPolicy(Policy):
+    """`plan_scene` in task mode with a fixed sample budget; the predictor and the joints it
+    is told depend on ``name`` (see the module docstring)."""
+
+    def __init__(self, name: str, task: Task, model: BRDPN, cfg: EvalConfig, speed: float):
+        self.name, self.task, self.model, self.cfg, self.speed = name, task, model, cfg, speed
+        sc = task.scene
+        self.hand_diameter = 0.1
+        self.oracle = PyBulletDynamics(sc, speed) if name == "oracle" else None
+        if name == "brdpn":
+            self.state = observe_at_rest(model, model.new_belief(sc.diameters, 0.1), sc.positions)
+
+    def close(self) -> None:
+        if self.oracle is not None:
+            self.oracle.close()
+
+    def _relations(self, pos: np.ndarray) -> np.ndarray:
+        sc = self.task.scene
+        if self.name == "brdpn":
+            return self.model.belief(self.state)
+        if self.name == "propnet_n":
+            return no_joint_relations(sc.n)
+        if self.name == "propnet_f":
+            return contact_fixed_relations(pos, sc.diameters)
+        return true_relations(sc.relation_arrays()[0])  # propnet_gt, oracle
+
+    def choose(
+        self, world: World, pos: np.ndarray, vel: np.ndarray, q: np.ndarray, round_: int
+    ) -> Outcome:
+        sc = self.task.scene
+        if self.name == "brdpn":  # the planner's own view: what the belief state holds
+            pos = np.asarray(self.state.last_pos, dtype=float)
+            vel = np.asarray(self.state.last_disp, dtype=float) / self.model.frame_dt
+        scene = Scene(pos, vel, sc.diameters, self.hand_diameter, self._relations(pos))
+        if self.oracle is not None:
+            self.oracle.sync(world)
+            dyn = self.oracle
+        else:
+            dyn = model_dynamics(self.model, sc.diameters, self.hand_diameter, 1024)
+        req = PlanRequest(
+            q_start=tuple(map(float, q)), goal=self.task.goal, mode=PlanMode.TASK,
+            time_budget_s=None, sample_budget=self.cfg.sample_budget,
+            n_hypotheses=self.cfg.n_hypotheses, n_alternatives=0, speed=self.speed,
+            seed=_seed(self.task.seed, 11, round_),
+        )  # fmt: skip
+        res = plan_scene(dyn, scene, req, DEFAULT_CONFIG, self.model.version)
+        pred = float("nan")
+        if res.ok:
+            tgt = np.asarray(self.task.target)
+            pred = float(np.linalg.norm(res.pred_mean[-1, self.task.index] - tgt))
+        path = res.push.path_xy if res.ok else None
+        return Outcome(path, self.speed, res.planning_time_s, res.status.value, res.n_scored,
+                       pred)  # fmt: skip
+
+    def observe(self, rec_pos: np.ndarray, rec_hand: np.ndarray) -> None:
+        if self.name == "brdpn":
+            self.state = self.model.observe(self.state, rec_pos, rec_hand)
+
+
+def make_policy(name: str, task: Task, model: BRDPN, cfg: EvalConfig, speed: float) -> Policy:
+    if name == "random":
+        return RandomPolicy(task, speed)
+    return PlannerPolicy(name, task, model, cfg, speed)
+
+
+# --------------------------------------------------------------------------- episodes
+
+
+def _execute(world: World, path: np.ndarray, speed: float, arm: bool) -> object:
+    return world.execute_push(path, speed, approach="lift" if arm else "teleport")
+
+
+def task_episode(task: Task, planner: str, model: BRDPN, cfg: EvalConfig) -> dict:
+    """Run one task closed loop; returns its JSON-ready record.
+
+    A round whose plan fails or whose push the world refuses still counts as a push used;
+    the next round plans again (with the next seed). Success: the observed final state
+    meets the goal.
+    """
+    speed = PlanRequest(q_start=tuple(REST_Q)).speed
+    tgt = np.asarray(task.target)
+    t_start = time.perf_counter()
+    rec_rounds: list[dict] = []
+    with World(WorldConfig(arm=cfg.arm)) as world:
+        world.reset(task.scene)
+        policy = make_policy(planner, task, model, cfg, speed)
+        try:
+            pos = np.array(task.scene.positions)
+            vel = np.zeros_like(pos)
+            met = goal_met_now(pos, task.goal)
+            for k in range(cfg.max_pushes):
+                if met:
+                    break
+                q = world.arm.joint_positions() if world.arm is not None else np.array(REST_Q)
+                out = policy.choose(world, pos, vel, q, k)
+                row = {"status": out.status, "planning_s": out.planning_s,
+                       "n_scored": out.n_scored, "predicted_m": out.predicted_m}  # fmt: skip
+                if out.path is not None:
+                    try:
+                        rec = _execute(world, out.path, out.speed, cfg.arm)
+                    except ValueError as err:
+                        row["status"] = f"not_executed: {err}"
+                    else:
+                        policy.observe(rec.pos, rec.hand)
+                        pos = rec.pos[-1]
+                        vel = (rec.pos[-1] - rec.pos[-2]) / FRAME_DT if len(rec.pos) > 1 else vel
+                        met = goal_met_now(pos, task.goal)
+                row["distance_m"] = float(np.linalg.norm(pos[task.index] - tgt))
+                rec_rounds.append(row)
+        finally:
+            policy.close()
+    start_m = float(np.linalg.norm(task.scene.positions[task.index] - tgt))
+    return {
+        "suite": "task", "family": task.family, "variant": task.variant,
+        "scene": task.number, "planner": planner, "seed": task.seed,
+        "n_objects": task.scene.n, "n_joints": len(task.scene.joints),
+        "object": task.index, "target": list(task.target), "tolerance": task.tolerance,
+        "start_m": start_m, "final_m": rec_rounds[-1]["distance_m"] if rec_rounds else start_m,
+        "success": bool(met), "pushes": len(rec_rounds), "rounds": rec_rounds,
+        "model": model.version, "wall_s": time.perf_counter() - t_start,
+    }  # fmt: skip
+
+
+def explore_scene(family: str, number: int, cfg: EvalConfig) -> tuple[SimScene, int]:
+    """The seeded mixed-joint scene ``number`` of the exploration suite and its seed."""
+    seed = _seed(cfg.seed, 2, ("sparse", "dense").index(family), number)
+    return _family_scene(np.random.default_rng(seed), family, "mixed", cfg), seed
+
+
+def _belief_stats(belief: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Pair accuracy (all pairs, jointed pairs) and summed pair entropy of a belief.
+
+    Shapes: belief (N, N, C), truth (N, N) int.
+    """
+    correct, n = pair_accuracy(belief, truth)
+    iu = np.triu_indices(len(truth), 1)
+    jointed = truth[iu] > 0
+    pred = belief[iu].argmax(-1)
+    acc_j = float((pred[jointed] == truth[iu][jointed]).mean()) if jointed.any() else float("nan")
+    return {"accuracy": correct / n, "jointed_accuracy": acc_j,
+            "entropy": float(pair_entropy(belief)[iu].sum())}  # fmt: skip
+
+
+def explore_episode(
+    scene: SimScene, seed: int, explorer: str, model: BRDPN, cfg: EvalConfig, family: str = "",
+    number: int = 0,
+) -> dict:  # fmt: skip
+    """Push ``cfg.explore_pushes`` times (chosen by `planner.api.explore` or at random) and
+    track the belief after each push against the true joints; returns the record."""
+    if explorer not in EXPLORERS:
+        raise ValueError(f"explorer: expected one of {EXPLORERS}, got {explorer!r}")
+    speed = PlanRequest(q_start=tuple(REST_Q)).speed
+    truth = scene.relation_arrays()[0].astype(int)
+    rng = np.random.default_rng(_seed(seed, 13))
+    t_start = time.perf_counter()
+    state = observe_at_rest(model, model.new_belief(scene.diameters, 0.1), scene.positions)
+    curve = [_belief_stats(model.belief(state), truth)]
+    rounds: list[dict] = []
+    with World(WorldConfig(arm=cfg.arm)) as world:
+        world.reset(scene)
+        for k in range(cfg.explore_pushes):
+            q = world.arm.joint_positions() if world.arm is not None else np.array(REST_Q)
+            if explorer == "explore":
+                req = PlanRequest(
+                    q_start=tuple(map(float, q)), mode=PlanMode.EXPLORE, time_budget_s=None,
+                    sample_budget=cfg.explore_budget, n_hypotheses=cfg.n_hypotheses,
+                    n_alternatives=0, speed=speed, seed=_seed(seed, 17, k),
+                )  # fmt: skip
+                res = explore(model, state, req)
+                out = Outcome(res.push.path_xy if res.ok else None, speed, res.planning_time_s,
+                              res.status.value, res.n_scored)  # fmt: skip
+                gain = float(res.info_gain)
+            else:
+                out = random_push(rng, np.asarray(state.last_pos), scene.diameters, q, speed)
+                gain = float("nan")
+            row = {"status": out.status, "planning_s": out.planning_s, "info_gain": gain}
+            if out.path is not None:
+                try:
+                    rec = _execute(world, out.path, speed, cfg.arm)
+                except ValueError as err:
+                    row["status"] = f"not_executed: {err}"
+                else:
+                    state = model.observe(state, rec.pos, rec.hand)
+            rounds.append(row)
+            curve.append(_belief_stats(model.belief(state), truth))
+    return {
+        "suite": "explore", "family": family, "variant": "mixed", "scene": number,
+        "planner": explorer, "seed": seed, "n_objects": scene.n, "n_joints": len(scene.joints),
+        "curve": curve, "rounds": rounds, "model": model.version,
+        "wall_s": time.perf_counter() - t_start,
+    }  # fmt: skip
+
+
+# --------------------------------------------------------------------------- the run
+
+
+@dataclass
+class EpisodeLog:
+    """Episode records of one configuration, appended to a JSON-lines file as they end."""
+
+    path: Path
+    records: list[dict] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                if line.strip():
+                    try:
+                        self.records.append(json.loads(line))
+                    except json.JSONDecodeError:  # a line cut off by a killed run
+                        log.warning("%s: skipping a damaged line", self.path)
+
+    @staticmethod
+    def key(rec: dict) -> tuple:
+        return rec["suite"], rec["family"], rec["variant"], rec["scene"], rec["planner"]
+
+    def done(self) -> set[tuple]:
+        return {self.key(r) for r in self.records}
+
+    def add(self, rec: dict) -> None:
+        self.records.append(rec)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+
+def git_commit() -> str:
+    """HEAD's short hash, "+dirty" when the planner's files differ from it ("unknown" outside
+    a git checkout)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "planner"], capture_output=True,
+                               text=True, check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict], dict]:
+    """Run (or resume) both suites; returns the records of this configuration and the run's
+    metadata. Episodes go to ``out_dir/episodes-<fingerprint>.jsonl`` as they end."""
+    t0 = time.perf_counter()
+    path = out_dir / f"episodes-{cfg.fingerprint()}.jsonl"
+    if fresh and path.exists():
+        path.unlink()
+    elog = EpisodeLog(path)
+    done = elog.done()
+    if done:
+        log.info("resuming: %d episodes already in %s", len(done), path)
+    models = {v: BRDPN.load(cfg.model_name(v)) for v in sorted({*cfg.variants, "mixed"})}
+    commit = git_commit()
+    for task in tasks(cfg):
+        model = models[task.variant]
+        for planner in cfg.planners:
+            key = ("task", task.family, task.variant, task.number, planner)
+            if key in done:
+                continue
+            rec = task_episode(task, planner, model, cfg)
+            elog.add({**rec, "commit": commit})
+            log.info("task %s-%s #%d %-10s success %s in %d pushes, %.3f m (%.1f s)",
+                     task.family, task.variant, task.number, planner, rec["success"],
+                     rec["pushes"], rec["final_m"], rec["wall_s"])  # fmt: skip
+    for family in cfg.explore_families:
+        for k in range(cfg.explore_scenes):
+            scene, seed = explore_scene(family, k, cfg)
+            for explorer in EXPLORERS:
+                if ("explore", family, "mixed", k, explorer) in done:
+                    continue
+                rec = explore_episode(scene, seed, explorer, models["mixed"], cfg, family, k)
+                elog.add({**rec, "commit": commit})
+                acc = [c["accuracy"] for c in rec["curve"]]
+                log.info("explore %s #%d %-8s accuracy %.2f -> %.2f (%.1f s)", family, k,
+                         explorer, acc[0], acc[-1], rec["wall_s"])  # fmt: skip
+    meta = {
+        "config": asdict(cfg), "fingerprint": cfg.fingerprint(), "episodes": str(path),
+        "models": {v: m.version for v, m in models.items()}, "commit": commit,
+        "episode_commits": sorted({r.get("commit", "?") for r in elog.records}),
+        "episode_models": sorted({r["model"] for r in elog.records}),
+        "wall_s_this_call": time.perf_counter() - t0,
+        "wall_s_episodes": float(sum(r["wall_s"] for r in elog.records)),
+    }  # fmt: skip
+    return elog.records, meta
+
+
+def _tuple(s: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in s.split(",") if x.strip())
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m planner.evaluate``: run the suites, write the report."""
+    from planner.eval_report import write_report
+
+    d = EvalConfig()
+    ap = argparse.ArgumentParser(prog="python -m planner.evaluate", description=__doc__.split(
+        "\n")[0])  # fmt: skip
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--scenes", type=int, default=d.scenes, help="task scenes per family/variant")
+    ap.add_argument("--families", default=",".join(d.families))
+    ap.add_argument("--variants", default=",".join(d.variants))
+    ap.add_argument("--objects", type=int, default=d.n_objects, help="objects per sparse scene")
+    ap.add_argument("--grid", default=d.grid, help="dense grid (2x3, 2x4, 3x3)")
+    ap.add_argument("--pushes", type=int, default=d.max_pushes, help="push budget per task")
+    ap.add_argument("--target-distance", type=float, default=d.target_distance)
+    ap.add_argument("--tolerance", type=float, default=d.tolerance)
+    ap.add_argument("--sample-budget", type=int, default=d.sample_budget)
+    ap.add_argument("--hypotheses", type=int, default=d.n_hypotheses)
+    ap.add_argument("--planners", default=",".join(d.planners))
+    ap.add_argument("--explore-scenes", type=int, default=d.explore_scenes)
+    ap.add_argument("--explore-pushes", type=int, default=d.explore_pushes)
+    ap.add_argument("--explore-families", default=",".join(d.explore_families))
+    ap.add_argument("--explore-budget", type=int, default=d.explore_budget)
+    ap.add_argument("--no-arm", action="store_true", help="kinematic pusher (fallback only)")
+    ap.add_argument("--fixed-model", default=d.model_name("fixed"))
+    ap.add_argument("--mixed-model", default=d.model_name("mixed"))
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--out", type=Path, default=Path("out/planner-eval"),
+                    help="episodes (JSON lines) and results.json go here")  # fmt: skip
+    ap.add_argument("--results", type=Path, default=Path("docs/RESULTS.md"),
+                    help="file whose planner-eval block is written ('' for none)")  # fmt: skip
+    ap.add_argument("--figures", type=Path, default=Path("docs/figures"))
+    ap.add_argument("--fresh", action="store_true", help="discard this configuration's episodes")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    torch.set_num_threads(args.threads)
+    cfg = EvalConfig(
+        seed=args.seed, scenes=args.scenes, families=_tuple(args.families),
+        variants=_tuple(args.variants), n_objects=args.objects, grid=args.grid,
+        max_pushes=args.pushes, target_distance=args.target_distance, tolerance=args.tolerance,
+        sample_budget=args.sample_budget, n_hypotheses=args.hypotheses,
+        planners=_tuple(args.planners), explore_scenes=args.explore_scenes,
+        explore_pushes=args.explore_pushes, explore_families=_tuple(args.explore_families),
+        explore_budget=args.explore_budget, arm=not args.no_arm,
+        models=(("fixed", args.fixed_model), ("mixed", args.mixed_model)),
+    )  # fmt: skip
+    records, meta = run(cfg, args.out, fresh=args.fresh)
+    meta["command"] = "python -m planner.evaluate " + " ".join(map(shlex.quote, sys.argv[1:]))
+    results = args.results if str(args.results) not in ("", ".") else None
+    write_report(records, meta, args.out / "results.json", results, args.figures)
+
+
+if __name__ == "__main__":
+    main()

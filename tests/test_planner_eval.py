@@ -1,0 +1,181 @@
+"""The planner's evaluation suite on the real simulator: oracle, episodes, report, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from brdpn.api import BRDPN
+from brdpn.joints import JointType
+from planner import candidates as cand
+from planner.config import PushSpace
+from planner.eval_report import BEGIN, END, replace_block, summarise
+from planner.evaluate import EvalConfig, Task, main, make_task, run, task_episode
+from planner.oracle import PyBulletDynamics
+from sim.scenes import Scene, make_joint
+from sim.world import World, WorldConfig
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread() -> None:
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def fixed_model() -> BRDPN:
+    return BRDPN.load("default-fixed")
+
+
+def _hinged_scene() -> Scene:
+    """Objects 0 and 1 hinged (revolute), object 2 alone."""
+    pos = np.array([[0.0, 0.0], [0.105, 0.0], [-0.2, 0.1]])
+    joint = make_joint(
+        np.random.default_rng(0), JointType.REVOLUTE, 0, 1, pos[0], pos[1], 0.05, 0.05
+    )
+    return Scene(np.full(3, 0.1), pos, (joint,))
+
+
+def test_oracle_copies_the_world_and_predicts_the_arm_push() -> None:
+    scene = _hinged_scene()
+    space = PushSpace()
+    with World(WorldConfig(arm=True)) as world, PyBulletDynamics(scene, 0.2) as oracle:
+        world.reset(scene)
+        world.execute_push(np.array([[0.1, -0.12], [0.1, 0.05]]), 0.2, approach="lift")
+        xyz, _, _ = world.object_states()
+        assert np.linalg.norm(xyz[1, :2] - scene.positions[1]) > 0.05  # the hinge turned
+        oracle.sync(world)
+        U = np.array([[-0.2, -0.02, np.pi / 2, 0.1, 0.0, 0.0]])  # object 2 pushed 10 cm up
+        paths, length = cand.contact_paths(U, space)
+        hand, _ = cand.hand_frames(paths, length, 0.2, space, 0.05)
+        pred = oracle(np.zeros((2, 3, 2)), np.zeros((2, 3, 2)), hand, np.zeros((2, 3, 3), int))
+        assert pred.shape == (2, 1, hand.shape[1], 3, 2)
+        np.testing.assert_allclose(pred[0, 0, 0], xyz[:, :2], atol=1e-4)  # synced state
+        np.testing.assert_array_equal(pred[0], pred[1])  # the hypotheses are ignored
+        rec = world.execute_push(paths[0], 0.2, approach="lift")  # the arm does it for real
+    n = min(len(rec.pos), hand.shape[1]) - 1
+    assert np.linalg.norm(rec.pos[n, 2] - xyz[2, :2]) > 0.05
+    np.testing.assert_allclose(pred[0, 0, n], rec.pos[n], atol=0.01)
+    with (
+        World(WorldConfig(arm=False)) as other,
+        PyBulletDynamics(scene, 0.2) as oracle,
+        pytest.raises(ValueError, match="world"),
+    ):
+        other.reset(_hinged_scene())
+        oracle.sync(other)
+
+
+def test_oracle_reaches_a_trivially_reachable_goal(fixed_model: BRDPN) -> None:
+    pos = np.array([[0.0, 0.0], [-0.25, 0.15]])
+    scene = Scene(np.array([0.1, 0.1]), pos)
+    task = Task(scene, 0, (0.07, 0.0), 0.03, "sparse", "fixed", 0, seed=3)
+    cfg = EvalConfig(max_pushes=2, sample_budget=16, planners=("oracle",))
+    rec = task_episode(task, "oracle", fixed_model, cfg)
+    assert rec["success"], rec["rounds"]
+    assert 1 <= rec["pushes"] <= 2 == cfg.max_pushes
+    assert rec["final_m"] <= 0.03 < rec["start_m"]
+    assert rec["rounds"][-1]["status"] == "success"
+    assert rec["rounds"][-1]["n_scored"] >= 16
+
+
+def test_tasks_are_seeded_and_inside_the_table() -> None:
+    cfg = EvalConfig(seed=4)
+    for family in ("sparse", "dense"):
+        a, b = make_task(family, "mixed", 2, cfg), make_task(family, "mixed", 2, cfg)
+        np.testing.assert_array_equal(a.scene.positions, b.scene.positions)
+        assert a.target == b.target and a.index == b.index
+        tgt = np.asarray(a.target)
+        assert np.linalg.norm(tgt) <= 0.35
+        dist = np.linalg.norm(tgt - a.scene.positions[a.index])
+        assert dist == pytest.approx(cfg.target_distance)
+        c = make_task(family, "mixed", 3, cfg)
+        assert not np.array_equal(c.scene.positions, a.scene.positions)
+    with pytest.raises(ValueError, match="planners"):
+        EvalConfig(planners=("magic",))
+
+
+def test_planner_episodes_are_reproducible(fixed_model: BRDPN) -> None:
+    cfg = EvalConfig(n_objects=4, max_pushes=2, sample_budget=8, n_hypotheses=2)
+    task = make_task("sparse", "fixed", 0, cfg)
+    a = task_episode(task, "propnet_gt", fixed_model, cfg)
+    b = task_episode(task, "propnet_gt", fixed_model, cfg)
+    assert [r["distance_m"] for r in a["rounds"]] == [r["distance_m"] for r in b["rounds"]]
+    assert a["success"] == b["success"] and a["pushes"] == b["pushes"] >= 1
+
+
+def test_results_block_replacement_is_idempotent() -> None:
+    head = "# Results\n\nmade by brdpn-eval\n"
+    once = replace_block(head, "## Planner\nfirst")
+    assert once.startswith(head) and once.count(BEGIN) == once.count(END) == 1
+    assert replace_block(once, "## Planner\nfirst") == once
+    tail = "\n## More from brdpn-eval\n"
+    middle = once + tail
+    again = replace_block(middle, "## Planner\nsecond")
+    assert again.startswith(head) and again.endswith(tail)
+    assert "second" in again and "first" not in again
+    assert replace_block(again, "## Planner\nsecond") == again
+    assert replace_block("", "x") == f"{BEGIN}\nx\n{END}\n"
+    assert replace_block("no newline", "x") == f"no newline\n\n{BEGIN}\nx\n{END}\n"
+
+
+def test_suite_end_to_end_resumes_and_reports_consistently(tmp_path) -> None:
+    results = tmp_path / "RESULTS.md"
+    results.write_text("# Results\n\nthe model engineer's part\n")
+    out, figs = tmp_path / "out", tmp_path / "figures"
+    argv = [
+        "--scenes", "1", "--families", "sparse", "--variants", "fixed", "--objects", "4",
+        "--pushes", "1", "--sample-budget", "6", "--hypotheses", "2",
+        "--planners", "random,brdpn,propnet_f,oracle", "--explore-scenes", "1",
+        "--explore-pushes", "1", "--explore-families", "sparse", "--explore-budget", "6",
+        "--out", str(out), "--results", str(results), "--figures", str(figs),
+    ]  # fmt: skip
+    main(argv)
+    data = json.loads((out / "results.json").read_text())
+    eps = data["episodes"]
+    task = [e for e in eps if e["suite"] == "task"]
+    assert sorted(e["planner"] for e in task) == ["brdpn", "oracle", "propnet_f", "random"]
+    assert sorted(e["planner"] for e in eps if e["suite"] == "explore") == ["explore", "random"]
+    for e in task:
+        assert e["pushes"] == len(e["rounds"]) <= 1
+        assert e["success"] == (e["final_m"] <= e["tolerance"])
+    for p, s in data["summary"]["task"]["all"].items():
+        recs = [e for e in task if e["planner"] == p]
+        assert s["successes"] == sum(e["success"] for e in recs)
+        assert s["episodes"] == len(recs) == 1
+    for e in (e for e in eps if e["suite"] == "explore"):
+        assert len(e["curve"]) == 2 and 0.0 <= e["curve"][-1]["accuracy"] <= 1.0
+    assert json.dumps(data["summary"]) == json.dumps(summarise(eps, data["meta"]))
+    text = results.read_text()
+    assert text.startswith("# Results\n\nthe model engineer's part\n")
+    assert text.count(BEGIN) == 1 and "python -m planner.evaluate" in text
+    assert data["meta"]["models"]["fixed"] in text
+    for name in ("planner-task-success.png", "planner-task-progress.png", "planner-explore.png"):
+        assert (figs / name).stat().st_size > 1000
+        assert f"({figs.name}/{name})" in text
+
+    log = next(out.glob("episodes-*.jsonl"))
+    lines = log.read_text().splitlines()
+    assert len(lines) == len(eps) == 6
+    log.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])  # cut off
+    main(argv)  # resumes: only the damaged episode runs again
+    again = json.loads((out / "results.json").read_text())["episodes"]
+    assert len(again) == 6
+    assert [e["final_m"] for e in again if e["suite"] == "task"] == [e["final_m"] for e in task]
+    final = results.read_text()
+    assert final.count(BEGIN) == 1 and final.startswith("# Results\n\nthe model engineer's part\n")
+
+
+def test_run_returns_this_configurations_records(tmp_path, fixed_model: BRDPN) -> None:
+    cfg = EvalConfig(
+        scenes=1, families=("dense",), variants=("fixed",), max_pushes=1, sample_budget=4,
+        n_hypotheses=1, planners=("random",), explore_scenes=0,
+    )  # fmt: skip
+    records, meta = run(cfg, tmp_path)
+    assert len(records) == 1 and records[0]["family"] == "dense" and records[0]["n_objects"] == 6
+    assert meta["fingerprint"] == cfg.fingerprint() != EvalConfig().fingerprint()
+    assert meta["models"]["fixed"] == fixed_model.version
