@@ -101,6 +101,7 @@ def explore_summary(records: list[dict]) -> dict[str, dict[str, dict[str, object
             jacc = np.array([[c["jointed_accuracy"] for c in r["curve"][:L]] for r in recs])
             ent = np.array([[c["entropy"] for c in r["curve"][:L]] for r in recs])
             per_scene = [pushes_to(a, ACCURACY_TARGET) for a in acc]
+            first = np.array([np.inf if k is None else k for k in per_scene])
             rows[e] = {
                 "scenes": len(recs),
                 "accuracy": acc.mean(0).tolist(),
@@ -109,6 +110,7 @@ def explore_summary(records: list[dict]) -> dict[str, dict[str, dict[str, object
                 "pushes_to_target": pushes_to(acc.mean(0), ACCURACY_TARGET),
                 "scenes_at_target": (acc >= ACCURACY_TARGET - 1e-9).mean(0).tolist(),
                 "per_scene_pushes_to_target": per_scene,
+                "median_first_at_target": float(np.median(first)),
                 "planning_s_median": float(
                     np.median([x["planning_s"] for r in recs for x in r["rounds"]])
                 ),
@@ -225,7 +227,7 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         "",
     ]
     oracle_all = task.get(ALL, {}).get("oracle", {}).get("success_rate")
-    for cell, rows in task.items():
+    for cell, rows in ((c, r) for c, r in task.items() if r):
         title = "All task episodes" if cell == ALL else f"Task suite: {cell}"
         oracle = rows.get("oracle", {}).get("success_rate")
         L += [f"### {title}", "", *_task_table(rows, oracle), ""]
@@ -238,27 +240,29 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
             f"{cfg['explore_scenes']} mixed-joint scenes per family, {cfg['explore_pushes']} "
             "pushes each, the default-mixed BRDPN belief after each push; accuracy = share of "
             "unordered object pairs whose argmax class is the true one (most pairs are "
-            "unjointed, so the prior alone scores about 0.8); *jointed* = over the truly "
-            f"jointed pairs only. Explorer: `planner.api.explore`, {cfg['explore_budget']} "
-            "candidates per plan; random: as in the task suite.",
+            "unjointed, so even the belief before any push scores 0.6-0.8); *jointed* = over "
+            "the truly jointed pairs only. Explorer: `planner.api.explore`, "
+            f"{cfg['explore_budget']} candidates per plan; random: as in the task suite.",
             "",
         ]
         for fam, rows in explore.items():
             K = max(len(r["accuracy"]) for r in rows.values())
-            ks = sorted({0, 1, 2, 4, K // 2, K - 1} & set(range(K)))
+            ks = sorted({0, 1, 2, K // 2, K - 1} & set(range(K)))
             acc_h = " | ".join(f"acc. {k}" for k in ks)
             j_h = " | ".join(f"jointed {k}" for k in ks)
             L += [f"**{'all scenes' if fam == ALL else fam}** (after k pushes)", "",
                   f"| pushes | {acc_h} | {j_h} | entropy {ks[0]} -> {ks[-1]} "
-                  f"| pushes to {ACCURACY_TARGET:.0%} (mean curve) | scenes at "
-                  f"{ACCURACY_TARGET:.0%} after {ks[-1]} |",
-                  "|---|" + "---|" * (2 * len(ks) + 3)]  # fmt: skip
+                  f"| pushes to {ACCURACY_TARGET:.0%} (mean curve) | first {ACCURACY_TARGET:.0%} "
+                  f"per scene (median) | scenes at {ACCURACY_TARGET:.0%} after {ks[-1]} |",
+                  "|---|" + "---|" * (2 * len(ks) + 4)]  # fmt: skip
             for e, r in rows.items():
                 acc = " | ".join(f"{r['accuracy'][k]:.2f}" for k in ks)
                 jacc = " | ".join(_fmt(r["jointed_accuracy"][k]) for k in ks)
                 ent = f"{r['entropy'][0]:.1f} -> {r['entropy'][ks[-1]]:.1f}"
+                m = r["median_first_at_target"]
+                med = f"{m:.1f}" if np.isfinite(m) else f"> {ks[-1]}"
                 L.append(f"| {LABELS.get(e, e)} | {acc} | {jacc} | {ent} | "
-                         f"{_fmt(r['pushes_to_target'], 'd')} | "
+                         f"{_fmt(r['pushes_to_target'], 'd')} | {med} | "
                          f"{r['scenes_at_target'][ks[-1]]:.0%} |")  # fmt: skip
             L.append("")
         if "explore" in figures:
@@ -338,7 +342,7 @@ def figures(summary: dict, records: list[dict], meta: dict, fig_dir: Path) -> di
 
     fig_dir.mkdir(parents=True, exist_ok=True)
     out: dict[str, Path] = {}
-    task = summary["task"]
+    task = {cell: rows for cell, rows in summary["task"].items() if rows}
     if task:
         cells = list(task)
         planners = list(dict.fromkeys(p for rows in task.values() for p in rows))

@@ -111,18 +111,18 @@ class EvalConfig:
     """
 
     seed: int = 0
-    scenes: int = 8
+    scenes: int = 10
     families: tuple[str, ...] = ("sparse", "dense")
     variants: tuple[str, ...] = ("fixed", "mixed")
     n_objects: int = 6
     grid: str = "2x3"
-    max_pushes: int = 4
+    max_pushes: int = 5
     target_distance: float = 0.12
     tolerance: float = 0.03
     sample_budget: int = 48
     n_hypotheses: int = 8
     planners: tuple[str, ...] = PLANNERS
-    explore_scenes: int = 8
+    explore_scenes: int = 10
     explore_pushes: int = 10
     explore_families: tuple[str, ...] = ("sparse", "dense")
     explore_budget: int = 48
