@@ -30,6 +30,7 @@ from brdpn.belief_net import BeliefConfig, BeliefNet
 from brdpn.configs import n_model_classes, session_belief_config, session_physics_config
 from brdpn.joints import JOINT_NAMES, NUM_JOINT_CLASSES
 from brdpn.physics import PhysicsConfig, PhysicsNet
+from brdpn.rescore import MAX_WINDOW, RescoreConfig, hypothesis_weights, pair_posterior
 from brdpn.system import belief_logits, pair_matrix, rollout
 
 log = logging.getLogger(__name__)
@@ -41,6 +42,9 @@ MODELS_DIR = Path(__file__).resolve().parent / "models"
 """Where the shipped checkpoints live (``default-fixed.*``, ``default-mixed.*``)."""
 
 _PROB_TOL = 1e-6
+
+HISTORY_FRAMES: int = MAX_WINDOW + 2
+"""Observed frames a ``BeliefState`` keeps for rescoring (``brdpn.rescore``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +65,9 @@ class BeliefState:
         raw: (N, N, C) symmetric belief of the net before the prior mask (None before two
             frames: the model's class prior is used then).
         lstm: the belief net's per-pair LSTM state (torch tensors; None before two frames).
+        recent_pos: (F, N, 2) the last F <= ``HISTORY_FRAMES`` observed object positions
+            (None before any), for rescoring hypotheses by reconstruction.
+        recent_hand: (F, 2) the hand positions of the same frames.
     """
 
     diameters: np.ndarray
@@ -72,6 +79,8 @@ class BeliefState:
     last_disp: np.ndarray | None = None
     raw: np.ndarray | None = None
     lstm: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
+    recent_pos: np.ndarray | None = field(default=None, repr=False)
+    recent_hand: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def n_objects(self) -> int:
@@ -269,6 +278,11 @@ class BRDPN:
         h = _as_float_array("hand", hand, (p.shape[0], 2))
         if p.shape[0] == 0:
             return state
+        if state.recent_pos is not None:
+            recent_pos = np.concatenate([state.recent_pos, p])[-HISTORY_FRAMES:]
+            recent_hand = np.concatenate([state.recent_hand, h])[-HISTORY_FRAMES:]
+        else:
+            recent_pos, recent_hand = p[-HISTORY_FRAMES:], h[-HISTORY_FRAMES:]
         if state.last_pos is not None:
             p = np.concatenate([state.last_pos[None], p])
             h = np.concatenate([state.last_hand[None], h])
@@ -301,6 +315,8 @@ class BRDPN:
             last_disp=_readonly(disp),
             raw=raw,
             lstm=lstm,
+            recent_pos=_readonly(recent_pos),
+            recent_hand=_readonly(recent_hand),
         )
 
     def belief(self, state: BeliefState) -> np.ndarray:
@@ -320,6 +336,48 @@ class BRDPN:
         b = np.where(total > _PROB_TOL, b, fallback)
         b = b / b.sum(-1, keepdims=True)
         return b
+
+    def rescored_belief(
+        self, state: BeliefState, config: RescoreConfig | None = None
+    ) -> np.ndarray:
+        """``belief(state)`` rescored by how well the physics net reconstructs the last
+        observed frames under each joint class of each pair (``brdpn.rescore.pair_posterior``).
+
+        Before three observed frames it equals ``belief(state)``.
+
+        Shapes:
+            -> (N, N, C)
+        """
+        b = self.belief(state)
+        if state.recent_pos is None:
+            return b
+        return pair_posterior(
+            self.physics, b, state.recent_pos, state.recent_hand, state.diameters,
+            state.hand_diameter, config or RescoreConfig(),
+        )  # fmt: skip
+
+    def hypothesis_weights(
+        self,
+        state: BeliefState,
+        hypotheses: Any,
+        config: RescoreConfig | None = None,
+    ) -> np.ndarray:
+        """Posterior weights of joint hypotheses drawn from ``belief(state)``, by how well
+        the physics net reconstructs the last observed frames under each
+        (``brdpn.rescore.hypothesis_weights``); uniform before three observed frames.
+
+        Shapes:
+            hypotheses (H, N, N) int classes -> (H,) summing to 1
+        """
+        h = np.asarray(hypotheses)
+        if state.recent_pos is None:
+            if h.ndim != 3 or h.shape[0] < 1:
+                raise ValueError(f"hypotheses must have shape (H, N, N), got {h.shape}")
+            return np.full(h.shape[0], 1.0 / h.shape[0])
+        return hypothesis_weights(
+            self.physics, h, self.belief(state), state.recent_pos, state.recent_hand,
+            state.diameters, state.hand_diameter, config or RescoreConfig(),
+        )  # fmt: skip
 
     # ----------------------------------------------------------------- physics
     def _relations_to_model(self, relations: np.ndarray) -> np.ndarray:
@@ -409,11 +467,13 @@ class BRDPN:
         hand_paths: Any,
         n_hypotheses: int,
         rng: np.random.Generator,
+        rescore: RescoreConfig | None = None,
     ) -> Prediction:
         """Roll K candidate pushes out under H joint hypotheses sampled from the belief.
 
-        Hypotheses are drawn independently per unordered pair from ``belief(state)``;
-        identical hypotheses are rolled out once. ``most_likely`` uses the per-pair argmax.
+        Hypotheses are drawn independently per unordered pair from ``belief(state)``
+        (with ``rescore``: from ``rescored_belief(state, rescore)``); identical hypotheses
+        are rolled out once. ``most_likely`` uses the per-pair argmax.
 
         Shapes:
             hand_paths (K, T+1, 2) -> Prediction (see its attributes)
@@ -425,7 +485,7 @@ class BRDPN:
         N = state.n_objects
         hp = _as_float_array("hand_paths", hand_paths, (None, None, 2))
         K, T1, _ = hp.shape
-        b = self.belief(state)
+        b = self.belief(state) if rescore is None else self.rescored_belief(state, rescore)
         iu, ju = np.triu_indices(N, 1)
         pu = b[iu, ju]  # (U, C)
         cdf = np.cumsum(pu, -1)

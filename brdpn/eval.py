@@ -28,7 +28,9 @@ imposing the true pusher path for the remaining frames:
 Relation choices (``VARIANTS``): ``brdpn`` thresholded belief (release rule: fixed
 models p(fixed) >= 0.7; mixed models the likeliest joint class c if p(c) >= 0.4 and
 p(none) < 0.5), ``brdpn_ml`` per-pair argmax, ``brdpn_prob`` the probabilities
-themselves, ``brdpn_1step`` thresholded belief from the previous frame only (a fresh
+themselves, ``brdpn_rs`` / ``brdpn_rs_ml`` the same as ``brdpn`` / ``brdpn_ml`` on the
+belief rescored by reconstruction of the observed history (``brdpn.rescore``),
+``brdpn_1step`` thresholded belief from the previous frame only (a fresh
 belief that observed frames t-1 and t), ``propnet_gt`` true joints, ``propnet_f`` every
 pair whose surfaces are closer than 2.5 cm at the query frame fixed, ``propnet_n`` none.
 
@@ -48,6 +50,7 @@ import torch
 from brdpn.api import BRDPN
 from brdpn.data import TrajectorySet
 from brdpn.joints import NUM_JOINT_CLASSES, JointType
+from brdpn.rescore import RescoreConfig, pair_posterior
 from brdpn.system import rollout as system_rollout
 
 log = logging.getLogger(__name__)
@@ -69,6 +72,8 @@ VARIANTS: tuple[str, ...] = (
     "brdpn",
     "brdpn_ml",
     "brdpn_prob",
+    "brdpn_rs",
+    "brdpn_rs_ml",
     "brdpn_1step",
     "propnet_gt",
     "propnet_f",
@@ -78,6 +83,8 @@ VARIANT_LABELS: dict[str, str] = {
     "brdpn": "BRDPN",
     "brdpn_ml": "BRDPN most-likely",
     "brdpn_prob": "BRDPN probabilities",
+    "brdpn_rs": "BRDPN + rescoring",
+    "brdpn_rs_ml": "BRDPN + rescoring, most-likely",
     "brdpn_1step": "1-step BRDPN",
     "propnet_gt": "PropNet_gt",
     "propnet_f": "PropNet_f",
@@ -331,6 +338,27 @@ def one_step_belief(model: BRDPN, data: TrajectorySet, m: int, t: int) -> np.nda
     lo = max(t - 1, 0)
     state = model.observe(state, data.pos[m, lo : t + 1, :n], data.hand[m, lo : t + 1])
     return model.belief(state)
+
+
+def rescored_belief_at(
+    model: BRDPN,
+    data: TrajectorySet,
+    m: int,
+    t: int,
+    belief: np.ndarray,
+    config: RescoreConfig,
+) -> np.ndarray:
+    """The belief after frames 0..t rescored on the last observed frames (``brdpn.rescore``).
+
+    Shapes:
+        belief (n, n, C) -> (n, n, C)
+    """
+    n = int(data.counts[m])
+    lo = max(0, t - config.window - 1)
+    return pair_posterior(
+        model.physics, belief, data.pos[m, lo : t + 1, :n], data.hand[m, lo : t + 1],
+        data.diameters[m, :n], float(data.hand_diameter[m]), config,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -678,6 +706,8 @@ class SetResult:
         n_query: how many of them (the first) ran the relation comparison.
         data: the evaluated trajectories (``examples`` index into it).
         contact: (M,) first-contact frame of each evaluated trajectory.
+        rescored: pair accuracy of the rescored belief (first contact + 50 frames, last
+            frame), NaN when not measured.
     """
 
     protocol: Protocol
@@ -689,6 +719,27 @@ class SetResult:
     n_query: int
     data: TrajectorySet = field(repr=False)
     contact: np.ndarray = field(repr=False)
+    rescored: tuple[float, float] = (float("nan"), float("nan"))
+
+
+def physics_true_joints(
+    model: BRDPN,
+    data: TrajectorySet,
+    protocol: Protocol,
+    trajectories: Sequence[int] | None = None,
+) -> ErrorStats:
+    """PropNet_gt from frame 0 over ``protocol.horizon`` frames (paper Fig. 3)."""
+    idx = np.arange(len(data)) if trajectories is None else np.asarray(trajectories, dtype=int)
+    sub = data if trajectories is None else data.subset(idx)
+    rows = [
+        RolloutRow(
+            m, 0, min(protocol.horizon, int(sub.lengths[m]) - 1),
+            true_relations(sub.joint_type[m, : sub.counts[m], : sub.counts[m]]), ("gt",),
+        )
+        for m in range(len(sub))
+    ]  # fmt: skip
+    stats, _ = run_rollouts(model, sub, rows)
+    return stats[("gt",)]
 
 
 def variant_relations(
@@ -698,8 +749,11 @@ def variant_relations(
     t: int,
     belief: np.ndarray,
     variants: Sequence[str] = VARIANTS,
+    rescore: RescoreConfig | None = None,
 ) -> dict[str, np.ndarray]:
     """The relation assignment of each variant at query frame ``t`` of trajectory ``m``.
+
+    ``rescore`` configures the ``brdpn_rs*`` variants (None: ``RescoreConfig()``).
 
     Shapes:
         belief (n, n, C) the belief after frames 0..t -> {variant: (n, n, C)}
@@ -707,6 +761,9 @@ def variant_relations(
     n = int(data.counts[m])
     Cm = model.model_classes
     out: dict[str, np.ndarray] = {}
+    rescored = None
+    if any(v.startswith("brdpn_rs") for v in variants):
+        rescored = rescored_belief_at(model, data, m, t, belief, rescore or RescoreConfig())
     for v in variants:
         if v == "brdpn":
             out[v] = thresholded_relations(belief, Cm)
@@ -714,6 +771,10 @@ def variant_relations(
             out[v] = most_likely_relations(belief)
         elif v == "brdpn_prob":
             out[v] = np.array(belief, copy=True)
+        elif v == "brdpn_rs":
+            out[v] = thresholded_relations(rescored, Cm)
+        elif v == "brdpn_rs_ml":
+            out[v] = most_likely_relations(rescored)
         elif v == "brdpn_1step":
             out[v] = thresholded_relations(one_step_belief(model, data, m, t), Cm)
         elif v == "propnet_gt":
@@ -736,6 +797,7 @@ def evaluate_set(
     example_trajectories: int = 1,
     query_trajectories: int | None = None,
     belief_stride: int = 1,
+    rescore: RescoreConfig | None = None,
 ) -> SetResult:
     """Run every protocol of the paper on one data set with one model.
 
@@ -747,6 +809,8 @@ def evaluate_set(
             belief metrics always use all of them.
         belief_stride: read the belief every this many frames from first contact (plus
             the query frames, first contact + 50 and the last frame), see ``belief_trace``.
+        rescore: configures the ``brdpn_rs*`` variants and the rescored belief accuracy
+            (measured whenever a ``brdpn_rs*`` variant is asked for; None: the default).
 
     Raises:
         ValueError: if the data holds joints the model cannot represent.
@@ -769,14 +833,10 @@ def evaluate_set(
         needed = [c, c + 50, *(c + q if protocol.contact_offsets else q for q in queries)]
         beliefs.append(belief_trace(model, sub, m, belief_stride, c, needed))
     belief = belief_metrics(beliefs, sub, contact)
+    rescored = (float("nan"), float("nan"))
+    if any(v.startswith("brdpn_rs") for v in variants):
+        rescored = _rescored_accuracy(model, sub, beliefs, contact, rescore or RescoreConfig())
 
-    gt_rows = [
-        RolloutRow(
-            m, 0, min(protocol.horizon, int(sub.lengths[m]) - 1),
-            true_relations(sub.joint_type[m, : sub.counts[m], : sub.counts[m]]), ("gt",),
-        )
-        for m in range(M)
-    ]  # fmt: skip
     rows: list[RolloutRow] = []
     keep: set[tuple] = set()
     n_query = M if query_trajectories is None else max(0, min(M, query_trajectories))
@@ -787,15 +847,16 @@ def evaluate_set(
             if t < 0 or t > L - 2:
                 continue
             horizon = L - 1 - t
-            for v, rel in variant_relations(model, sub, m, t, beliefs[m][t], variants).items():
+            rels = variant_relations(model, sub, m, t, beliefs[m][t], variants, rescore)
+            for v, rel in rels.items():
                 rows.append(RolloutRow(m, t, horizon, rel, (q, v)))
                 if m < example_trajectories:
                     keep.add((q, v, m))
-    gt_stats, _ = run_rollouts(model, sub, gt_rows)
+    physics_gt = physics_true_joints(model, sub, protocol)
     q_stats, examples = run_rollouts(model, sub, rows, protocol.final_only, keep=keep)
     return SetResult(
         protocol=protocol,
-        physics_gt=gt_stats[("gt",)],
+        physics_gt=physics_gt,
         belief=belief,
         queries=q_stats,
         examples=examples,
@@ -803,7 +864,34 @@ def evaluate_set(
         n_query=n_query,
         data=sub,
         contact=contact,
+        rescored=rescored,
     )
+
+
+def _rescored_accuracy(
+    model: BRDPN,
+    data: TrajectorySet,
+    beliefs: Sequence[np.ndarray],
+    contact: np.ndarray,
+    config: RescoreConfig,
+) -> tuple[float, float]:
+    """Pair accuracy of the rescored belief at first contact + 50 frames and at the last
+    frame, pooled over trajectories (unordered object pairs, as ``belief_metrics``)."""
+    hits, total = np.zeros(2), np.zeros(2)
+    for m, b in enumerate(beliefs):
+        L, n = b.shape[0], b.shape[1]
+        if n < 2:
+            continue
+        iu, ju = np.triu_indices(n, 1)
+        truth = data.joint_type[m, :n, :n][iu, ju]
+        for k, t in enumerate((int(contact[m]) + 50, L - 1)):
+            if t >= L or not np.isfinite(b[t, 0, 0, 0]):
+                continue
+            q = rescored_belief_at(model, data, m, t, b[t], config)
+            hits[k] += int((q[iu, ju].argmax(-1) == truth).sum())
+            total[k] += len(iu)
+    acc = np.where(total > 0, hits / np.maximum(total, 1), np.nan)
+    return float(acc[0]), float(acc[1])
 
 
 def contact_frames(data: TrajectorySet) -> np.ndarray:

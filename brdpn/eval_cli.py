@@ -28,7 +28,7 @@ import time
 import zlib
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +38,7 @@ import torch
 from brdpn import eval as ev
 from brdpn.api import BRDPN
 from brdpn.data import TrajectorySet
+from brdpn.rescore import RescoreConfig
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +92,10 @@ class EvalConfig:
         threads: torch CPU threads per process.
         belief_stride: read the belief every this many frames from first contact (every
             frame is still observed; the query frames are always read).
+        rescore: how the ``brdpn_rs*`` variants rescore the belief (``brdpn.rescore``).
+        physics_ablation: (label, training-checkpoint stem) pairs of extra physics nets
+            measured with true joints only on the sparse and dense sets of their joint
+            variant (the ablation section); empty: none.
         command: the command line recorded in the report.
     """
 
@@ -111,6 +116,8 @@ class EvalConfig:
     workers: int = 1
     threads: int = 1
     belief_stride: int = 1
+    rescore: RescoreConfig = field(default_factory=RescoreConfig)
+    physics_ablation: tuple[tuple[str, str], ...] = ()
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -125,6 +132,15 @@ class EvalConfig:
                 raise ValueError(
                     f"max_trajectories: {fam}={k}: need a family of {tuple(ev.PROTOCOLS)} and >= 1"
                 )
+        if self.gifs < 0:
+            raise ValueError(f"gifs must be >= 0, got {self.gifs}")
+        if self.belief_stride < 1:
+            raise ValueError(f"belief_stride must be >= 1, got {self.belief_stride}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        for label, stem in self.physics_ablation:
+            if not label or not stem:
+                raise ValueError(f"physics_ablation: need LABEL=STEM, got {label!r}={stem!r}")
 
     def limit(self, family: str) -> int:
         """Trajectories to evaluate per set of this family."""
@@ -134,12 +150,6 @@ class EvalConfig:
         """Trajectories per set of this family that run the relation comparison (None: all)."""
         k = dict(self.query_family_max).get(family, self.query_max)
         return None if k == 0 else k
-        if self.gifs < 0:
-            raise ValueError(f"gifs must be >= 0, got {self.gifs}")
-        if self.belief_stride < 1:
-            raise ValueError(f"belief_stride must be >= 1, got {self.belief_stride}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
 
 
 @dataclass(frozen=True)
@@ -311,6 +321,8 @@ class Run:
     sources: dict[str, str]
     seconds: float
     figures: list[Path]
+    ablation: dict[tuple[str, str], ev.ErrorStats] = field(default_factory=dict)
+    ablation_joints: dict[str, str] = field(default_factory=dict)
 
 
 def _targets(run: Run) -> list[tuple[str, str, str, str, str]]:
@@ -335,20 +347,35 @@ def _targets(run: Run) -> list[tuple[str, str, str, str, str]]:
             v, lim = r9.belief.final, TARGET_BELIEF[j]
             rows.append(("belief accuracy after interaction (last frame), sparse 9", model,
                          _f(v, 3), f">= {lim}", _met(v >= lim)))  # fmt: skip
-        ratios = [
-            (st.mean_cm / gt.mean_cm, f"{n}, t={q}")
-            for n, r in mine.items()
-            if n.startswith(f"sparse-{j}")
-            for (q, v), st in r.queries.items()
-            if v == "brdpn" and q >= 50
-            and (gt := r.queries.get((q, "propnet_gt"))) is not None and gt.mean_cm > 0
-        ]  # fmt: skip
-        if ratios:
-            worst, where = max(ratios)
-            rows.append(("full system within 10% of PropNet_gt, sparse, t >= 50 (worst)", model,
-                         f"x{worst:.2f} ({where})", f"<= x{TARGET_GT_RATIO:.2f}",
-                         _met(worst <= TARGET_GT_RATIO)))  # fmt: skip
+            v = r9.rescored[1]
+            if math.isfinite(v):
+                rows.append(("belief accuracy after interaction, rescored, sparse 9", model,
+                             _f(v, 3), f">= {lim}", _met(v >= lim)))  # fmt: skip
+        for variant, label in (("brdpn", ""), ("brdpn_rs", " with rescoring")):
+            worst = _worst_ratio(mine, j, variant)
+            if worst is not None:
+                ratio, where = worst
+                lim = TARGET_GT_RATIO
+                rows.append((f"full system{label} within 10% of PropNet_gt, sparse, t >= 50 "
+                             "(worst)", model, f"x{ratio:.2f} ({where})", f"<= x{lim:.2f}",
+                             _met(ratio <= lim)))  # fmt: skip
     return rows
+
+
+def _worst_ratio(
+    mine: dict[str, ev.SetResult], joints: str, variant: str
+) -> tuple[float, str] | None:
+    """The worst (largest) error ratio of ``variant`` to PropNet_gt over the sparse sets
+    and query frames t >= 50, and where it occurs (None: not measured)."""
+    ratios = [
+        (st.mean_cm / gt.mean_cm, f"{n}, t={q}")
+        for n, r in mine.items()
+        if n.startswith(f"sparse-{joints}")
+        for (q, v), st in r.queries.items()
+        if v == variant and q >= 50
+        and (gt := r.queries.get((q, "propnet_gt"))) is not None and gt.mean_cm > 0
+    ]  # fmt: skip
+    return max(ratios) if ratios else None
 
 
 def _headline(run: Run) -> list[list[str]]:
@@ -462,7 +489,9 @@ def render_report(run: Run) -> str:
         "trajectory: BRDPN = belief after frames 0..t0 thresholded as the release does "
         "(fixed models: p(fixed) >= 0.7; mixed: the likeliest joint class if p >= 0.4 and "
         "p(none) < 0.5); BRDPN most-likely = per-pair argmax; BRDPN probabilities = the "
-        "belief itself as the relation input; 1-step BRDPN = a fresh belief that saw frames "
+        "belief itself as the relation input; BRDPN + rescoring (most-likely) = the same as "
+        "BRDPN (most-likely) on the belief rescored by reconstruction of the last observed "
+        "frames (see the belief section); 1-step BRDPN = a fresh belief that saw frames "
         "t0-1 and t0 only, thresholded; PropNet_gt = true joints; PropNet_f = every pair "
         "whose surfaces are closer than 2.5 cm at t0 fixed; PropNet_n = no joints.\n"
         "- **Sim-to-real stand-in** (shifted set: 2-5 objects, 1-3 fixed joints, perturbed "
@@ -523,17 +552,23 @@ def render_report(run: Run) -> str:
         "counted as right, at first contact and at the last frame (what the paper's Fig. 4, "
         "'t = 0 -> 240' from first contact, counts).\n"
     )
-    add("| set | model | at first contact | +50 frames | last frame | ECE | pairs "
-        "| paper-style contact -> last |")  # fmt: skip
-    add("|---|---|---|---|---|---|---|---|")
+    add(
+        "*Rescored*: the same belief rescored by how well the physics net reconstructs the "
+        f"last {c.rescore.window} observed frames under each joint class of each pair "
+        f"(`brdpn.rescore`, segments of {c.rescore.segment} frames, noise "
+        f"{c.rescore.noise_m * 1000:g} mm, prior power {c.rescore.prior_power:g}).\n"
+    )
+    add("| set | model | at first contact | +50 frames | +50, rescored | last frame "
+        "| last, rescored | ECE | pairs | paper-style contact -> last |")  # fmt: skip
+    add("|---|---|---|---|---|---|---|---|---|---|")
     for s, m, r in _each(run):
         b = r.belief
         k50 = np.nonzero(b.offsets == 50)[0]
         a50 = float(b.accuracy_vs_contact[k50[0]]) if k50.size else float("nan")
         add(
-            f"| {s.name} | {m} | {_f(b.at_contact, 3)} | {_f(a50, 3)} | {_f(b.final, 3)} "
-            f"| {_f(b.reliability.ece, 3)} | {b.pairs} "
-            f"| {_f(b.paper_style[0], 3)} -> {_f(b.paper_style[1], 3)} |"
+            f"| {s.name} | {m} | {_f(b.at_contact, 3)} | {_f(a50, 3)} | {_f(r.rescored[0], 3)} "
+            f"| {_f(b.final, 3)} | {_f(r.rescored[1], 3)} | {_f(b.reliability.ece, 3)} "
+            f"| {b.pairs} | {_f(b.paper_style[0], 3)} -> {_f(b.paper_style[1], 3)} |"
         )
     add("\n![belief](figures/belief_accuracy.png) ![calibration](figures/calibration.png)\n")
     for fam, title in (("sparse", "sparse (Fig. 6)"), ("dense", "dense (Fig. 7)")):
@@ -592,6 +627,7 @@ def render_report(run: Run) -> str:
                 + " |" * len(SHIFTED_COLUMNS))  # fmt: skip
         add("")
         add("![sim-to-real](figures/final_position.png)\n")
+    L.extend(_ablations(run))
     gifs = [p for p in run.figures if p.suffix == ".gif"]
     if gifs:
         add("## Predicted against true trajectories\n")
@@ -600,6 +636,128 @@ def render_report(run: Run) -> str:
     total = sum(p.stat().st_size for p in run.figures if p.exists())
     add(f"Figures: {len(run.figures)} files, {total / 1024:.0f} KB in `{c.figures}`.\n")
     return "\n".join(L)
+
+
+ABLATIONS_NOT_RUN: tuple[str, ...] = (
+    "input/target standardisation (`standardise`)",
+    "LayerNorm (`layernorm`)",
+    "distance and gap edge features (`edge_extra`)",
+    "noise-corrected targets and consistent input noise (`noise_corrected`, `noise`)",
+    "symmetric edge logits of the belief net (`symmetric_logits`)",
+    "class-balanced belief loss (`class_weighting`)",
+    "L1 loss",
+)
+"""Later-work switches whose effect was not measured (each needs a full training run)."""
+
+
+def _pooled(r_list: list[ev.SetResult], variant: str, min_q: int) -> ev.ErrorStats | None:
+    stats = [st for r in r_list for (q, v), st in r.queries.items() if v == variant and q >= min_q]
+    return ev.pool_stats(stats) if stats else None
+
+
+def _ablations(run: Run) -> list[str]:
+    """The ablation section: each later-work choice against its alternative."""
+    L: list[str] = ["## Ablations: the effect of each later-work choice\n"]
+    add = L.append
+    trained = [m for m in run.joints if not m.startswith(("untrained-", "release-"))]
+    if run.ablation:
+        add(
+            "**Multi-step training** (physics net with true joints, same protocol as above; "
+            "each row is a training checkpoint given by `--physics-ablation LABEL=STEM`, "
+            "see docs/MODEL.md for how each was trained). Mean Euclidean error in cm.\n"
+        )
+        names = sorted(
+            {n for _, n in run.ablation}, key=lambda n: [s.name for s in run.sets].index(n)
+        )
+        add("| physics net | " + " | ".join(names) + " |")
+        add("|---|" + "---|" * len(names))
+        for label in dict.fromkeys(k for k, _ in run.ablation):
+            cells = [_f(run.ablation[(label, n)].mean_cm) if (label, n) in run.ablation else "-"
+                     for n in names]  # fmt: skip
+            add(f"| {label} | " + " | ".join(cells) + " |")
+        add("")
+    rows = []
+    for m in run.joints:
+        mine = [r for (mm, n), r in run.results.items() if mm == m and n.startswith("sparse-")]
+        if not mine or not any(r.queries for r in mine):
+            continue
+        cells = [m]
+        for v in ("brdpn", "brdpn_rs", "brdpn_ml", "brdpn_rs_ml", "brdpn_prob", "propnet_gt"):
+            st = _pooled(mine, v, 50)
+            cells.append(_f(st.mean_cm) if st else "-")
+        rows.append(cells)
+    if rows:
+        add(
+            "**Rescoring and the relation input** (full system, error of the remaining "
+            "trajectory in cm pooled over the sparse sets and the query frames t >= 50): "
+            "thresholded belief (the release's rule) against the same with rescoring, the "
+            "most likely assignment with and without rescoring, and the probabilities "
+            "themselves as the physics net's relation input.\n"
+        )
+        add("| model | thresholded | thresholded + rescoring | most likely | most likely + "
+            "rescoring | probabilities | PropNet_gt |")  # fmt: skip
+        add("|---|---|---|---|---|---|---|")
+        for cells in rows:
+            add("| " + " | ".join(cells) + " |")
+        add("")
+    brows = []
+    for m in run.joints:
+        for (mm, n), r in run.results.items():
+            if (
+                mm == m
+                and n.startswith("sparse-")
+                and n.endswith("-9")
+                and math.isfinite(r.rescored[1])
+            ):
+                k50 = np.nonzero(r.belief.offsets == 50)[0]
+                a50 = float(r.belief.accuracy_vs_contact[k50[0]]) if k50.size else float("nan")
+                brows.append(f"| {m} | {n} | {_f(a50, 3)} -> {_f(r.rescored[0], 3)} "
+                             f"| {_f(r.belief.final, 3)} -> {_f(r.rescored[1], 3)} |")  # fmt: skip
+    if brows:
+        add("**Rescoring, belief accuracy** (unordered object pairs, belief -> rescored):\n")
+        add("| model | set | first contact + 50 | last frame |\n|---|---|---|---|")
+        L.extend(brows)
+        add("")
+    pairs = [(m, f"release-{run.joints[m]}") for m in trained
+             if f"release-{run.joints[m]}" in run.joints]  # fmt: skip
+    if pairs:
+        add(
+            "**Session configuration against the release's** (our later-work switches, small "
+            "nets, trained on our data, against the authors' released weights, trained on "
+            "their V-REP data at the release's sizes: an imperfect proxy for the release's "
+            "recipe, since data, simulator and budget differ as well): physics with true "
+            "joints, sparse 9 (cm), dense worst grid (cm), belief at the last frame, sparse 9.\n"
+        )
+        add("| session model | release model | physics sparse 9 | physics dense worst | belief "
+            "last frame |\n|---|---|---|---|---|")  # fmt: skip
+        for m, rel in pairs:
+            j = run.joints[m]
+            cells = []
+            for key in ("sparse", "dense", "belief"):
+                vals = []
+                for spec in (m, rel):
+                    mine = {n: r for (mm, n), r in run.results.items() if mm == spec}
+                    if key == "sparse":
+                        r9 = mine.get(f"sparse-{j}-9")
+                        vals.append(_f(r9.physics_gt.mean_cm) if r9 else "-")
+                    elif key == "dense":
+                        d = [
+                            r.physics_gt.mean_cm
+                            for n, r in mine.items()
+                            if n.startswith(f"dense-{j}")
+                        ]
+                        vals.append(_f(max(d)) if d else "-")
+                    else:
+                        r9 = mine.get(f"sparse-{j}-9")
+                        vals.append(_f(r9.belief.final, 3) if r9 else "-")
+                cells.append(" / ".join(vals))
+            add(f"| {m} | {rel} | " + " | ".join(cells) + " |")
+        add("")
+    add(
+        "**Not measured** (each would need a full training run of its own, which the CPU "
+        "budget of this session did not allow): " + "; ".join(ABLATIONS_NOT_RUN) + ".\n"
+    )
+    return L
 
 
 # --------------------------------------------------------------------------- figures
@@ -718,8 +876,9 @@ def _run_job(config: EvalConfig, spec: str, s: TestSet) -> tuple[str, str, int, 
     t0 = time.time()
     proto = protocol_for(s, config.quick)
     result = ev.evaluate_set(
-        model, data, proto, idx, query_trajectories=config.query_limit(s.family)
-    )
+        model, data, proto, idx, query_trajectories=config.query_limit(s.family),
+        belief_stride=config.belief_stride, rescore=config.rescore,
+    )  # fmt: skip
     log.info("%s on %s: %d trajectories in %.1f s", spec, s.name, len(idx), time.time() - t0)
     return spec, s.name, len(data), result
 
@@ -768,12 +927,62 @@ def run_eval(config: EvalConfig) -> Run:
         seconds=0.0,
         figures=[],
     )
+    for label, stem in config.physics_ablation:
+        net_model = _ablation_model(stem, label)
+        run.ablation_joints[label] = net_model.joints
+        for s in sets:
+            if s.family == "shifted" or s.variant != net_model.joints:
+                continue
+            if ("data", s.name) not in _CACHE:
+                _CACHE[("data", s.name)] = load_set(s, config.allow_partial)
+            data = _CACHE[("data", s.name)]
+            idx = subsample(len(data), config.limit(s.family), config.seed, s.name)
+            proto = protocol_for(s, config.quick)
+            run.ablation[(label, s.name)] = ev.physics_true_joints(net_model, data, proto, idx)
     run.figures = make_figures(run)
     run.seconds = time.time() - t_start
     config.out.parent.mkdir(parents=True, exist_ok=True)
-    config.out.write_text(render_report(run))
+    old = config.out.read_text() if config.out.is_file() else None
+    config.out.write_text(keep_preserved_blocks(old, render_report(run)))
     log.info("wrote %s in %.0f s", config.out, run.seconds)
     return run
+
+
+PRESERVED_BLOCKS: tuple[tuple[str, str], ...] = (
+    ("<!-- planner-eval:begin -->", "<!-- planner-eval:end -->"),
+)
+"""Blocks that other tools write into the report; regenerating keeps them verbatim."""
+
+
+def keep_preserved_blocks(old: str | None, new: str) -> str:
+    """``new`` with every ``PRESERVED_BLOCKS`` block of ``old`` appended verbatim (begin
+    and end markers included), unless ``new`` already holds that block."""
+    if not old:
+        return new
+    out = new.rstrip("\n") + "\n"
+    for begin, end in PRESERVED_BLOCKS:
+        i = old.find(begin)
+        j = old.find(end, i + len(begin)) if i >= 0 else -1
+        if i < 0 or j < 0 or begin in new:
+            continue
+        out += "\n" + old[i : j + len(end)] + "\n"
+    return out
+
+
+def _ablation_model(stem: str, label: str) -> BRDPN:
+    """A physics training checkpoint as a model (its belief net is an untrained stand-in:
+    only the true-joint physics test is run on it)."""
+    from brdpn.belief_net import BeliefNet
+    from brdpn.configs import session_belief_config
+    from brdpn.physics import PhysicsNet
+    from brdpn.train import load_trained_net
+
+    net, meta = load_trained_net(stem)
+    if not isinstance(net, PhysicsNet):
+        raise ValueError(f"physics_ablation: {stem} is a {meta.get('kind')} checkpoint")
+    joints = "fixed" if net.config.n_classes == 2 else "mixed"
+    belief = BeliefNet(session_belief_config(joints))
+    return BRDPN(net, belief, {"version": label})
 
 
 def summary(run: Run) -> dict[str, Any]:
@@ -787,6 +996,8 @@ def summary(run: Run) -> dict[str, Any]:
             "belief_at_contact": r.belief.at_contact,
             "belief_final": r.belief.final,
             "belief_ece": r.belief.reliability.ece,
+            "belief_rescored_50": r.rescored[0],
+            "belief_rescored_final": r.rescored[1],
             "queries": {f"{q}/{v}": st.mean_cm for (q, v), st in r.queries.items()},
         }
     return out
@@ -820,6 +1031,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
     ap.add_argument("--workers", type=int, default=1, help="parallel evaluation processes")
     ap.add_argument("--json", type=Path, default=None, help="also write headline numbers here")
+    ap.add_argument("--physics-ablation", default="",
+                    help="comma-separated LABEL=STEM physics training checkpoints measured "
+                    "with true joints for the ablation section")  # fmt: skip
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(
@@ -849,6 +1063,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             workers=a.workers,
             threads=max(1, a.threads),
             belief_stride=a.belief_stride,
+            physics_ablation=tuple(
+                tuple(x.split("=", 1)) if "=" in x else (x, "")
+                for x in a.physics_ablation.split(",")
+                if x
+            ),
             command="brdpn-eval " + " ".join(args),
         )
         run = run_eval(config)

@@ -86,7 +86,8 @@ def test_report_structure_and_finite_numbers(test_sets: Path, tmp_path: Path) ->
     assert rows[[r[0] for r in rows].index("dense-mixed-2x3")][6] == "3.8"  # paper column
     # belief table: accuracies in [0, 1]
     for r in _table_rows(md, "| set | model | at first contact"):
-        assert 0.0 <= float(r[4]) <= 1.0 and 0.0 <= float(r[5]) <= 1.0
+        assert 0.0 <= float(r[5]) <= 1.0 and 0.0 <= float(r[7]) <= 1.0  # last frame, ECE
+        assert 0.0 <= float(r[6]) <= 1.0  # last frame, rescored
     # every figure the report links exists, and they stay small
     for link in re.findall(r"\(figures/([^)]+)\)", md):
         assert (tmp_path / "figures" / link).is_file(), link
@@ -165,3 +166,44 @@ def test_set_names_and_subsampling() -> None:
     assert cfg.limit("dense") == 16 and cfg.limit("sparse") == 8
     with pytest.raises(ValueError, match="max_trajectories"):
         eval_cli.EvalConfig(("m",), Path("d"), Path("o"), Path("f"), family_max=(("nope", 1),))
+    for bad in ({"gifs": -1}, {"belief_stride": 0}, {"workers": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            eval_cli.EvalConfig(("m",), Path("d"), Path("o"), Path("f"), **bad)
+
+
+PLANNER_BLOCK = (
+    "<!-- planner-eval:begin -->\n## Planner evaluation\n\n| goal | success |\n|---|---|\n"
+    "| push a to x | 7/8 |\n\n![p](figures/planner-success.png)\n<!-- planner-eval:end -->"
+)
+
+
+def test_regenerating_keeps_the_planner_block_and_reports_rescoring(
+    test_sets: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "RESULTS.md"
+    out.write_text("# old report\n\nstale numbers\n\n" + PLANNER_BLOCK + "\n\ntrailing junk\n")
+    for _ in range(2):  # twice: the block is kept once, verbatim, at the end
+        assert _run(test_sets, tmp_path, "--sets", "sparse-fixed-4", "--gifs", "0") == 0
+        md = out.read_text()
+        assert md.count(PLANNER_BLOCK) == 1 and md.rstrip().endswith(PLANNER_BLOCK)
+        assert "stale numbers" not in md and "trailing junk" not in md
+        assert md.startswith("# Evaluation results")
+    assert "## Ablations: the effect of each later-work choice" in md
+    assert "| BRDPN + rescoring |" in md and "**Not measured**" in md
+    rows = _table_rows(md, "| set | model | at first contact")
+    assert rows and all(0.0 <= float(r[6]) <= 1.0 for r in rows)  # last frame, rescored
+    s = json.loads((tmp_path / "summary.json").read_text())["untrained-fixed/sparse-fixed-4"]
+    assert 0.0 <= s["belief_rescored_final"] <= 1.0
+    assert any(k.endswith("/brdpn_rs") for k in s["queries"])
+    assert all(np.isfinite(list(s["queries"].values())))
+    # the pure merge: nothing to keep, or a block the new report already holds
+    assert eval_cli.keep_preserved_blocks(None, "new\n") == "new\n"
+    assert eval_cli.keep_preserved_blocks("no block here", "new\n") == "new\n"
+    assert (
+        eval_cli.keep_preserved_blocks(PLANNER_BLOCK, "x\n" + PLANNER_BLOCK).count(
+            "planner-eval:begin"
+        )
+        == 1
+    )
+    # an unterminated block is not copied (nothing half-written is carried along)
+    assert "planner" not in eval_cli.keep_preserved_blocks(PLANNER_BLOCK[:-30], "new\n")
