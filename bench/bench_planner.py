@@ -2,7 +2,8 @@
 
 Runs `planner.api.plan` on BRDPN (untrained nets by default: the same architecture and
 cost as a trained checkpoint) on the simulator's sparse scenes of N objects observed at
-rest, with a target 10 cm out for the object nearest the centre. Three tables:
+rest, with a target 10 cm out for the object nearest the centre. Tables (``--tables``
+picks a subset of the first four):
 
   candidates  latency at N = 9 for a fixed sample budget K (no time budget)
   objects     latency at K = 24 for N objects
@@ -18,6 +19,10 @@ robust figure, and with one thread and an idle core it equals the wall time. Wal
 JSON to ``bench/out/planner.json`` and prints markdown tables.
 
     python bench/bench_planner.py --threads 1 --release-dir /work/shared/reference/brdpn-original
+    python bench/bench_planner.py --threads 1 --repeats 5 --model default-mixed --tables default
+
+The closed-loop evaluation of the planner (success rates against baselines and an oracle)
+is `python -m planner.evaluate` (planner/evaluate.py), not this script.
 """
 
 from __future__ import annotations
@@ -211,8 +216,16 @@ def table(title: str, key: str, rows: list[dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+TABLES: tuple[str, ...] = ("candidates", "objects", "default", "toy")
+
+
 def main(
-    threads: int, repeats: int, out: Path, model_name: str | None, release_dir: Path | None
+    threads: int,
+    repeats: int,
+    out: Path,
+    model_name: str | None,
+    release_dir: Path | None,
+    tables: tuple[str, ...] = TABLES,
 ) -> None:
     torch.set_num_threads(threads)
     model = BRDPN.load(model_name) if model_name else BRDPN.untrained("mixed", seed=0)
@@ -225,21 +238,45 @@ def main(
     s9 = bench_scene(model, 9)
     run(model, *s9, sample_budget=4, **fixed)  # warm-up (allocations, first calls)
     rows = []
-    for K in (12, 24, 48, 96):
+    for K in (12, 24, 48, 96) if "candidates" in tables else ():
         res = [run(model, *s9, sample_budget=K, seed=s, **fixed) for s in range(repeats)]
         rows.append({"K": K, **summarise(res)})
-    report["candidates"] = rows
-    print(table("Latency vs candidates (N = 9, 8 hypotheses, sample budget K)", "K", rows))
+    if rows:
+        report["candidates"] = rows
+        print(table("Latency vs candidates (N = 9, 8 hypotheses, sample budget K)", "K", rows))
 
     rows = []
-    for N in (3, 6, 9, 12):
+    for N in (3, 6, 9, 12) if "objects" in tables else ():
         sn = bench_scene(model, N)
         res = [run(model, *sn, sample_budget=24, seed=s, **fixed) for s in range(repeats)]
         rows.append({"N": N, **summarise(res)})
-    report["objects"] = rows
-    print()
-    print(table("Latency vs objects (K = 24, 8 hypotheses)", "N", rows))
+    if rows:
+        report["objects"] = rows
+        print()
+        print(table("Latency vs objects (K = 24, 8 hypotheses)", "N", rows))
+    if "default" in tables:
+        default_table(model, s9, repeats, report)
+    toy = []
+    for K in (96, 384) if "toy" in tables else ():
+        res = [run_toy(N=9, K=K, seed=s) for s in range(repeats)]
+        toy.append({"K": K, **summarise(res)})
+    if toy:
+        report["toy"] = toy
+        print()
+        print(table("The planner without the model: toy dynamics (N = 9, 8 hypotheses)", "K", toy))
+    closed_loop_tables(release_dir, report)
+    report["load_after"] = os.getloadavg()[0]
+    before, after = report["load_before"], report["load_after"]
+    print(f"\nload average (1 min) before {before:.1f}, after {after:.1f}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    log.info("wrote %s", out)
 
+
+def default_table(
+    model: BRDPN, s9: tuple[BeliefState, int, np.ndarray], repeats: int, report: dict
+) -> None:
+    """The default request (2 s budget, auto, 8 hypotheses) at N = 9, ``repeats`` seeds."""
     res = [run(model, *s9, seed=s) for s in range(repeats)]
     default = {"budget_s": PlanRequest(q_start=tuple(REST_Q)).time_budget_s, **summarise(res)}
     report["default"] = [default]
@@ -250,13 +287,10 @@ def main(
     }
     print()
     print(table("Default request (N = 9, auto, 2 s budget, 8 hypotheses)", "budget_s", [default]))
-    toy = []
-    for K in (96, 384):
-        res = [run_toy(N=9, K=K, seed=s) for s in range(repeats)]
-        toy.append({"K": K, **summarise(res)})
-    report["toy"] = toy
-    print()
-    print(table("The planner without the model: toy dynamics (N = 9, 8 hypotheses)", "K", toy))
+
+
+def closed_loop_tables(release_dir: Path | None, report: dict) -> None:
+    """The closed-loop sanity tables with the released weights (only with a release dir)."""
     if release_dir is not None:
         loop = closed_loop_table(release_dir, 3, 2.0)
         report["closed_loop_release"] = loop
@@ -269,7 +303,6 @@ def main(
             )
             err = np.mean(r["prediction_error_m"]) if r["prediction_error_m"] else float("nan")
             print(f"| {r['scene']} | {r['start_m']:.3f} | {after} | {err:.3f} | {r['goal_met']} |")
-    if release_dir is not None:
         ex = explore_table(release_dir, 6)
         report["explore_release"] = ex
         print("\n### Exploration, released mixed weights, simulated UR10 (6 scenes, 2 pushes)\n")
@@ -280,12 +313,6 @@ def main(
                 f"| {name} | {r['entropy_before']:.2f} -> {r['entropy_after']:.2f} "
                 f"| {r['accuracy_after']:.2f} |"
             )
-    report["load_after"] = os.getloadavg()[0]
-    before, after = report["load_before"], report["load_after"]
-    print(f"\nload average (1 min) before {before:.1f}, after {after:.1f}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    log.info("wrote %s", out)
 
 
 if __name__ == "__main__":
@@ -298,6 +325,14 @@ if __name__ == "__main__":
         "--release-dir", type=Path, default=None,
         help="folder of the released Keras weights: adds a closed-loop table on the simulator",
     )  # fmt: skip
+    ap.add_argument(
+        "--tables", default=",".join(TABLES),
+        help=f"comma-separated subset of {','.join(TABLES)} (default: all)",
+    )  # fmt: skip
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    main(args.threads, args.repeats, args.out, args.model, args.release_dir)
+    tables = tuple(t.strip() for t in args.tables.split(",") if t.strip())
+    unknown = [t for t in tables if t not in TABLES]
+    if unknown:
+        ap.error(f"--tables: unknown table(s) {unknown}; expected some of {TABLES}")
+    main(args.threads, args.repeats, args.out, args.model, args.release_dir, tables)

@@ -89,6 +89,8 @@ class ScoreConfig:
     keep_out_weight: float = 10.0  # per metre of penetration
     still_weight: float = 10.0  # per metre of unwanted motion
     effort_weight: float = 0.02  # per metre of push length
+    centre_weight: float = 0.1  # per metre of target distance inside the tolerance (aims
+    # at the target, not at the tolerance's edge, where execution noise fails the goal)
     info_sigma: float = 0.01  # metres: observation noise of the information-gain estimate
     info_frames: int = 4  # frames (evenly spaced, last included) the estimate compares
     explore_entropy: float = 0.4  # nats: auto explores above this goal-relevant entropy

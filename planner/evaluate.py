@@ -152,8 +152,10 @@ class EvalConfig:
         return dict(self.models)[variant]
 
     def fingerprint(self) -> str:
-        """Short hash of the configuration (episodes of another configuration are not reused)."""
-        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+        """Short hash of this configuration and the planner's (episodes of another
+        configuration are not reused)."""
+        both = {"eval": asdict(self), "planner": asdict(DEFAULT_CONFIG)}
+        return hashlib.sha1(json.dumps(both, sort_keys=True).encode()).hexdigest()[:10]
 
 
 # --------------------------------------------------------------------------- tasks
@@ -548,12 +550,13 @@ class EpisodeLog:
 
 
 def git_commit() -> str:
-    """HEAD's short hash, "+dirty" when the planner's files differ from it ("unknown" outside
-    a git checkout)."""
+    """HEAD's short hash, "+dirty" when the files the results depend on (planner/, brdpn/,
+    sim/) differ from it ("unknown" outside a git checkout)."""
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                               text=True, check=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "planner"], capture_output=True,
+        paths = ["planner", "brdpn", "sim"]
+        dirty = subprocess.run(["git", "status", "--porcelain", *paths], capture_output=True,
                                text=True, check=True).stdout.strip()  # fmt: skip
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

@@ -103,6 +103,7 @@ def task_cost(
     """Task cost (metres, weighted) of each predicted outcome and whether it meets the goal.
 
     cost = sum over targets of max(0, |p_T - target| - tol)
+         + centre_weight * sum over targets of min(|p_T - target|, tol)
          + sum over group members of the distance of p_T to the region
          + keep_out_weight * max over frames of penetration (objects and pusher) into keep-out
          + still_weight * sum over still objects of max(0, max_t |p_t - p_0| - tol)
@@ -113,6 +114,9 @@ def task_cost(
     """
     traj = np.asarray(traj, dtype=float)
     cost, met = _goal_terms(traj[:, :, -1], goal)
+    if cfg.centre_weight and len(goal.target_idx):
+        d = np.linalg.norm(traj[:, :, -1, goal.target_idx] - goal.target_pos, axis=-1)
+        cost = cost + cfg.centre_weight * np.minimum(d, goal.target_tol).sum(-1)
     for lo, hi in zip(goal.keep_lo, goal.keep_hi, strict=True):
         obj = _box_depth(traj, lo, hi).max(2).sum(-1)  # (H, K)
         pusher = _box_depth(np.asarray(hand, dtype=float), lo, hi).max(-1)  # (K,)

@@ -6,6 +6,8 @@ Small literal cases with hand-checked answers; the toy quasi-static push model
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -95,7 +97,7 @@ def test_task_cost_terms_by_hand() -> None:
         still=(2,),  # moved 0.03, tolerance 0.01 -> 0.02 * still_weight
         still_tolerance=0.01,
     )
-    cfg = ScoreConfig(effort_weight=0.5, still_weight=10.0)
+    cfg = ScoreConfig(effort_weight=0.5, still_weight=10.0, centre_weight=0.0)
     cost, met = task_cost(traj, hand, np.array([0.2]), goal_arrays(goal), cfg)
     assert cost.shape == (1, 1)
     assert cost[0, 0] == pytest.approx(0.15 + 0.3 + 10 * 0.02 + 0.5 * 0.2)
@@ -103,6 +105,14 @@ def test_task_cost_terms_by_hand() -> None:
     traj[0, 0, 1] = [[0.29, 0.0], [1.0, 0.1], [2.0, 0.005]]
     cost, met = task_cost(traj, hand, np.array([0.0]), goal_arrays(goal), cfg)
     assert cost[0, 0] == pytest.approx(0.0) and met[0, 0]
+    # the centre term: 0.01 inside the tolerance costs 0.2 * 0.01; outside, the whole
+    # tolerance (0.05) at that rate plus the distance beyond it
+    centred = replace(cfg, centre_weight=0.2)
+    cost, met = task_cost(traj, hand, np.array([0.0]), goal_arrays(goal), centred)
+    assert cost[0, 0] == pytest.approx(0.2 * 0.01) and met[0, 0]
+    traj[0, 0, 1, 0] = [0.0, 0.0]  # 0.3 away: 0.25 beyond the tolerance
+    cost, met = task_cost(traj, hand, np.array([0.0]), goal_arrays(goal), centred)
+    assert cost[0, 0] == pytest.approx(0.25 + 0.2 * 0.05) and not met[0, 0]
 
 
 def test_keep_out_penalises_objects_and_the_pusher() -> None:
