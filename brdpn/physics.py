@@ -24,7 +24,13 @@ import torch
 from torch import nn
 
 from brdpn.configio import config_from_dict, config_to_dict
-from brdpn.features import OBJECT_FIELDS, Scaler, n_edge_features
+from brdpn.features import (
+    EDGE_EXTRA_FIELDS,
+    EDGE_FIELDS,
+    OBJECT_FIELDS,
+    Scaler,
+    n_edge_features,
+)
 from brdpn.nets import MLP, InputNorm
 
 
@@ -130,6 +136,74 @@ class PhysicsNet(nn.Module):
             p = torch.tanh(out[:, 2:] + p)
         return out[:, :2]
 
+    @torch.no_grad()
+    def fast(self) -> FastPhysics:
+        """The eval-mode function with input scaling folded into the weights (a snapshot).
+
+        See `FastPhysics`; dropout is not applied (use it only in eval mode).
+        """
+        c = self.config
+        sc = c.scaler
+        fields = [f"rel{k}" for k in range(c.n_classes)] + list(EDGE_FIELDS)
+        if c.edge_extra:
+            fields += list(EDGE_EXTRA_FIELDS)
+        col = {f: i for i, f in enumerate(fields)}
+        # standardisation folded: W (x - m) / s + b = (W / s) x + (b - (W / s) m)
+        l0 = self.relation_encoder.layers[0]
+        w = l0.weight / self.edge_norm.std
+        b = l0.bias - w @ self.edge_norm.mean
+        scale = {"dx": sc.position, "dy": sc.position, "dvx": sc.velocity, "dvy": sc.velocity}
+        scale |= {"r_diameter": sc.diameter, "s_diameter": sc.diameter}
+        scaled = {f: w[:, col[f]] * scale.get(f, 1.0) for f in fields if f != "gap"}
+        if c.edge_extra:  # gap = distance - (r_d + s_d) / 2, all scaled by position
+            g = w[:, col["gap"]] * sc.position
+            scaled["distance"] = w[:, col["distance"]] * sc.position + g
+            scaled["r_diameter"] = scaled["r_diameter"] - 0.5 * g
+            scaled["s_diameter"] = scaled["s_diameter"] - 0.5 * g
+        order = [f"rel{k}" for k in range(c.n_classes)] + list(FAST_EDGE_STATIC)
+        order += list(FAST_EDGE_DYNAMIC) + (["distance"] if c.edge_extra else [])
+        edge_in = _Dense(torch.stack([scaled[f] for f in order], 1).t().contiguous(), b.clone())
+        o0 = self.object_encoder.layers[0]
+        wo = o0.weight / self.object_norm.std
+        bo = o0.bias - wo @ self.object_norm.mean
+        ocol = {f: i for i, f in enumerate(OBJECT_FIELDS)}
+        obj_disp = torch.stack([wo[:, ocol["vx"]], wo[:, ocol["vy"]]], 1) * sc.velocity
+        obj_static = torch.stack([wo[:, ocol["diameter"]] * sc.diameter, wo[:, ocol["is_hand"]]], 1)
+        w_c, w_s, w_r = self.relation_propagator.split_first(self._rel_widths)
+        p0 = self.relation_propagator.layers[0]
+        op = self.object_propagator.layers
+        wo_c, wo_a, wo_p = torch.split(
+            op[0].weight, [c.object_encoder[-1], c.relation_propagator[-1], c.state_size], dim=1
+        )
+        last = op[-1]
+        # output: (o * std + mean) / velocity, folded into the last layer's first two rows
+        t_std, t_mean = self.target_norm.std, self.target_norm.mean
+        w_disp = last.weight[:2] * (t_std / sc.velocity).unsqueeze(1)
+        b_disp = (last.bias[:2] * t_std + t_mean) / sc.velocity
+        hidden = tuple(_dense(layer) for layer in op[1:-1])
+        return FastPhysics(
+            edge_in=edge_in,
+            edge_layers=tuple(_dense(layer) for layer in self.relation_encoder.layers[1:]),
+            edge_norm=_norm_args(self.relation_encoder),
+            obj_disp=obj_disp.t().contiguous(),
+            obj_static=_Dense(obj_static.t().contiguous(), bo.clone()),
+            obj_layers=tuple(_dense(layer) for layer in self.object_encoder.layers[1:]),
+            obj_norm=_norm_args(self.object_encoder),
+            prop_c=_Dense(w_c.t().contiguous(), p0.bias.detach().clone()),
+            prop_layers=tuple(_dense(layer) for layer in self.relation_propagator.layers[1:]),
+            prop_norm=_norm_args(self.relation_propagator),
+            p_proj=torch.cat([w_s, w_r, wo_p], 0).t().contiguous(),
+            widths=(w_s.shape[0], w_r.shape[0], wo_p.shape[0]),
+            op_c=_Dense(wo_c.t().contiguous(), op[0].bias.detach().clone()),
+            op_a=wo_a.t().contiguous(),
+            op_hidden=hidden,
+            op_out_state=_Dense(last.weight[2:].t().contiguous(), last.bias[2:].clone()),
+            op_out_disp=_Dense(w_disp.t().contiguous(), b_disp.clone()),
+            steps=c.steps,
+            cutoff=c.cutoff,
+            extra=c.edge_extra,
+        )
+
     def denormalise_output(self, out: torch.Tensor) -> torch.Tensor:
         """Standardised output -> scaled displacement (identity without standardisation).
 
@@ -137,3 +211,193 @@ class PhysicsNet(nn.Module):
             (V, 2) -> (V, 2)
         """
         return out * self.target_norm.std + self.target_norm.mean
+
+
+# ---------------------------------------------------------------------- inference
+
+FAST_EDGE_STATIC: tuple[str, ...] = ("r_diameter", "r_is_hand", "s_diameter", "s_is_hand")
+"""`FastPhysics` edge columns after the relation classes that are constant over a rollout."""
+FAST_EDGE_DYNAMIC: tuple[str, ...] = ("dx", "dy", "dvx", "dvy")
+"""`FastPhysics` edge columns that change every frame (then ``distance`` if edge_extra)."""
+
+
+@dataclass(frozen=True)
+class _Dense:
+    """One linear layer as (weight^T, bias) for ``torch.addmm``.
+
+    Shapes: wt (in, out), b (out,)
+    """
+
+    wt: torch.Tensor
+    b: torch.Tensor
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addmm(self.b, x, self.wt)
+
+
+def _dense(layer: nn.Linear) -> _Dense:
+    return _Dense(layer.weight.detach().t().contiguous(), layer.bias.detach().clone())
+
+
+def _norm_args(mlp: MLP) -> tuple[tuple[int, ...], torch.Tensor, torch.Tensor, float] | None:
+    n = mlp.norm
+    if n is None:
+        return None
+    return (n.normalized_shape, n.weight.detach().clone(), n.bias.detach().clone(), n.eps)
+
+
+def _mlp_tail(
+    layers: tuple[_Dense, ...], norm: tuple | None, h: torch.Tensor, activated: bool = False
+) -> torch.Tensor:
+    """Rest of an MLP from its first layer's pre-activation ``h`` (relu in place).
+
+    ``activated``: ``h`` is already relu'd (then a one-layer MLP must not get it).
+
+    Shapes: h (M, sizes[0]) -> (M, sizes[-1])
+    """
+    for i, layer in enumerate(layers):
+        h = layer(h if activated and i == 0 else torch.relu_(h))
+    if norm is not None:
+        h = torch.nn.functional.layer_norm(h, *norm)
+    return h
+
+
+@dataclass(frozen=True)
+class FastPhysics:
+    """The physics net's eval-mode function with its input handling folded into its weights.
+
+    Made by `PhysicsNet.fast` from the net's current weights (call it again after changing
+    them). The same function as ``PhysicsNet.forward`` followed by ``denormalise_output``
+    and ``brdpn.features.displacement_from_output`` (equal to float32 rounding), with fewer
+    operations:
+
+    - the input standardisation and the feature scaler are folded into the first layers
+      of both encoders, and an edge's input is split into what is constant over a
+      rollout (`edge_static`: relation, diameters, is_hand) and what changes (`edge_dynamic`:
+      position and velocity differences, centre distance);
+    - the gap (distance minus radii) is linear in those, so it is folded away;
+    - propagation step 1 starts from p = 0 (its per-node projections are skipped) and the
+      last step computes only the two output columns, output scaling folded in;
+    - the per-node projections of p (sender, receiver, object propagator) are one matmul.
+
+    Attributes:
+        edge_in: first relation-encoder layer over ``[edge_static, edge_dynamic]``.
+        edge_layers, edge_norm: the rest of the relation encoder (LayerNorm args or None).
+        obj_disp: first object-encoder layer's displacement columns (disp in m/frame).
+        obj_static: first object-encoder layer's diameter/is_hand columns, bias included.
+        obj_layers, obj_norm: the rest of the object encoder.
+        prop_c: first relation-propagator layer, c_r block (bias included).
+        prop_layers, prop_norm: the rest of the relation propagator.
+        p_proj: (S, 3 H') p -> [sender block, receiver block, object-propagator p block].
+        op_c: object propagator's first layer, c_o block (bias included).
+        op_a: its agg block (no bias).
+        op_hidden: its hidden layers after the first.
+        op_out_state: last layer, state columns; op_out_disp: last layer, displacement
+            columns (output denormalised to m/frame).
+        steps: propagation steps L.
+        cutoff: edge gating distance in metres.
+        extra: whether edges carry the centre distance (edge_extra).
+    """
+
+    edge_in: _Dense
+    edge_layers: tuple[_Dense, ...]
+    edge_norm: tuple | None
+    obj_disp: torch.Tensor
+    obj_static: _Dense
+    obj_layers: tuple[_Dense, ...]
+    obj_norm: tuple | None
+    prop_c: _Dense
+    prop_layers: tuple[_Dense, ...]
+    prop_norm: tuple | None
+    p_proj: torch.Tensor
+    widths: tuple[int, int, int]
+    op_c: _Dense
+    op_a: torch.Tensor
+    op_hidden: tuple[_Dense, ...]
+    op_out_state: _Dense
+    op_out_disp: _Dense
+    steps: int
+    cutoff: float
+    extra: bool
+
+    @staticmethod
+    def edge_static(
+        relations: torch.Tensor,
+        diameter: torch.Tensor,
+        is_hand: torch.Tensor,
+        senders: torch.Tensor,
+        receivers: torch.Tensor,
+    ) -> torch.Tensor:
+        """The rollout-constant edge inputs ``[relation (C), r_d, r_h, s_d, s_h]`` (raw units).
+
+        Shapes:
+            relations (P, C), diameter (V,), is_hand (V,), senders (P,), receivers (P,)
+            -> (P, C + 4)
+        """
+        cols = torch.stack(
+            [diameter[receivers], is_hand[receivers], diameter[senders], is_hand[senders]], 1
+        )
+        return torch.cat([relations.to(diameter.dtype), cols.to(diameter.dtype)], 1)
+
+    def object_static(self, diameter: torch.Tensor, is_hand: torch.Tensor) -> torch.Tensor:
+        """The object encoder's first-layer pre-activation without the displacement part.
+
+        Shapes:
+            diameter (V,), is_hand (V,) -> (V, H_o)
+        """
+        x = torch.stack([diameter, is_hand.to(diameter.dtype)], 1)
+        return self.obj_static(x)
+
+    def __call__(
+        self,
+        edge_x: torch.Tensor,
+        obj_pre: torch.Tensor,
+        disp: torch.Tensor,
+        senders: torch.Tensor,
+        receivers: torch.Tensor,
+    ) -> torch.Tensor:
+        """Predict every node's next displacement in m/frame (the hand's is meaningless).
+
+        Shapes:
+            edge_x (E, C + 4 + 4 [+ 1]) ``[edge_static, dx, dy, dvx, dvy (, distance)]`` in
+            metres and m/frame, receiver minus sender; obj_pre (V, H_o) from
+            `object_static`; disp (V, 2) m/frame; senders (E,), receivers (E,) -> (V, 2)
+        """
+        V = disp.shape[0]
+        c_r = torch.relu_(_mlp_tail(self.edge_layers, self.edge_norm, self.edge_in(edge_x)))
+        c_o = torch.relu_(
+            _mlp_tail(self.obj_layers, self.obj_norm, torch.addmm(obj_pre, disp, self.obj_disp))
+        )
+        E, H = c_r.shape[0], self.prop_c.b.shape[0]
+        # rows [p W_s (V); p W_r (V); base (E)]: each step's f_R input is one bag sum per edge
+        table = c_r.new_empty(2 * V + E, H)
+        base = torch.addmm(self.prop_c.b, c_r, self.prop_c.wt, out=table[2 * V :])
+        bags = torch.stack(
+            [torch.arange(2 * V, 2 * V + E, device=c_r.device), senders, receivers + V], 1
+        ).reshape(-1)
+        offsets = torch.arange(0, 3 * E, 3, device=c_r.device)
+        co = self.op_c(c_o)  # (V, H_op): the c_o block of f_O's first layer, once
+        ws, wr, _ = self.widths
+        p = None
+        for step in range(self.steps):
+            if p is None:  # p^0 = 0: the p blocks vanish
+                first, pp = (torch.relu(base) if self.prop_layers else base), None
+            else:
+                torch.mm(p, self.p_proj[:, :ws], out=table[:V])
+                torch.mm(p, self.p_proj[:, ws : ws + wr], out=table[V : 2 * V])
+                pp = p @ self.p_proj[:, ws + wr :]
+                first = torch.nn.functional.embedding_bag(bags, table, offsets, mode="sum")
+            activated = p is None and bool(self.prop_layers)
+            e = _mlp_tail(self.prop_layers, self.prop_norm, first, activated=activated)
+            agg = torch.tanh_(e.new_zeros(V, e.shape[1]).index_add_(0, receivers, e))
+            h = torch.addmm(co, agg, self.op_a)
+            if pp is not None:
+                h.add_(pp)
+            for layer in self.op_hidden:
+                h = layer(torch.relu_(h))
+            h = torch.relu_(h)
+            if step == self.steps - 1:
+                return self.op_out_disp(h)
+            o = self.op_out_state(h)
+            p = torch.tanh_(o if p is None else o.add_(p))
+        raise AssertionError("unreachable")

@@ -23,7 +23,7 @@ from brdpn.graph import (
     pair_relations,
     reverse_pairs,
 )
-from brdpn.physics import PhysicsNet
+from brdpn.physics import FAST_EDGE_DYNAMIC, FastPhysics, PhysicsNet
 
 
 def _counts(counts: torch.Tensor | None, B: int, N: int, device: torch.device) -> torch.Tensor:
@@ -139,8 +139,14 @@ def rollout(
     hand_diameter: torch.Tensor,
     relations: torch.Tensor,
     counts: torch.Tensor | None = None,
+    chunk: int | None = None,
 ) -> torch.Tensor:
-    """Roll the physics net out along given hand paths (differentiable; no grad mode set).
+    """Roll the physics net out along given hand paths.
+
+    Differentiable when gradients are enabled (or the net is in training mode): then it is
+    `rollout_reference`. Otherwise (inference) it runs `fast_rollout` over chunks of at
+    most ``chunk`` scenes (default `ROLLOUT_CHUNK`; scenes are independent, so the result
+    is the same), equal to `rollout_reference` to float32 rounding.
 
     Args:
         pos0: object positions at the start frame (m).
@@ -150,10 +156,118 @@ def rollout(
         relations: joint distribution per object pair (one-hot or probabilities) in the
             model's classes.
         counts: objects per scene (None: all N).
+        chunk: scenes per chunk of the inference path (None: `ROLLOUT_CHUNK`).
 
     Shapes:
         pos0 (B, N, 2), disp0 (B, N, 2), hand (B, T+1, 2), diameters (B, N), hand_diameter (B,),
         relations (B, N, N, C), counts (B,) -> positions (B, T, N, 2) (padding is 0)
+    """
+    if chunk is not None and chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    args = (pos0, disp0, hand, diameters, hand_diameter, relations, counts)
+    if net.training or (torch.is_grad_enabled() and _needs_grad(net, args)):
+        return rollout_reference(net, *args)
+    B = pos0.shape[0]
+    size = chunk or ROLLOUT_CHUNK
+    with torch.no_grad():
+        fast = net.fast()
+        if size >= B:
+            return fast_rollout(fast, *args)
+        parts = []
+        for a in range(0, B, size):
+            sl = slice(a, a + size)
+            part = [x if x is None else x[sl] for x in args]
+            parts.append(fast_rollout(fast, *part))
+        return torch.cat(parts, 0)
+
+
+ROLLOUT_CHUNK: int = 64
+"""Scenes per chunk of an inference rollout (keeps the per-frame working set in cache)."""
+
+
+def _needs_grad(net: PhysicsNet, args: tuple) -> bool:
+    if any(p.requires_grad for p in net.parameters()):
+        return True
+    return any(isinstance(x, torch.Tensor) and x.requires_grad for x in args)
+
+
+def fast_rollout(
+    fast: FastPhysics,
+    pos0: torch.Tensor,
+    disp0: torch.Tensor,
+    hand: torch.Tensor,
+    diameters: torch.Tensor,
+    hand_diameter: torch.Tensor,
+    relations: torch.Tensor,
+    counts: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """`rollout` in inference: what is constant over the rollout is computed once.
+
+    Per frame only the pair differences, the gating and the net run: the relation and
+    diameter inputs of every pair and the object encoder's static part are built once,
+    the hand's steps are applied in place and the positions are written into one buffer
+    that is gathered to the padded layout at the end. No gradients.
+
+    Shapes:
+        as `rollout` -> (B, T, N, 2)
+    """
+    B, N, _ = pos0.shape
+    T = hand.shape[1] - 1
+    graph, nodes = prepare_nodes(pos0, disp0, hand, diameters, hand_diameter, relations, counts)
+    s_all, r_all = graph.senders, graph.receivers
+    diameter, is_hand = nodes["diameter"], nodes["is_hand"]
+    hand_nodes = graph.hand_nodes
+    hand_step = (hand[:, 1:] - hand[:, :-1]).transpose(0, 1).contiguous()  # (T, B, 2)
+    static = fast.edge_static(nodes["rel"], diameter, is_hand, s_all, r_all)
+    n_static = static.shape[1]
+    n_dyn = len(FAST_EDGE_DYNAMIC)
+    # per-pair input buffer: static columns once, dynamic ones rewritten every frame
+    x_all = static.new_empty(static.shape[0], n_static + n_dyn + int(fast.extra))
+    x_all[:, :n_static] = static
+    dyn = x_all[:, n_static : n_static + n_dyn]
+    obj_pre = fast.object_static(diameter, is_hand)
+    cut2 = fast.cutoff * fast.cutoff
+    V = graph.n_nodes
+    traj = pos0.new_empty(T + 1, V, 2)
+    traj[0] = nodes["pos"]
+    state = pos0.new_empty(V, 4)  # [pos, disp] per node
+    disp = nodes["disp"].clone()
+    for t in range(T):
+        disp.index_copy_(0, hand_nodes, hand_step[t])
+        state[:, :2] = traj[t]
+        state[:, 2:] = disp
+        torch.sub(state.index_select(0, r_all), state.index_select(0, s_all), out=dyn)
+        d2 = dyn[:, 0].square() + dyn[:, 1].square()
+        if fast.extra:
+            torch.sqrt(d2, out=x_all[:, -1])
+        e = torch.nonzero(d2 < cut2).squeeze(1)
+        pred = fast(x_all.index_select(0, e), obj_pre, disp, s_all[e], r_all[e])
+        pred.index_copy_(0, hand_nodes, hand_step[t])
+        torch.add(traj[t], pred, out=traj[t + 1])
+        disp = pred
+    idx, mask = nodes["index"], nodes["mask"]
+    out = traj[1:].index_select(1, idx.reshape(-1)).reshape(T, B, N, 2).transpose(0, 1)
+    return torch.where(mask[:, None, :, None], out, 0.0)
+
+
+def rollout_reference(
+    net: PhysicsNet,
+    pos0: torch.Tensor,
+    disp0: torch.Tensor,
+    hand: torch.Tensor,
+    diameters: torch.Tensor,
+    hand_diameter: torch.Tensor,
+    relations: torch.Tensor,
+    counts: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """`rollout` step by step through ``PhysicsNet.forward`` (differentiable, any mode).
+
+    The straightforward implementation; `rollout` takes it whenever gradients or
+    training-mode dropout are needed, and tests compare the fast path against it.
+    Arguments as `rollout` (without ``chunk``).
+
+    Shapes:
+        as `rollout` -> positions (B, T, N, 2) (padding is 0)
     """
     T = hand.shape[1] - 1
     graph, nodes = prepare_nodes(pos0, disp0, hand, diameters, hand_diameter, relations, counts)
