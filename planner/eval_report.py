@@ -354,9 +354,10 @@ def figures(summary: dict, records: list[dict], meta: dict, fig_dir: Path) -> di
                    label=LABELS.get(p, p), color=_COLORS.get(p))  # fmt: skip
         ax.set_xticks(np.arange(len(cells)), cells)
         ax.set_ylabel("success rate")
-        ax.set_ylim(0, 1)
+        ax.set_ylim(0, 1.3)  # room for the legend above the bars
+        ax.set_yticks(np.linspace(0, 1, 6))
         ax.set_title(f"Push-to-goal success, closed loop (≤ {meta['config']['max_pushes']} pushes)")
-        ax.legend(fontsize=7, ncol=3, loc="upper left")
+        ax.legend(fontsize=7, ncol=3, loc="upper center")
         fig.tight_layout()
         out["task"] = fig_dir / "planner-task-success.png"
         fig.savefig(out["task"], dpi=110)
