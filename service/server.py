@@ -6,6 +6,7 @@ Keys (``P`` = prefix, default ``brdpn/v1``; docs/PROTOCOL.md has every field):
     P/instance/<iid>/{info,health,create,list}                one given instance
     P/session/<sid>/{observe,belief,predict,plan,explore,close}   the session's owner only
     P/session/<sid>/frames                                    put: stream frames
+    P/session/*/*     (incomplete) every instance: not_found for sessions nobody owns
     P/instances/<iid>                                         liveliness token
 
 Each session's keys are declared by the instance that owns it, so Zenoh routes them to
@@ -82,7 +83,8 @@ class Service:
         self.store = Store(config.state_dir)
         self.pool = Pool(config.workers, config.limits.max_queued)
         self.sessions: dict[str, Session] = {}
-        self._lock = threading.Lock()  # guards self.sessions and session creation
+        self._lock = threading.Lock()  # guards self.sessions, _retiring and session creation
+        self._retiring: set[str] = set()  # dropped sessions whose keys are still declared
         self._declared: list[Any] = []
         self._stop = threading.Event()
         self._reaper: threading.Thread | None = None
@@ -118,6 +120,10 @@ class Service:
             z.declare_queryable(
                 f"{k.prefix}/instance/{self.instance_id}/*", self._on_instance_query, complete=True
             )
+        )
+        # not complete: a session's own (complete) queryable is the best match wherever it is
+        self._declared.append(
+            z.declare_queryable(k.session("*", "*"), self._on_unknown_session, complete=False)
         )
         self._declared.append(z.liveliness().declare_token(k.liveliness(self.instance_id)))
         self._reaper = threading.Thread(target=self._reap_loop, name="brdpn-reaper", daemon=True)
@@ -205,6 +211,30 @@ class Service:
             )
             return
         self._route_global(op, query)
+
+    def _on_unknown_session(self, query: zenoh.Query) -> None:
+        """Answer ``not_found`` for a session key this instance does not hold.
+
+        Zenoh routes a session's keys to the owner's complete queryable; this incomplete
+        one on ``P/session/*/*`` is reached from other instances only when no instance owns
+        the session (or by a query with target ALL). On the owner itself Zenoh hands a
+        query to both queryables, so the owner stays silent here while the session's own
+        keys are declared (also while a closed session's keys are being undeclared: they
+        answer ``not_found`` themselves).
+        """
+        sid = str(query.key_expr).split("/")[-2]
+        with self._lock:
+            held = sid in self.sessions or sid in self._retiring
+        if not held:
+            _safe(
+                lambda: _Reply(query).err(
+                    wire.ErrorCode.NOT_FOUND,
+                    f"no session {sid!r} on instance {self.instance_id} (closed, expired or "
+                    "never created)",
+                    "session",
+                )
+            )
+        query.drop()  # finalise now: the caller need not wait for a timeout
 
     def _route_global(self, op: str, query: zenoh.Query) -> None:
         if op in ("info", "health"):  # cheap: answered here so a busy pool never delays them
@@ -486,13 +516,19 @@ class Service:
         """Delete a session durably, then stop routing its keys (call from its lane)."""
         sess.closed = True
         with self._lock:
+            self._retiring.add(sess.id)
             self.sessions.pop(sess.id, None)
         sess.log.close()
         self.store.delete(sess.id)
+
+        def retire() -> None:
+            for d in sess.declarations:
+                _undeclare(d)
+            with self._lock:
+                self._retiring.discard(sess.id)
+
         # undeclare off this thread: the reply of a close must still go out first
-        threading.Thread(
-            target=lambda: [_undeclare(d) for d in sess.declarations], daemon=True
-        ).start()
+        threading.Thread(target=retire, daemon=True).start()
         log.info("session %s %s", sess.id, why)
 
     # ------------------------------------------------------------------ expiry
