@@ -114,7 +114,7 @@ def test_two_instances_real_sessions_answered_only_by_their_owner(
                 time.sleep(0.05)
             sid_b = c.create(_scene(), instance=b.instance_id).session.session_id
             deadline = time.monotonic() + 10
-            while not _get(z, keys.session(sid_b, "belief"))[0][0] == "ok":
+            while [k for k, _ in _get(z, keys.session(sid_b, "belief"))] != ["ok"]:
                 assert time.monotonic() < deadline, "b's session never became reachable"
                 time.sleep(0.05)
             for _ in range(5):
