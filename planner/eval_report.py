@@ -148,6 +148,7 @@ def summarise(records: list[dict], meta: dict) -> dict[str, object]:
 LABELS = {
     "random": "random pushes",
     "brdpn": "BRDPN (belief)",
+    "brdpn_auto": "BRDPN, auto mode",
     "propnet_n": "PropNet_n (no joints)",
     "propnet_f": "PropNet_f (contact = fixed)",
     "propnet_gt": "PropNet_gt (true joints)",
@@ -314,8 +315,8 @@ def replace_block(text: str, body: str) -> str:
 # --------------------------------------------------------------------------- figures
 
 _COLORS = {
-    "random": "0.6", "brdpn": "tab:blue", "propnet_n": "tab:orange", "propnet_f": "tab:brown",
-    "propnet_gt": "tab:green", "oracle": "k", "explore": "tab:blue",
+    "random": "0.6", "brdpn": "tab:blue", "brdpn_auto": "tab:purple", "propnet_n": "tab:orange",
+    "propnet_f": "tab:brown", "propnet_gt": "tab:green", "oracle": "k", "explore": "tab:blue",
 }  # fmt: skip
 
 

@@ -79,14 +79,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 PLANNERS: tuple[str, ...] = ("random", "brdpn", "propnet_n", "propnet_f", "propnet_gt", "oracle")
-PLANNER_LABELS: dict[str, str] = {
-    "random": "random pushes",
-    "brdpn": "BRDPN (belief)",
-    "propnet_n": "PropNet_n",
-    "propnet_f": "PropNet_f",
-    "propnet_gt": "PropNet_gt (true joints)",
-    "oracle": "PyBullet oracle",
-}
+OPTIONAL_PLANNERS: tuple[str, ...] = ("brdpn_auto",)
+"""Not in the default run: ``brdpn_auto`` is ``brdpn`` in mode "auto" (explores first while
+the goal-relevant joints are uncertain)."""
 EXPLORERS: tuple[str, ...] = ("explore", "random")
 
 
@@ -139,8 +134,9 @@ class EvalConfig:
         if not (self.target_distance > 0 and self.tolerance > 0):
             raise ValueError("target_distance, tolerance: must be > 0")
         for p in self.planners:
-            if p not in PLANNERS:
-                raise ValueError(f"planners: unknown planner {p!r}; expected some of {PLANNERS}")
+            if p not in PLANNERS + OPTIONAL_PLANNERS:
+                known = PLANNERS + OPTIONAL_PLANNERS
+                raise ValueError(f"planners: unknown planner {p!r}; expected some of {known}")
         for f in (*self.families, *self.explore_families):
             if f not in ("sparse", "dense"):
                 raise ValueError(f"families: expected 'sparse' or 'dense', got {f!r}")
@@ -332,7 +328,8 @@ class PlannerPolicy(Policy):
         sc = task.scene
         self.hand_diameter = 0.1
         self.oracle = PyBulletDynamics(sc, speed) if name == "oracle" else None
-        if name == "brdpn":
+        self.believes = name.startswith("brdpn")  # plans under its own, observed belief
+        if self.believes:
             self.state = observe_at_rest(model, model.new_belief(sc.diameters, 0.1), sc.positions)
 
     def close(self) -> None:
@@ -341,7 +338,7 @@ class PlannerPolicy(Policy):
 
     def _relations(self, pos: np.ndarray) -> np.ndarray:
         sc = self.task.scene
-        if self.name == "brdpn":
+        if self.believes:
             return self.model.belief(self.state)
         if self.name == "propnet_n":
             return no_joint_relations(sc.n)
@@ -353,7 +350,7 @@ class PlannerPolicy(Policy):
         self, world: World, pos: np.ndarray, vel: np.ndarray, q: np.ndarray, round_: int
     ) -> Outcome:
         sc = self.task.scene
-        if self.name == "brdpn":  # the planner's own view: what the belief state holds
+        if self.believes:  # the planner's own view: what the belief state holds
             pos = np.asarray(self.state.last_pos, dtype=float)
             vel = np.asarray(self.state.last_disp, dtype=float) / self.model.frame_dt
         scene = Scene(pos, vel, sc.diameters, self.hand_diameter, self._relations(pos))
@@ -363,7 +360,8 @@ class PlannerPolicy(Policy):
         else:
             dyn = model_dynamics(self.model, sc.diameters, self.hand_diameter, 1024)
         req = PlanRequest(
-            q_start=tuple(map(float, q)), goal=self.task.goal, mode=PlanMode.TASK,
+            q_start=tuple(map(float, q)), goal=self.task.goal,
+            mode=PlanMode.AUTO if self.name == "brdpn_auto" else PlanMode.TASK,
             time_budget_s=None, sample_budget=self.cfg.sample_budget,
             n_hypotheses=self.cfg.n_hypotheses, n_alternatives=0, speed=self.speed,
             seed=_seed(self.task.seed, 11, round_),
@@ -378,7 +376,7 @@ class PlannerPolicy(Policy):
                        pred)  # fmt: skip
 
     def observe(self, rec_pos: np.ndarray, rec_hand: np.ndarray) -> None:
-        if self.name == "brdpn":
+        if self.believes:
             self.state = self.model.observe(self.state, rec_pos, rec_hand)
 
 

@@ -130,7 +130,7 @@ def test_suite_end_to_end_resumes_and_reports_consistently(tmp_path) -> None:
     argv = [
         "--scenes", "1", "--families", "sparse", "--variants", "fixed", "--objects", "4",
         "--pushes", "1", "--sample-budget", "6", "--hypotheses", "2",
-        "--planners", "random,brdpn,propnet_f,oracle", "--explore-scenes", "1",
+        "--planners", "random,brdpn,brdpn_auto,propnet_f,oracle", "--explore-scenes", "1",
         "--explore-pushes", "1", "--explore-families", "sparse", "--explore-budget", "6",
         "--out", str(out), "--results", str(results), "--figures", str(figs),
     ]  # fmt: skip
@@ -138,7 +138,8 @@ def test_suite_end_to_end_resumes_and_reports_consistently(tmp_path) -> None:
     data = json.loads((out / "results.json").read_text())
     eps = data["episodes"]
     task = [e for e in eps if e["suite"] == "task"]
-    assert sorted(e["planner"] for e in task) == ["brdpn", "oracle", "propnet_f", "random"]
+    planners = ["brdpn", "brdpn_auto", "oracle", "propnet_f", "random"]
+    assert sorted(e["planner"] for e in task) == planners
     assert sorted(e["planner"] for e in eps if e["suite"] == "explore") == ["explore", "random"]
     for e in task:
         assert e["pushes"] == len(e["rounds"]) <= 1
@@ -160,11 +161,11 @@ def test_suite_end_to_end_resumes_and_reports_consistently(tmp_path) -> None:
 
     log = next(out.glob("episodes-*.jsonl"))
     lines = log.read_text().splitlines()
-    assert len(lines) == len(eps) == 6
+    assert len(lines) == len(eps) == 7
     log.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])  # cut off
     main(argv)  # resumes: only the damaged episode runs again
     again = json.loads((out / "results.json").read_text())["episodes"]
-    assert len(again) == 6
+    assert len(again) == 7
     assert [e["final_m"] for e in again if e["suite"] == "task"] == [e["final_m"] for e in task]
     final = results.read_text()
     assert final.count(BEGIN) == 1 and final.startswith("# Results\n\nthe model engineer's part\n")
