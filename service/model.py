@@ -125,32 +125,17 @@ def load_backend(name: str, *, allow_untrained: bool = True, seed: int = 0) -> B
 
 
 def compile_physics(backend: Backend) -> bool:
-    """Run the physics net's forward through ``torch.compile`` (dynamic shapes) and warm it up.
+    """``--compile-model``: kept for old settings files; predictions stay on the eager path.
 
-    The same operations, fused: predictions agree with the eager net to float32 rounding
-    (measured: 4e-8 m). Costs tens of seconds once at start-up (cached by inductor
-    afterwards); returns False and keeps the eager net when compiling fails.
+    Rollouts for ``predict`` and ``plan`` run `brdpn.system.fast_rollout` (the physics net
+    with its input handling folded into the weights and per-rollout constants computed
+    once). Its ``torch.compile`` version measured slower on this 2-core machine (1 thread,
+    default model, 50 frames: 29 -> 37 ms for 1 rollout, 91 -> 117 ms for 9, 508 -> 637 ms
+    for 64), and compiling ``PhysicsNet.forward`` no longer touches the inference path, so
+    this logs that and changes nothing. Returns False (nothing compiled).
     """
-    import torch
-
-    net = getattr(backend.model, "physics", None)
-    if net is None:
-        log.warning("compile_model: this model has no physics net to compile")
-        return False
-    eager = net.forward
-    try:
-        net.forward = torch.compile(eager, dynamic=True)
-        scene = wire.Scene(("a", "b"), np.array([0.1, 0.1]), np.array([[0.0, 0.0], [0.2, 0.0]]))
-        state = backend.observe(
-            backend.new_state(scene),
-            np.repeat(scene.positions[None], 2, 0),
-            np.array([[-0.3, 0.0], [-0.29, 0.0]]),
-        )
-        path = np.stack([np.linspace(-0.29, -0.2, 4), np.zeros(4)], 1)[None]
-        backend.predict(state, np.repeat(path, 3, 0), 2, 0, scene.positions)
-    except Exception as e:
-        net.forward = eager
-        log.warning("compile_model: torch.compile failed (%s); serving the eager net", e)
-        return False
-    log.info("physics net compiled (torch.compile, dynamic shapes)")
-    return True
+    log.warning(
+        "compile_model: ignored; the eager inference rollout (brdpn.system.fast_rollout) "
+        "is faster than its torch.compile'd form on CPU (docs/SERVICE.md)"
+    )
+    return False

@@ -640,7 +640,7 @@ def _parser() -> argparse.ArgumentParser:
         "--compile-model",
         dest="compile_model",
         action="store_true",
-        help="torch.compile the physics net at start-up (faster predict, slower start)",
+        help="ignored (logged): the eager inference rollout is faster than compiled on CPU",
     )
     p.add_argument("--workers", type=int)
     p.add_argument("--torch-threads", dest="torch_threads", type=int)

@@ -29,8 +29,8 @@ class ServiceConfig:
         idle_timeout_s: a session untouched this long is closed and deleted.
         workers: worker threads serving queries.
         torch_threads: torch intra-op threads (per process).
-        compile_model: run the physics net through torch.compile at start-up (about 2x
-            faster predictions, same numbers to float32 rounding; slower start).
+        compile_model: accepted for old settings files and ignored (logged): the eager
+            inference rollout is faster than its torch.compile'd form on CPU.
         limits: request limits (reported by ``info``).
         zenoh_config: Zenoh JSON5 file; None for a loopback peer on ``listen``.
         mode, listen, connect: override the Zenoh file's values when set.
