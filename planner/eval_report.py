@@ -79,6 +79,21 @@ def task_summary(records: list[dict]) -> dict[str, dict[str, dict[str, float]]]:
     return out
 
 
+def jointed_goal_summary(records: list[dict]) -> dict[str, dict[str, dict[str, float]]]:
+    """{"jointed" | "free": {planner: stats}}: tasks whose goal object is in a jointed
+    group, and the others (pooled over cells)."""
+    task = [r for r in records if r["suite"] == "task" and "goal_group" in r]
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for name, want in (("jointed", True), ("free", False)):
+        rows = {}
+        for p in dict.fromkeys(r["planner"] for r in task):
+            recs = [r for r in task if r["planner"] == p and (r["goal_group"] > 1) == want]
+            if recs:
+                rows[p] = _task_stats(recs)
+        out[name] = rows
+    return out
+
+
 def pushes_to(curve: np.ndarray, level: float) -> int | None:
     """First push count at which ``curve`` (value after 0, 1, ... pushes) reaches ``level``."""
     hit = np.flatnonzero(np.asarray(curve) >= level - 1e-9)
@@ -140,7 +155,8 @@ def summarise(records: list[dict], meta: dict) -> dict[str, object]:
     """Task and exploration summaries and the targets (met or not)."""
     task, explore = task_summary(records), explore_summary(records)
     budget = int(meta.get("config", {}).get("explore_pushes", 0))
-    return {"task": task, "explore": explore, "targets": _targets(task, explore, budget)}
+    return {"task": task, "explore": explore, "targets": _targets(task, explore, budget),
+            "goal_jointed": jointed_goal_summary(records)}  # fmt: skip
 
 
 # --------------------------------------------------------------------------- markdown
@@ -232,6 +248,14 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         title = "All task episodes" if cell == ALL else f"Task suite: {cell}"
         oracle = rows.get("oracle", {}).get("success_rate")
         L += [f"### {title}", "", *_task_table(rows, oracle), ""]
+    split = summary.get("goal_jointed", {})
+    for name, what in (("jointed", "is jointed to others"), ("free", "is not jointed")):
+        rows = split.get(name)
+        if rows:
+            oracle = rows.get("oracle", {}).get("success_rate")
+            n = next(iter(rows.values()))["episodes"]
+            L += [f"### Tasks whose goal object {what} ({n} per planner, all cells)", "",
+                  *_task_table(rows, oracle), ""]  # fmt: skip
     if "task" in figures:
         L += [f"![task success]({figures['task']}) ![task progress]({figures['progress']})", ""]
     if explore:

@@ -437,7 +437,8 @@ def task_episode(task: Task, planner: str, model: BRDPN, cfg: EvalConfig) -> dic
         "suite": "task", "family": task.family, "variant": task.variant,
         "scene": task.number, "planner": planner, "seed": task.seed,
         "n_objects": task.scene.n, "n_joints": len(task.scene.joints),
-        "object": task.index, "target": list(task.target), "tolerance": task.tolerance,
+        "object": task.index, "goal_group": len(_connected(task.scene, task.index)),
+        "target": list(task.target), "tolerance": task.tolerance,
         "start_m": start_m, "final_m": rec_rounds[-1]["distance_m"] if rec_rounds else start_m,
         "success": bool(met), "pushes": len(rec_rounds), "rounds": rec_rounds,
         "model": model.version, "wall_s": time.perf_counter() - t_start,
@@ -596,6 +597,10 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
                 acc = [c["accuracy"] for c in rec["curve"]]
                 log.info("explore %s #%d %-8s accuracy %.2f -> %.2f (%.1f s)", family, k,
                          explorer, acc[0], acc[-1], rec["wall_s"])  # fmt: skip
+    for rec in elog.records:  # episodes written before records had it
+        if rec["suite"] == "task" and "goal_group" not in rec:
+            t = make_task(rec["family"], rec["variant"], rec["scene"], cfg)
+            rec["goal_group"] = len(_connected(t.scene, t.index))
     meta = {
         "config": asdict(cfg), "fingerprint": cfg.fingerprint(), "episodes": str(path),
         "models": {v: m.version for v, m in models.items()}, "commit": commit,

@@ -144,6 +144,7 @@ def test_suite_end_to_end_resumes_and_reports_consistently(tmp_path) -> None:
     for e in task:
         assert e["pushes"] == len(e["rounds"]) <= 1
         assert e["success"] == (e["final_m"] <= e["tolerance"])
+        assert 1 <= e["goal_group"] <= e["n_joints"] + 1
     for p, s in data["summary"]["task"]["all"].items():
         recs = [e for e in task if e["planner"] == p]
         assert s["successes"] == sum(e["success"] for e in recs)
