@@ -4,6 +4,14 @@ Usage (figures in docs/MODEL.md were made with exactly this, 1 torch thread):
 
     python bench/bench_model.py --model default-mixed --threads 1 --seed 0
 
+``--compare-reference`` instead times the inference rollout against the reference loop
+(`brdpn.system.rollout_reference`), interleaved in one process, for K = 1, 9, 64, 576
+rollouts of 50 frames of one 9-object scene (576 = 64 candidates x 9 hypotheses), with
+wall and thread-CPU medians, the load average, the multiply-adds the fast path performs
+and the matmul rate they imply (docs/SERVICE.md):
+
+    python bench/bench_model.py --compare-reference --threads 1
+
 Training rates use ``--data`` (a simulator data set, partial allowed) or toy pushes.
 Rollouts use 9-object scenes (random sparse layouts, seeded) and 50-frame straight pushes.
 """
@@ -12,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Callable
 
@@ -20,6 +29,8 @@ import torch
 
 from brdpn.api import BRDPN
 from brdpn.data import TrajectorySet, belief_batch, load_dataset, physics_batch
+from brdpn.physics import FastPhysics
+from brdpn.system import rollout_reference
 from brdpn.toy import toy_set
 from brdpn.train import TrainConfig, belief_loss, build_net, net_config, physics_loss
 
@@ -63,6 +74,87 @@ def bench_rollout(model: BRDPN, K: int, T: int, rng: np.random.Generator, repeat
     rel[..., 0] = 1.0
     t = _best_of(lambda: model.rollout(pos, np.zeros((9, 2)), paths, d, rel), repeat)
     return {"K": K, "T": T, "seconds": t, "scene_frames_per_s": K * T / t}
+
+
+def rollout_macs(fast: FastPhysics, n_edges: float, n_nodes: int) -> float:
+    """Multiply-adds of one `fast_rollout` frame with ``n_edges`` active edges.
+
+    Counts the matmuls only (each (M, a) @ (a, b) is M a b); everything else is memory traffic.
+    """
+
+    def mm(rows: float, w: torch.Tensor) -> float:
+        return rows * w.shape[0] * w.shape[1]
+
+    L = fast.steps
+    e = mm(n_edges, fast.edge_in.wt) + sum(mm(n_edges, d.wt) for d in fast.edge_layers)
+    e += mm(n_edges, fast.prop_c.wt) + L * sum(mm(n_edges, d.wt) for d in fast.prop_layers)
+    v = mm(n_nodes, fast.obj_disp) + sum(mm(n_nodes, d.wt) for d in fast.obj_layers)
+    v += mm(n_nodes, fast.op_c.wt) + (L - 1) * mm(n_nodes, fast.p_proj)
+    v += L * (mm(n_nodes, fast.op_a) + sum(mm(n_nodes, d.wt) for d in fast.op_hidden))
+    v += (L - 1) * mm(n_nodes, fast.op_out_state.wt) + mm(n_nodes, fast.op_out_disp.wt)
+    return e + v
+
+
+def _active_edges(traj: np.ndarray, pos0: np.ndarray, paths: np.ndarray, cutoff: float) -> float:
+    """Mean active ordered pairs (hand included) per scene and frame of given rollouts."""
+    K, T = traj.shape[:2]
+    before = np.concatenate([np.broadcast_to(pos0, (K, 1, *pos0.shape)), traj[:, :-1]], 1)
+    nodes = np.concatenate([paths[:, :T, None], before], 2)  # (K, T, N + 1, 2)
+    d = np.linalg.norm(nodes[:, :, :, None] - nodes[:, :, None], axis=-1)
+    n = nodes.shape[2]
+    return float(((d < cutoff).sum((2, 3)) - n).mean())
+
+
+def bench_reference_comparison(model: BRDPN, repeat: int) -> list[dict]:
+    """Reference loop vs inference rollout, interleaved, on bench_service.py's scene.
+
+    The 9-object ``sparse_scene`` of seed 0, straight 1 cm/frame pushes fanned over
+    +-0.3 rad from (-0.35, -0.2), random relations (seeded).
+    """
+    import brdpn.api as api
+    from sim.scenes import sparse_scene
+
+    rng = np.random.default_rng(0)
+    sc = sparse_scene(np.random.default_rng(0), 9, "mixed")  # bench_service.py's scene
+    d, pos = sc.diameters, sc.positions
+    fast_rollout_fn = api.rollout
+    fast = model.physics.fast()
+    out = []
+    for K in (1, 9, 64, 576):
+        T = 50
+        start = np.array([-0.35, -0.2])  # bench_service.py's candidate pushes
+        ang = np.linspace(-0.3, 0.3, K)
+        steps = np.arange(T + 1)[None, :, None] * 0.01
+        paths = start[None, None] + steps * np.stack([np.cos(ang), np.sin(ang)], -1)[:, None]
+        rel = np.eye(4)[rng.integers(0, 4, (K, 9, 9))]
+        rel = 0.5 * (rel + rel.transpose(0, 2, 1, 3))
+        times: dict[str, list[tuple[float, float]]] = {"reference": [], "fast": []}
+        results = {}
+        n = repeat if K < 64 else max(1, repeat // 3 if K < 500 else 1)
+        for i in range(n + 1):
+            for name in times:
+                api.rollout = (
+                    fast_rollout_fn
+                    if name == "fast"
+                    else (lambda net, *a, **k: rollout_reference(net, *a))
+                )
+                w, c = time.perf_counter(), time.thread_time()
+                results[name] = model.rollout(pos, np.zeros((9, 2)), paths, d, rel)
+                if i:  # the first round warms up
+                    times[name].append((time.perf_counter() - w, time.thread_time() - c))
+        api.rollout = fast_rollout_fn
+        edges = _active_edges(results["fast"], pos, paths, model.physics.config.cutoff)
+        macs = K * T * rollout_macs(fast, edges, 10)
+        row = {"K": K, "T": T, "loadavg": round(os.getloadavg()[0], 2), "active_edges": edges}
+        for name, ts in times.items():
+            row[f"{name}_wall_ms"] = round(1e3 * float(np.median([t[0] for t in ts])), 1)
+            row[f"{name}_cpu_ms"] = round(1e3 * float(np.median([t[1] for t in ts])), 1)
+        row["gmac"] = round(macs / 1e9, 3)
+        row["fast_gflops_at_cpu_time"] = round(2 * macs / (row["fast_cpu_ms"] / 1e3) / 1e9, 1)
+        row["max_diff_m"] = float(np.abs(results["fast"] - results["reference"]).max())
+        out.append(row)
+        print(json.dumps(row), flush=True)
+    return out
 
 
 def bench_api(model: BRDPN, rng: np.random.Generator, repeat: int) -> dict:
@@ -124,10 +216,24 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--data", default=None, help="data set for training rates (default: toy)")
+    ap.add_argument(
+        "--compare-reference",
+        action="store_true",
+        help="only: inference rollout vs the reference loop (K = 1, 9, 64, 576)",
+    )
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     rng = np.random.default_rng(a.seed)
     model = BRDPN.untrained("mixed", a.seed) if a.model == "untrained" else BRDPN.load(a.model)
+    if a.compare_reference:
+        res = {
+            "model": model.version,
+            "threads": a.threads,
+            "matmul_gflops_512": matmul_gflops(),
+            "rollouts": bench_reference_comparison(model, a.repeat),
+        }
+        print(json.dumps(res, indent=1))
+        return
     if a.data:
         data = load_dataset(a.data, allow_partial=True)
     else:
