@@ -63,13 +63,17 @@ class RescoreConfig:
             (metres); chosen on validation data (docs/MODEL.md).
         prior_power: exponent of the belief prior (1: plain Bayes; < 1 trusts the
             reconstruction more).
+        min_motion_m: a pair is scored only if one of its objects moved at least this far
+            (metres, from the window's first frame) during the window; a pair that did not
+            move carries no evidence about its joint, and skipping it saves most of the cost.
         chunk: scenes per batched physics call.
     """
 
-    window: int = 12
-    segment: int = 12
-    noise_m: float = 0.004
+    window: int = 8
+    segment: int = 8
+    noise_m: float = 0.032
     prior_power: float = 1.0
+    min_motion_m: float = 0.002
     chunk: int = 4096
 
     def __post_init__(self) -> None:
@@ -85,6 +89,8 @@ class RescoreConfig:
             raise ValueError(f"RescoreConfig.noise_m must be positive, got {self.noise_m!r}")
         if not (np.isfinite(self.prior_power) and self.prior_power >= 0):
             raise ValueError(f"RescoreConfig.prior_power must be >= 0, got {self.prior_power!r}")
+        if not (np.isfinite(self.min_motion_m) and self.min_motion_m >= 0):
+            raise ValueError(f"RescoreConfig.min_motion_m must be >= 0, got {self.min_motion_m!r}")
         if self.chunk < 1:
             raise ValueError(f"RescoreConfig.chunk must be >= 1, got {self.chunk}")
 
@@ -242,8 +248,9 @@ def pair_gains(
 
     ``gain[i, j, c] = l(h_ijc) - l(h_ml)``, where ``h_ml`` is the per-pair argmax of
     ``belief`` and ``h_ijc`` the same with pair (i, j) set to class c; only pairs that
-    came within the physics net's edge cutoff during the window are scored (``scored``),
-    and only classes the belief gives positive probability (others stay 0).
+    came within the physics net's edge cutoff during the window and of which one object
+    moved (``min_motion_m``) are scored (``scored``), and only classes the belief gives
+    positive probability (others stay 0).
 
     Shapes:
         belief (N, N, C), pos (F, N, 2), hand (F, 2), diameters (N,)
@@ -265,6 +272,8 @@ def pair_gains(
     if np.any(ml >= Cm):
         raise ValueError(f"belief: most likely classes beyond the model's {Cm}")
     near = near_pairs(pos[1:-1], physics.config.cutoff)
+    moved = np.linalg.norm(pos - pos[:1], axis=-1).max(0) >= config.min_motion_m  # (N,)
+    near &= moved[:, None] | moved[None, :]
     cand = [
         (i, j, c)
         for i, j in zip(iu, ju, strict=True)

@@ -11,6 +11,8 @@ from brdpn.joints import JointType
 from brdpn.rescore import RescoreConfig, combine, hypothesis_weights, pair_posterior
 
 T = 20
+SHARP = RescoreConfig(window=12, segment=12, noise_m=0.004)
+"""A sharper likelihood than the default (which the validation data chose flat)."""
 
 
 @pytest.fixture(scope="module")
@@ -45,13 +47,14 @@ def test_co_motion_favours_fixed_and_rest_favours_none(model: BRDPN) -> None:
         w = model.hypothesis_weights(state, _none_and_fixed())
         np.testing.assert_allclose(w.sum(), 1.0, atol=1e-12)
         b, q = model.belief(state), model.rescored_belief(state)
+        sharp = model.rescored_belief(state, SHARP)
         if moves:
             assert w[1] > w[0] and w[1] > 0.9
-            assert q[0, 1, JointType.FIXED] > b[0, 1, JointType.FIXED]
-            assert q[0, 1].argmax() == JointType.FIXED
+            assert q[0, 1, JointType.FIXED] > 10 * b[0, 1, JointType.FIXED]
+            assert sharp[0, 1].argmax() == JointType.FIXED
         else:
             assert w[0] > w[1]
-            assert q[0, 1].argmax() == JointType.NONE
+            assert q[0, 1].argmax() == sharp[0, 1].argmax() == JointType.NONE
         np.testing.assert_allclose(q.sum(-1), 1.0, atol=1e-9)
         np.testing.assert_allclose(q, q.transpose(1, 0, 2), atol=1e-12)
         assert np.all(q[..., JointType.PRISMATIC :] == 0)  # a fixed-joint model
@@ -109,7 +112,7 @@ def test_predict_with_rescoring_samples_the_rescored_belief(model: BRDPN) -> Non
     state = model.observe(model.new_belief(d), pos, hand)
     path = hand[-1] + np.stack([0.01 * np.arange(6), np.zeros(6)], 1)[None]
     plain = model.predict(state, path, 8, np.random.default_rng(0))
-    rs = model.predict(state, path, 8, np.random.default_rng(0), rescore=RescoreConfig())
+    rs = model.predict(state, path, 8, np.random.default_rng(0), rescore=SHARP)
     assert plain.most_likely_joints[0, 1] == JointType.NONE  # the belief net misses it
     assert rs.most_likely_joints[0, 1] == JointType.FIXED
     assert rs.mean.shape == plain.mean.shape == (1, 5, 2, 2)
@@ -140,6 +143,8 @@ def test_bad_input_is_refused(model: BRDPN) -> None:
         pair_posterior(phys, b * 2.0, pos, hand, d, 0.1, cfg)
     with pytest.raises(ValueError, match="belief"):
         hypothesis_weights(phys, _none_and_fixed(), b[:1], pos, hand, d, 0.1, cfg)
-    for field, value in (("window", 0), ("segment", 40), ("noise_m", 0.0), ("prior_power", -1)):
+    bad_fields = (("window", 0), ("segment", 40), ("noise_m", 0.0), ("prior_power", -1),
+                  ("min_motion_m", -1.0))  # fmt: skip
+    for field, value in bad_fields:
         with pytest.raises(ValueError, match=field):
             RescoreConfig(**{field: value})
