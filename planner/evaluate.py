@@ -60,7 +60,7 @@ from planner.oracle import PyBulletDynamics
 from planner.scoring import goal_met_now
 from planner.shell import DEFAULT_CONFIG, Scene, model_dynamics, plan_scene
 from planner.trajectory import UnreachableError, build_trajectory
-from planner.ur10 import BASE_XY, REST_Q
+from planner.ur10 import BASE_XY, PUSHER_DIAMETER, REST_Q
 from sim.scenes import Scene as SimScene
 from sim.scenes import dense_scene, sparse_scene
 from sim.world import FRAME_DT, World, WorldConfig
@@ -271,7 +271,7 @@ def random_push(
     t0 = time.perf_counter()
     N = len(diameters)
     targets = np.full((N, 2), np.nan)
-    layout = cand.Layout(pos, diameters / 2, 0.05, np.ones(N), targets, BASE_XY)
+    layout = cand.Layout(pos, diameters / 2, PUSHER_DIAMETER / 2, np.ones(N), targets, BASE_XY)
     for _ in range(tries):
         U = cand.prior_sample(rng, 1, layout, cfg.push)
         paths, _ = cand.contact_paths(U, cfg.push)
@@ -326,11 +326,13 @@ class PlannerPolicy(Policy):
     def __init__(self, name: str, task: Task, model: BRDPN, cfg: EvalConfig, speed: float):
         self.name, self.task, self.model, self.cfg, self.speed = name, task, model, cfg, speed
         sc = task.scene
-        self.hand_diameter = 0.1
+        self.hand_diameter = PUSHER_DIAMETER
         self.oracle = PyBulletDynamics(sc, speed) if name == "oracle" else None
         self.believes = name.startswith("brdpn")  # plans under its own, observed belief
         if self.believes:
-            self.state = observe_at_rest(model, model.new_belief(sc.diameters, 0.1), sc.positions)
+            self.state = observe_at_rest(
+                model, model.new_belief(sc.diameters, PUSHER_DIAMETER), sc.positions
+            )
 
     def close(self) -> None:
         if self.oracle is not None:
@@ -477,7 +479,9 @@ def explore_episode(
     truth = scene.relation_arrays()[0].astype(int)
     rng = np.random.default_rng(_seed(seed, 13))
     t_start = time.perf_counter()
-    state = observe_at_rest(model, model.new_belief(scene.diameters, 0.1), scene.positions)
+    state = observe_at_rest(
+        model, model.new_belief(scene.diameters, PUSHER_DIAMETER), scene.positions
+    )
     curve = [_belief_stats(model.belief(state), truth)]
     rounds: list[dict] = []
     with World(WorldConfig(arm=cfg.arm)) as world:
