@@ -32,7 +32,9 @@ S one-step reconstructions (S = F - 2), C joint classes (4), Cm the model's clas
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -383,3 +385,90 @@ def hypothesis_weights(
     logw = ll + (config.prior_power - 1.0) * logp
     w = np.exp(logw - logw.max())
     return w / w.sum()
+
+
+# --------------------------------------------------------------------------- calibration
+def calibrate(
+    model: Any,
+    data: Any,
+    trajectories: Sequence[int],
+    windows: Sequence[tuple[int, int]] = ((8, 8), (16, 16), (24, 8)),
+    noises_m: Sequence[float] = (0.004, 0.008, 0.016, 0.032, 0.064),
+    prior_powers: Sequence[float] = (1.0, 0.5),
+    offsets: Sequence[int] = (10, 30, 60, 100),
+) -> dict[str, dict[str, float]]:
+    """Pair accuracy and mean log score of the rescored belief over a grid of settings.
+
+    The belief of ``model`` (a ``brdpn.api.BRDPN``) is read at first contact + each of
+    ``offsets`` and at the last frame of each trajectory of ``data`` (a
+    ``brdpn.data.TrajectorySet``); the likelihood gains are computed once per (window,
+    segment) and rescaled for each noise (they scale with 1 / noise^2).
+
+    Returns:
+        {setting: {"acc", "logscore", "pairs"}}, with "belief" for the belief net alone and
+        settings named like ``W8R8s32a1`` (window, segment, noise in mm, prior power).
+    """
+    from brdpn import eval as ev
+
+    stats: dict[str, list[float]] = {}
+
+    def score(q: np.ndarray, key: str, iu: np.ndarray, ju: np.ndarray, truth: np.ndarray) -> None:
+        pu = q[iu, ju]
+        s = stats.setdefault(key, [0.0, 0.0, 0.0])
+        s[0] += float((pu.argmax(-1) == truth).sum())
+        s[1] += float(np.log(np.maximum(pu[np.arange(len(iu)), truth], 1e-6)).sum())
+        s[2] += len(iu)
+
+    sub = data.subset(np.asarray(trajectories, dtype=int))
+    contact = ev.contact_frames(sub)
+    for m in range(len(sub)):
+        n, L, c = int(sub.counts[m]), int(sub.lengths[m]), int(contact[m])
+        frames = sorted({min(L - 1, c + k) for k in offsets} | {L - 1})
+        trace = ev.belief_trace(model, sub, m, stride=L + 1, needed=frames)
+        iu, ju = np.triu_indices(n, 1)
+        truth = sub.joint_type[m, :n, :n][iu, ju]
+        for t in frames:
+            b = trace[t]
+            score(b, "belief", iu, ju, truth)
+            for W, R in windows:
+                F = min(t + 1, W + 2)
+                g, sc = pair_gains(
+                    model.physics, b, sub.pos[m, t + 1 - F : t + 1, :n],
+                    sub.hand[m, t + 1 - F : t + 1], sub.diameters[m, :n],
+                    float(sub.hand_diameter[m]), RescoreConfig(window=W, segment=R, noise_m=1.0),
+                )  # fmt: skip
+                for sg in noises_m:
+                    for a in prior_powers:
+                        key = f"W{W}R{R}s{sg * 1000:g}a{a:g}"
+                        score(combine(b, g / sg**2, sc, a), key, iu, ju, truth)
+    return {
+        k: {"acc": v[0] / v[2], "logscore": v[1] / v[2], "pairs": v[2]} for k, v in stats.items()
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m brdpn.rescore --model default-fixed --val data/val/sparse-fixed-9
+    --trajectories 40:80``: print the calibration grid (``calibrate``) as JSON."""
+    import argparse
+    import json
+
+    from brdpn.api import BRDPN
+    from brdpn.data import load_dataset
+
+    ap = argparse.ArgumentParser(prog="python -m brdpn.rescore", description=main.__doc__)
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--val", required=True)
+    ap.add_argument("--trajectories", default="40:80", help="LO:HI indices of the set")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    lo, _, hi = a.trajectories.partition(":")
+    data = load_dataset(a.val)
+    idx = np.arange(int(lo), min(int(hi), len(data)))
+    res = calibrate(BRDPN.load(a.model), data, idx)
+    print(json.dumps(dict(sorted(res.items(), key=lambda kv: -kv[1]["acc"])), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -7,8 +7,16 @@ import pytest
 import torch
 
 from brdpn.api import BRDPN, HISTORY_FRAMES
+from brdpn.data import TrajectorySet
 from brdpn.joints import JointType
-from brdpn.rescore import RescoreConfig, combine, hypothesis_weights, pair_posterior
+from brdpn.rescore import (
+    RescoreConfig,
+    calibrate,
+    combine,
+    hypothesis_weights,
+    pair_posterior,
+)
+from brdpn.toy import toy_set
 
 T = 20
 SHARP = RescoreConfig(window=12, segment=12, noise_m=0.004)
@@ -148,3 +156,12 @@ def test_bad_input_is_refused(model: BRDPN) -> None:
     for field, value in bad_fields:
         with pytest.raises(ValueError, match=field):
             RescoreConfig(**{field: value})
+
+
+def test_calibration_grid_scores_every_setting(model: BRDPN) -> None:
+    data = TrajectorySet.from_trajectories(toy_set(2, T=30, seed=0))
+    res = calibrate(model, data, [0, 1], windows=((4, 4),), noises_m=(0.01, 0.02),
+                    prior_powers=(1.0,), offsets=(5,))  # fmt: skip
+    assert set(res) == {"belief", "W4R4s10a1", "W4R4s20a1"}
+    assert len({r["pairs"] for r in res.values()}) == 1 and res["belief"]["pairs"] > 0
+    assert all(0.0 <= r["acc"] <= 1.0 and r["logscore"] <= 0.0 for r in res.values())
