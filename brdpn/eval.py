@@ -706,8 +706,9 @@ class SetResult:
         n_query: how many of them (the first) ran the relation comparison.
         data: the evaluated trajectories (``examples`` index into it).
         contact: (M,) first-contact frame of each evaluated trajectory.
-        rescored: pair accuracy of the rescored belief (first contact + 50 frames, last
-            frame), NaN when not measured.
+        rescored: pair accuracy of the belief and of the rescored belief over the first
+            ``n_query`` trajectories: (belief at first contact + 50 frames, rescored there,
+            belief at the last frame, rescored there); NaN when not measured.
     """
 
     protocol: Protocol
@@ -719,7 +720,7 @@ class SetResult:
     n_query: int
     data: TrajectorySet = field(repr=False)
     contact: np.ndarray = field(repr=False)
-    rescored: tuple[float, float] = (float("nan"), float("nan"))
+    rescored: tuple[float, float, float, float] = (float("nan"),) * 4
 
 
 def physics_true_joints(
@@ -810,7 +811,8 @@ def evaluate_set(
         belief_stride: read the belief every this many frames from first contact (plus
             the query frames, first contact + 50 and the last frame), see ``belief_trace``.
         rescore: configures the ``brdpn_rs*`` variants and the rescored belief accuracy
-            (measured whenever a ``brdpn_rs*`` variant is asked for; None: the default).
+            (measured on the relation-comparison trajectories whenever a ``brdpn_rs*``
+            variant is asked for; None: the default).
 
     Raises:
         ValueError: if the data holds joints the model cannot represent.
@@ -833,13 +835,15 @@ def evaluate_set(
         needed = [c, c + 50, *(c + q if protocol.contact_offsets else q for q in queries)]
         beliefs.append(belief_trace(model, sub, m, belief_stride, c, needed))
     belief = belief_metrics(beliefs, sub, contact)
-    rescored = (float("nan"), float("nan"))
-    if any(v.startswith("brdpn_rs") for v in variants):
-        rescored = _rescored_accuracy(model, sub, beliefs, contact, rescore or RescoreConfig())
 
     rows: list[RolloutRow] = []
     keep: set[tuple] = set()
     n_query = M if query_trajectories is None else max(0, min(M, query_trajectories))
+    rescored = (float("nan"),) * 4
+    if any(v.startswith("brdpn_rs") for v in variants):
+        rescored = _rescored_accuracy(
+            model, sub, beliefs[:n_query], contact, rescore or RescoreConfig()
+        )
     for m in range(n_query):
         L = int(sub.lengths[m])
         for q in queries:
@@ -874,10 +878,11 @@ def _rescored_accuracy(
     beliefs: Sequence[np.ndarray],
     contact: np.ndarray,
     config: RescoreConfig,
-) -> tuple[float, float]:
-    """Pair accuracy of the rescored belief at first contact + 50 frames and at the last
-    frame, pooled over trajectories (unordered object pairs, as ``belief_metrics``)."""
-    hits, total = np.zeros(2), np.zeros(2)
+) -> tuple[float, float, float, float]:
+    """Pair accuracy of the belief and of the rescored belief at first contact + 50 frames
+    and at the last frame, pooled over the given trajectories (unordered object pairs, as
+    ``belief_metrics``): (belief +50, rescored +50, belief last, rescored last)."""
+    hits, total = np.zeros(4), np.zeros(4)
     for m, b in enumerate(beliefs):
         L, n = b.shape[0], b.shape[1]
         if n < 2:
@@ -888,10 +893,11 @@ def _rescored_accuracy(
             if t >= L or not np.isfinite(b[t, 0, 0, 0]):
                 continue
             q = rescored_belief_at(model, data, m, t, b[t], config)
-            hits[k] += int((q[iu, ju].argmax(-1) == truth).sum())
-            total[k] += len(iu)
+            hits[2 * k] += int((b[t][iu, ju].argmax(-1) == truth).sum())
+            hits[2 * k + 1] += int((q[iu, ju].argmax(-1) == truth).sum())
+            total[2 * k : 2 * k + 2] += len(iu)
     acc = np.where(total > 0, hits / np.maximum(total, 1), np.nan)
-    return float(acc[0]), float(acc[1])
+    return float(acc[0]), float(acc[1]), float(acc[2]), float(acc[3])
 
 
 def contact_frames(data: TrajectorySet) -> np.ndarray:

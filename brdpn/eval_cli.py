@@ -347,9 +347,11 @@ def _targets(run: Run) -> list[tuple[str, str, str, str, str]]:
             v, lim = r9.belief.final, TARGET_BELIEF[j]
             rows.append(("belief accuracy after interaction (last frame), sparse 9", model,
                          _f(v, 3), f">= {lim}", _met(v >= lim)))  # fmt: skip
-            v = r9.rescored[1]
+            v = r9.rescored[3]
             if math.isfinite(v):
-                rows.append(("belief accuracy after interaction, rescored, sparse 9", model,
+                rows.append(("belief accuracy after interaction, rescored, sparse 9 "
+                             f"(first {r9.n_query} trajectories; belief alone "
+                             f"{_f(r9.rescored[2], 3)} on them)", model,
                              _f(v, 3), f">= {lim}", _met(v >= lim)))  # fmt: skip
         for variant, label in (("brdpn", ""), ("brdpn_rs", " with rescoring")):
             worst = _worst_ratio(mine, j, variant)
@@ -552,23 +554,17 @@ def render_report(run: Run) -> str:
         "counted as right, at first contact and at the last frame (what the paper's Fig. 4, "
         "'t = 0 -> 240' from first contact, counts).\n"
     )
-    add(
-        "*Rescored*: the same belief rescored by how well the physics net reconstructs the "
-        f"last {c.rescore.window} observed frames under each joint class of each pair "
-        f"(`brdpn.rescore`, segments of {c.rescore.segment} frames, noise "
-        f"{c.rescore.noise_m * 1000:g} mm, prior power {c.rescore.prior_power:g}).\n"
-    )
-    add("| set | model | at first contact | +50 frames | +50, rescored | last frame "
-        "| last, rescored | ECE | pairs | paper-style contact -> last |")  # fmt: skip
-    add("|---|---|---|---|---|---|---|---|---|---|")
+    add("| set | model | at first contact | +50 frames | last frame | ECE | pairs "
+        "| paper-style contact -> last |")  # fmt: skip
+    add("|---|---|---|---|---|---|---|---|")
     for s, m, r in _each(run):
         b = r.belief
         k50 = np.nonzero(b.offsets == 50)[0]
         a50 = float(b.accuracy_vs_contact[k50[0]]) if k50.size else float("nan")
         add(
-            f"| {s.name} | {m} | {_f(b.at_contact, 3)} | {_f(a50, 3)} | {_f(r.rescored[0], 3)} "
-            f"| {_f(b.final, 3)} | {_f(r.rescored[1], 3)} | {_f(b.reliability.ece, 3)} "
-            f"| {b.pairs} | {_f(b.paper_style[0], 3)} -> {_f(b.paper_style[1], 3)} |"
+            f"| {s.name} | {m} | {_f(b.at_contact, 3)} | {_f(a50, 3)} | {_f(b.final, 3)} "
+            f"| {_f(b.reliability.ece, 3)} | {b.pairs} "
+            f"| {_f(b.paper_style[0], 3)} -> {_f(b.paper_style[1], 3)} |"
         )
     add("\n![belief](figures/belief_accuracy.png) ![calibration](figures/calibration.png)\n")
     for fam, title in (("sparse", "sparse (Fig. 6)"), ("dense", "dense (Fig. 7)")):
@@ -701,21 +697,23 @@ def _ablations(run: Run) -> list[str]:
             add("| " + " | ".join(cells) + " |")
         add("")
     brows = []
-    for m in run.joints:
-        for (mm, n), r in run.results.items():
-            if (
-                mm == m
-                and n.startswith("sparse-")
-                and n.endswith("-9")
-                and math.isfinite(r.rescored[1])
-            ):
-                k50 = np.nonzero(r.belief.offsets == 50)[0]
-                a50 = float(r.belief.accuracy_vs_contact[k50[0]]) if k50.size else float("nan")
-                brows.append(f"| {m} | {n} | {_f(a50, 3)} -> {_f(r.rescored[0], 3)} "
-                             f"| {_f(r.belief.final, 3)} -> {_f(r.rescored[1], 3)} |")  # fmt: skip
+    for (m, n), r in run.results.items():
+        if n.startswith("sparse-") and math.isfinite(r.rescored[3]):
+            brows.append(f"| {m} | {n} | {r.n_query} | {_f(r.rescored[0], 3)} -> "
+                         f"{_f(r.rescored[1], 3)} | {_f(r.rescored[2], 3)} -> "
+                         f"{_f(r.rescored[3], 3)} |")  # fmt: skip
     if brows:
-        add("**Rescoring, belief accuracy** (unordered object pairs, belief -> rescored):\n")
-        add("| model | set | first contact + 50 | last frame |\n|---|---|---|---|")
+        rc = run.config.rescore
+        add(
+            "**Rescoring, belief accuracy** (unordered object pairs, belief -> rescored, on "
+            "the relation-comparison trajectories of each set): the belief rescored by how "
+            f"well the physics net reconstructs the last {rc.window} observed frames under "
+            f"each joint class of each pair (`brdpn.rescore`, open-loop segments of "
+            f"{rc.segment} frames, noise {rc.noise_m * 1000:g} mm, prior power "
+            f"{rc.prior_power:g}).\n"
+        )
+        add("| model | set | trajectories | first contact + 50 | last frame |")
+        add("|---|---|---|---|---|")
         L.extend(brows)
         add("")
     pairs = [(m, f"release-{run.joints[m]}") for m in trained
@@ -860,6 +858,14 @@ def _job_cost(spec: str, s: TestSet) -> float:
     return fam * size * (2.5 if spec.startswith("release") else 1.0)
 
 
+def variants_for(spec: str) -> tuple[str, ...]:
+    """The relation variants a model is evaluated with: the released weights skip the
+    rescoring variants (they cost the most there and are not what the release does)."""
+    if spec.startswith("release-"):
+        return tuple(v for v in ev.VARIANTS if not v.startswith("brdpn_rs"))
+    return ev.VARIANTS
+
+
 def _init_worker(threads: int, level: int) -> None:
     torch.set_num_threads(threads)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s[%(process)d] %(message)s")
@@ -876,8 +882,9 @@ def _run_job(config: EvalConfig, spec: str, s: TestSet) -> tuple[str, str, int, 
     t0 = time.time()
     proto = protocol_for(s, config.quick)
     result = ev.evaluate_set(
-        model, data, proto, idx, query_trajectories=config.query_limit(s.family),
-        belief_stride=config.belief_stride, rescore=config.rescore,
+        model, data, proto, idx, variants_for(spec),
+        query_trajectories=config.query_limit(s.family), belief_stride=config.belief_stride,
+        rescore=config.rescore,
     )  # fmt: skip
     log.info("%s on %s: %d trajectories in %.1f s", spec, s.name, len(idx), time.time() - t0)
     return spec, s.name, len(data), result
@@ -996,8 +1003,8 @@ def summary(run: Run) -> dict[str, Any]:
             "belief_at_contact": r.belief.at_contact,
             "belief_final": r.belief.final,
             "belief_ece": r.belief.reliability.ece,
-            "belief_rescored_50": r.rescored[0],
-            "belief_rescored_final": r.rescored[1],
+            "belief_rescored_50": r.rescored[1],
+            "belief_rescored_final": r.rescored[3],
             "queries": {f"{q}/{v}": st.mean_cm for (q, v), st in r.queries.items()},
         }
     return out

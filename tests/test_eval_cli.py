@@ -86,8 +86,7 @@ def test_report_structure_and_finite_numbers(test_sets: Path, tmp_path: Path) ->
     assert rows[[r[0] for r in rows].index("dense-mixed-2x3")][6] == "3.8"  # paper column
     # belief table: accuracies in [0, 1]
     for r in _table_rows(md, "| set | model | at first contact"):
-        assert 0.0 <= float(r[5]) <= 1.0 and 0.0 <= float(r[7]) <= 1.0  # last frame, ECE
-        assert 0.0 <= float(r[6]) <= 1.0  # last frame, rescored
+        assert 0.0 <= float(r[4]) <= 1.0 and 0.0 <= float(r[5]) <= 1.0
     # every figure the report links exists, and they stay small
     for link in re.findall(r"\(figures/([^)]+)\)", md):
         assert (tmp_path / "figures" / link).is_file(), link
@@ -190,8 +189,10 @@ def test_regenerating_keeps_the_planner_block_and_reports_rescoring(
         assert md.startswith("# Evaluation results")
     assert "## Ablations: the effect of each later-work choice" in md
     assert "| BRDPN + rescoring |" in md and "**Not measured**" in md
-    rows = _table_rows(md, "| set | model | at first contact")
-    assert rows and all(0.0 <= float(r[6]) <= 1.0 for r in rows)  # last frame, rescored
+    rows = _table_rows(md, "| model | set | trajectories | first contact + 50")
+    last = [float(x) for x in rows[0][4].split(" -> ")]  # belief -> rescored, last frame
+    assert rows[0][:3] == ["untrained-fixed", "sparse-fixed-4", "2"]
+    assert all(0.0 <= x <= 1.0 for x in last)
     s = json.loads((tmp_path / "summary.json").read_text())["untrained-fixed/sparse-fixed-4"]
     assert 0.0 <= s["belief_rescored_final"] <= 1.0
     assert any(k.endswith("/brdpn_rs") for k in s["queries"])
