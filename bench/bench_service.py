@@ -62,6 +62,43 @@ def _timed(fn, n: int) -> list[float]:
     return out
 
 
+def _fast_vs_reference(fn, n: int) -> dict[str, dict[str, float]]:
+    """p50 wall and thread-CPU ms of ``fn`` with the inference rollout and the reference loop.
+
+    The two alternate call by call (after one warm-up each) so that both see the same load.
+    """
+    import brdpn.api as api
+    from brdpn.system import rollout_reference
+
+    fast = api.rollout
+    variants = {"fast": fast, "reference": lambda net, *a, **k: rollout_reference(net, *a)}
+    times: dict[str, list[tuple[float, float]]] = {v: [] for v in variants}
+    try:
+        for i in range(n + 1):
+            for name, impl in variants.items():
+                api.rollout = impl
+                w, c = time.perf_counter(), time.thread_time()
+                fn()
+                if i:
+                    times[name].append((time.perf_counter() - w, time.thread_time() - c))
+    finally:
+        api.rollout = fast
+    return {
+        name: {
+            "wall_p50_ms": round(1e3 * float(np.median([t[0] for t in ts])), 1),
+            "cpu_p50_ms": round(1e3 * float(np.median([t[1] for t in ts])), 1),
+            "n": len(ts),
+        }
+        for name, ts in times.items()
+    }
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used so far (all threads)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _rss_kib(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -151,8 +188,13 @@ def main() -> None:
                 ):
                     cands = _cands(k, f)
                     c.predict(sid, cands, H)  # warm-up
+                    cpu0 = _proc_cpu_s(proc.pid)
                     res[f"predict_{k}x{f}"] = _pct(
                         _timed(lambda cands=cands: c.predict(sid, cands, H), n)
+                    )
+                    # CPU the service process spent per call (all its threads)
+                    res[f"predict_{k}x{f}"]["service_cpu_ms_per_call"] = round(
+                        1e3 * (_proc_cpu_s(proc.pid) - cpu0) / n, 1
                     )
                 res["belief"] = _pct(_timed(lambda: c.belief(sid), 50))
                 # throughput: 8 clients, each its own Zenoh session and belief session
@@ -215,6 +257,12 @@ def main() -> None:
         res[f"model_only_predict_{k}x{f}"] = _pct(
             _timed(lambda paths=paths: be.predict(st, paths, H, 0, scene.positions), n)
         )
+        # the same call, fast and reference rollout interleaved, wall and thread-CPU time
+        # (CPU time is what contention from other processes inflates least)
+        for name, times in _fast_vs_reference(
+            lambda paths=paths: be.predict(st, paths, H, 0, scene.positions), n
+        ).items():
+            res[f"model_only_predict_{k}x{f}_{name}"] = times
     res["loadavg_end"] = os.getloadavg()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
