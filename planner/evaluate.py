@@ -148,10 +148,25 @@ class EvalConfig:
         return dict(self.models)[variant]
 
     def fingerprint(self) -> str:
-        """Short hash of this configuration and the planner's (episodes of another
-        configuration are not reused)."""
-        both = {"eval": asdict(self), "planner": asdict(DEFAULT_CONFIG)}
+        """Short hash of what an episode depends on: this configuration less what only
+        selects episodes (how many scenes, which planners and families), and the planner's
+        configuration. Episodes of another fingerprint are not reused; a run with more
+        scenes or planners reuses those it shares with a smaller one."""
+        own = asdict(self)
+        for name in _SELECTORS:
+            own.pop(name)
+        both = {"eval": own, "planner": asdict(DEFAULT_CONFIG)}
         return hashlib.sha1(json.dumps(both, sort_keys=True).encode()).hexdigest()[:10]
+
+    def selects(self, rec: dict) -> bool:
+        """Whether an episode record belongs to this configuration's suites."""
+        if rec["suite"] == "task":
+            return (rec["family"] in self.families and rec["variant"] in self.variants
+                    and rec["scene"] < self.scenes and rec["planner"] in self.planners)  # fmt: skip
+        return rec["family"] in self.explore_families and rec["scene"] < self.explore_scenes
+
+
+_SELECTORS = ("scenes", "families", "variants", "planners", "explore_scenes", "explore_families")
 
 
 # --------------------------------------------------------------------------- tasks
@@ -568,7 +583,8 @@ def git_commit() -> str:
 
 def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict], dict]:
     """Run (or resume) both suites; returns the records of this configuration and the run's
-    metadata. Episodes go to ``out_dir/episodes-<fingerprint>.jsonl`` as they end."""
+    metadata. Episodes go to ``out_dir/episodes-<fingerprint>.jsonl`` as they end (see
+    `EvalConfig.fingerprint`: a larger run reuses the episodes of a smaller one)."""
     t0 = time.perf_counter()
     path = out_dir / f"episodes-{cfg.fingerprint()}.jsonl"
     if fresh and path.exists():
@@ -601,19 +617,20 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
                 acc = [c["accuracy"] for c in rec["curve"]]
                 log.info("explore %s #%d %-8s accuracy %.2f -> %.2f (%.1f s)", family, k,
                          explorer, acc[0], acc[-1], rec["wall_s"])  # fmt: skip
-    for rec in elog.records:  # episodes written before records had it
+    records = [r for r in elog.records if cfg.selects(r)]
+    for rec in records:  # episodes written before records had it
         if rec["suite"] == "task" and "goal_group" not in rec:
             t = make_task(rec["family"], rec["variant"], rec["scene"], cfg)
             rec["goal_group"] = len(_connected(t.scene, t.index))
     meta = {
         "config": asdict(cfg), "fingerprint": cfg.fingerprint(), "episodes": str(path),
         "models": {v: m.version for v, m in models.items()}, "commit": commit,
-        "episode_commits": sorted({r.get("commit", "?") for r in elog.records}),
-        "episode_models": sorted({r["model"] for r in elog.records}),
+        "episode_commits": sorted({r.get("commit", "?") for r in records}),
+        "episode_models": sorted({r["model"] for r in records}),
         "wall_s_this_call": time.perf_counter() - t0,
-        "wall_s_episodes": float(sum(r["wall_s"] for r in elog.records)),
+        "wall_s_episodes": float(sum(r["wall_s"] for r in records)),
     }  # fmt: skip
-    return elog.records, meta
+    return records, meta
 
 
 def _tuple(s: str) -> tuple[str, ...]:

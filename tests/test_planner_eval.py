@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -181,3 +182,11 @@ def test_run_returns_this_configurations_records(tmp_path, fixed_model: BRDPN) -
     assert len(records) == 1 and records[0]["family"] == "dense" and records[0]["n_objects"] == 6
     assert meta["fingerprint"] == cfg.fingerprint() != EvalConfig().fingerprint()
     assert meta["models"]["fixed"] == fixed_model.version
+    # more scenes: the first episode is reused (not run again), the second one added
+    bigger, _ = run(replace(cfg, scenes=2), tmp_path)
+    same = json.dumps(records[0])  # (NaN != NaN: compare the JSON)
+    assert [r["scene"] for r in bigger] == [0, 1] and json.dumps(bigger[0]) == same
+    again, _ = run(cfg, tmp_path)
+    assert [json.dumps(r) for r in again] == [same]  # only this configuration's episodes
+    assert replace(cfg, scenes=5).fingerprint() == cfg.fingerprint()
+    assert replace(cfg, max_pushes=2).fingerprint() != cfg.fingerprint()
