@@ -412,11 +412,19 @@ def figures(summary: dict, records: list[dict], meta: dict, fig_dir: Path) -> di
             axes[0].plot(r["accuracy"], **kw)
             axes[1].plot(r["jointed_accuracy"], **kw)
             axes[2].plot(r["entropy"], **kw)
+        styles = iter(("--", ":", "-."))
+        for fam, rows in summary["explore"].items():  # each family, thin
+            if fam == ALL:
+                continue
+            ls = next(styles, "--")
+            for e, r in rows.items():
+                axes[0].plot(r["accuracy"], color=_COLORS.get(e), ls=ls, lw=0.8,
+                             label=f"{LABELS.get(e, e)}, {fam}")  # fmt: skip
         axes[0].axhline(ACCURACY_TARGET, color="0.5", ls=":", lw=1)
         axes[0].set(xlabel="pushes", ylabel="pair accuracy (all pairs)")
         axes[1].set(xlabel="pushes", ylabel="accuracy on jointed pairs", ylim=(0, 1))
         axes[2].set(xlabel="pushes", ylabel="summed pair entropy (nats)")
-        axes[0].legend(fontsize=7)
+        axes[0].legend(fontsize=6)
         fig.suptitle("Exploration, mixed joints: BRDPN belief vs true joints", fontsize=9)
         fig.tight_layout()
         out["explore"] = fig_dir / "planner-explore.png"
