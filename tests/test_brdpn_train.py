@@ -125,3 +125,38 @@ def test_checkpoint_refuses_missing_files_and_unknown_config_fields(tmp_path: Pa
     stem.with_suffix(".json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="bogus"):
         BRDPN.load(stem)
+
+
+def test_multi_step_loss_is_the_error_of_the_nets_own_rollout(toy: tuple) -> None:
+    """With noise-corrected targets, the R-step loss is the mean squared (standardised)
+    position error of the net's own R-step rollout; its first step is the 1-step loss."""
+    from dataclasses import replace
+
+    from brdpn.system import rollout
+    from brdpn.train import physics_loss
+
+    tr, _ = toy
+    net = BRDPN.untrained("fixed", seed=0).physics.train(False)
+    b = physics_batch(tr, np.random.default_rng(3), 6, 3, 2)
+    rng = np.random.default_rng(0)
+    tc = TrainConfig(net="physics", joints="fixed", rollout_steps=3, noise="none")
+    t = lambda x, dt=torch.float32: torch.tensor(x, dtype=dt)  # noqa: E731
+    with torch.no_grad():
+        pred = rollout(
+            net, t(b.pos0), t(b.disp0), t(b.hand), t(b.diameters), t(b.hand_diameter),
+            t(b.relations), t(b.counts, torch.long),
+        )  # fmt: skip
+    scale = net.config.scaler.velocity / net.target_norm.std.double().numpy()  # (2,)
+    valid = (np.arange(b.pos0.shape[1])[None] < b.counts[:, None])[:, None, :, None]
+    sq = ((pred.double().numpy() - b.target) * scale) ** 2 * valid  # (S, R, N, 2)
+    per_step = sq.sum((0, 2, 3)) / (valid.sum() * 2)  # (R,)
+    loss3 = physics_loss(net, b, tc, rng, (1.0, 1.0))
+    assert float(loss3) == pytest.approx(per_step.mean(), rel=1e-4)
+    b1 = replace(b, hand=b.hand[:, :2], target=b.target[:, :1])
+    loss1 = physics_loss(net, b1, replace(tc, rollout_steps=1), rng, (1.0, 1.0))
+    assert float(loss1) == pytest.approx(per_step[0], rel=1e-4)
+    # the gradient flows back through the rollout: later steps change it
+    g3 = torch.autograd.grad(loss3, list(net.parameters()), allow_unused=True)
+    g1 = torch.autograd.grad(loss1, list(net.parameters()), allow_unused=True)
+    diff = sum(float((a - c).abs().sum()) for a, c in zip(g3, g1, strict=True) if a is not None)
+    assert diff > 0
