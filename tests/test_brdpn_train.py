@@ -151,10 +151,10 @@ def test_multi_step_loss_is_the_error_of_the_nets_own_rollout(toy: tuple) -> Non
     sq = ((pred.double().numpy() - b.target) * scale) ** 2 * valid  # (S, R, N, 2)
     per_step = sq.sum((0, 2, 3)) / (valid.sum() * 2)  # (R,)
     loss3 = physics_loss(net, b, tc, rng, (1.0, 1.0))
-    assert float(loss3) == pytest.approx(per_step.mean(), rel=1e-4)
+    assert float(loss3.detach()) == pytest.approx(per_step.mean(), rel=1e-4)
     b1 = replace(b, hand=b.hand[:, :2], target=b.target[:, :1])
     loss1 = physics_loss(net, b1, replace(tc, rollout_steps=1), rng, (1.0, 1.0))
-    assert float(loss1) == pytest.approx(per_step[0], rel=1e-4)
+    assert float(loss1.detach()) == pytest.approx(per_step[0], rel=1e-4)
     # the gradient flows back through the rollout: later steps change it
     g3 = torch.autograd.grad(loss3, list(net.parameters()), allow_unused=True)
     g1 = torch.autograd.grad(loss1, list(net.parameters()), allow_unused=True)
