@@ -22,6 +22,7 @@ import logging
 import math
 import multiprocessing as mp
 import re
+import shlex
 import subprocess
 import sys
 import time
@@ -662,15 +663,16 @@ def _ablations(run: Run) -> list[str]:
             "each row is a training checkpoint given by `--physics-ablation LABEL=STEM`, "
             "see docs/MODEL.md for how each was trained). Mean Euclidean error in cm.\n"
         )
-        names = sorted(
-            {n for _, n in run.ablation}, key=lambda n: [s.name for s in run.sets].index(n)
-        )
-        add("| physics net | " + " | ".join(names) + " |")
-        add("|---|" + "---|" * len(names))
-        for label in dict.fromkeys(k for k, _ in run.ablation):
-            cells = [_f(run.ablation[(label, n)].mean_cm) if (label, n) in run.ablation else "-"
-                     for n in names]  # fmt: skip
-            add(f"| {label} | " + " | ".join(cells) + " |")
+        sets = {s.name: s for s in run.sets}
+        cols = list(dict.fromkeys((sets[n].family, sets[n].size) for _, n in run.ablation))
+        add("| physics net | joints | " + " | ".join(f"{f} {z}" for f, z in cols) + " |")
+        add("|---|---|" + "---|" * len(cols))
+        for label, j in run.ablation_joints.items():
+            cells = []
+            for f, z in cols:
+                st = run.ablation.get((label, f"{f}-{j}-{z}"))
+                cells.append(_f(st.mean_cm) if st else "-")
+            add(f"| {label} | {j} | " + " | ".join(cells) + " |")
         add("")
     rows = []
     for m in run.joints:
@@ -897,6 +899,9 @@ def run_eval(config: EvalConfig) -> Run:
     if not sets:
         raise ValueError(f"data: no test sets (named like sparse-fixed-9) under {config.data}")
     models = {spec: load_model(spec, config.release_dir, config.seed) for spec in config.models}
+    ablation_models = {  # loaded first: a bad stem fails before the long evaluation
+        label: _ablation_model(stem, label) for label, stem in config.physics_ablation
+    }
     for spec, m in models.items():
         _CACHE[("model", spec)] = m
     jobs = [(spec, s) for s in sets for spec in models_for_set(s, models)]
@@ -934,10 +939,9 @@ def run_eval(config: EvalConfig) -> Run:
         seconds=0.0,
         figures=[],
     )
-    for label, stem in config.physics_ablation:
-        net_model = _ablation_model(stem, label)
+    for label, net_model in ablation_models.items():
         run.ablation_joints[label] = net_model.joints
-        for s in sets:
+        for s in run.sets:
             if s.family == "shifted" or s.variant != net_model.joints:
                 continue
             if ("data", s.name) not in _CACHE:
@@ -1075,7 +1079,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for x in a.physics_ablation.split(",")
                 if x
             ),
-            command="brdpn-eval " + " ".join(args),
+            command="brdpn-eval " + shlex.join(args),
         )
         run = run_eval(config)
     except (ValueError, FileNotFoundError) as e:

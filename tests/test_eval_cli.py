@@ -179,16 +179,52 @@ PLANNER_BLOCK = (
 def test_regenerating_keeps_the_planner_block_and_reports_rescoring(
     test_sets: Path, tmp_path: Path
 ) -> None:
+    from brdpn.data import TrajectorySet
+    from brdpn.toy import toy_set
+    from brdpn.train import TrainConfig, train
+
+    toy = TrajectorySet.from_trajectories(toy_set(4, T=30, seed=0))
+    tc = TrainConfig(net="physics", joints="fixed", max_steps=2, eval_every=2, batch_size=4,
+                     val_horizon=10, val_max_traj=2)  # fmt: skip
+    train(tc, toy, toy, tmp_path / "tiny", progress=False)
     out = tmp_path / "RESULTS.md"
     out.write_text("# old report\n\nstale numbers\n\n" + PLANNER_BLOCK + "\n\ntrailing junk\n")
     for _ in range(2):  # twice: the block is kept once, verbatim, at the end
-        assert _run(test_sets, tmp_path, "--sets", "sparse-fixed-4", "--gifs", "0") == 0
+        assert (
+            _run(
+                test_sets,
+                tmp_path,
+                "--sets",
+                "sparse-fixed-4",
+                "--gifs",
+                "0",
+                "--physics-ablation",
+                f"tiny=runs {tmp_path / 'tiny' / 'best'}",
+            )
+            == 2
+        )
+        assert (
+            _run(
+                test_sets,
+                tmp_path,
+                "--sets",
+                "sparse-fixed-4",
+                "--gifs",
+                "0",
+                "--physics-ablation",
+                f"tiny net={tmp_path / 'tiny' / 'best'}",
+            )
+            == 0
+        )
         md = out.read_text()
         assert md.count(PLANNER_BLOCK) == 1 and md.rstrip().endswith(PLANNER_BLOCK)
         assert "stale numbers" not in md and "trailing junk" not in md
         assert md.startswith("# Evaluation results")
     assert "## Ablations: the effect of each later-work choice" in md
     assert "| BRDPN + rescoring |" in md and "**Not measured**" in md
+    tiny = _table_rows(md, "| physics net | joints |")
+    assert len(tiny) == 1 and tiny[0][:2] == ["tiny net", "fixed"] and float(tiny[0][2]) > 0
+    assert "'tiny net=" in md  # the recorded command quotes the label with its space
     rows = _table_rows(md, "| model | set | trajectories | first contact + 50")
     last = [float(x) for x in rows[0][4].split(" -> ")]  # belief -> rescored, last frame
     assert rows[0][:3] == ["untrained-fixed", "sparse-fixed-4", "2"]
