@@ -204,6 +204,12 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         "the kinematic pusher (`World(arm=False)`: fallback, not the arm)")  # fmt: skip
     models = ", ".join(f"{v}: `{name}`" for v, name in sorted(meta["models"].items()))
     ep_models = ", ".join(f"`{m}`" for m in meta.get("episode_models", []))
+    dirty = ""
+    if meta.get("dirty"):
+        names = ", ".join(f"`{d}`" for d in meta["dirty"])
+        dirty = f' ("+dirty": uncommitted changes in {names} when the report was written)'
+    n_ep = max((s["episodes"] for s in task.get(ALL, {}).values()), default=0)
+    se = 100 * np.sqrt(0.9 * 0.1 / n_ep) if n_ep else float("nan")
     L = [
         "## Push planner: closed-loop evaluation (issue 5)",
         "",
@@ -217,7 +223,7 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         f"{', '.join(f'`{c}`' for c in meta.get('episode_commits', [meta['commit']]))}); wall time "
         f"{meta['wall_s_episodes'] / 60:.1f} min summed over episodes "
         f"({meta['wall_s_this_call'] / 60:.1f} min in the last call, which resumes from "
-        f"`{meta['episodes']}`); torch 1 thread, one process on the shared 2-core machine. "
+        f"`{meta['episodes']}`){dirty}; torch 1 thread, one process on the shared 2-core machine. "
         f"Models (`BRDPN.version`): {models} (episodes: {ep_models}). "
         f"Raw per-episode results: `{meta['results_json']}` "
         "(git-ignored).",
@@ -228,8 +234,9 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         f"{cfg['target_distance'] * 100:.0f} cm away (tolerance {cfg['tolerance'] * 100:.0f} "
         f"cm), at most {cfg['max_pushes']} pushes, executed closed loop with {arm}; each "
         f"plan scores {cfg['sample_budget']} candidates (a sample budget, not a time budget, "
-        "so every plan is reproducible and every predictor gets the same search). With a "
-        "few dozen episodes per planner a difference of 10-15 points is within the noise. "
+        "so every plan is reproducible and every predictor gets the same search). With "
+        f"{n_ep} task episodes per planner, one standard error of a success rate near 90 % "
+        f"is {_fmt(se, '.1f')} points: read differences of a few points as noise. "
         "Scale it up with `--scenes`, `--pushes`, `--explore-scenes`, `--sample-budget`.",
         "",
         "Every model planner is `planner.shell.plan_scene` in task mode with the same request; "
@@ -313,6 +320,19 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
             f"most half the pushes random pushes need: explorer {ketxt}, random {rtxt}: "
             f"{verdict}."
         )
+        for fam, rows in explore.items():
+            if fam == ALL or not {"explore", "random"} <= set(rows):
+                continue
+            parts = []
+            for name in ("explore", "random"):
+                r = rows[name]
+                m = r["median_first_at_target"]
+                med = f"{m:.1f}" if np.isfinite(m) else f"> {e['budget']}"
+                k = r["pushes_to_target"]
+                parts.append(f"{LABELS.get(name, name)}: mean curve at {ACCURACY_TARGET:.0%} "
+                             f"{'after ' + str(k) if k is not None else 'never'}, per-scene "
+                             f"median {med}, final {r['accuracy'][-1]:.2f}")  # fmt: skip
+            L.append(f"  - {fam}: " + "; ".join(parts) + ".")
     if oracle_all is not None and oracle_all < 0.5:
         L.append(
             "- The oracle itself succeeds in under half of the tasks: the push budget, the "

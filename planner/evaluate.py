@@ -567,6 +567,16 @@ class EpisodeLog:
             f.write(json.dumps(rec) + "\n")
 
 
+def dirty_paths() -> list[str]:
+    """Which of planner/, brdpn/, sim/ have uncommitted changes (empty outside git)."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "planner", "brdpn", "sim"],
+                             capture_output=True, text=True, check=True).stdout  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return []
+    return sorted({line[3:].split("/")[0] + "/" for line in out.splitlines() if line.strip()})
+
+
 def git_commit() -> str:
     """HEAD's short hash, "+dirty" when the files the results depend on (planner/, brdpn/,
     sim/) differ from it ("unknown" outside a git checkout)."""
@@ -625,6 +635,7 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
     meta = {
         "config": asdict(cfg), "fingerprint": cfg.fingerprint(), "episodes": str(path),
         "models": {v: m.version for v, m in models.items()}, "commit": commit,
+        "dirty": dirty_paths(),
         "episode_commits": sorted({r.get("commit", "?") for r in records}),
         "episode_models": sorted({r["model"] for r in records}),
         "wall_s_this_call": time.perf_counter() - t0,
