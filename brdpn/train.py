@@ -496,6 +496,40 @@ def load_trained_net(stem: str | os.PathLike) -> tuple[PhysicsNet | BeliefNet, d
     return net, meta
 
 
+def average_checkpoints(
+    stems: list[str | os.PathLike], out: str | os.PathLike
+) -> tuple[PhysicsNet | BeliefNet, dict[str, Any]]:
+    """Write the parameter average of training checkpoints of one net (Polyak / SWA-style
+    averaging of checkpoints from one training trajectory) as a checkpoint ``out``.
+
+    The checkpoints must be of the same kind and net configuration; buffers (input
+    standardisation) must agree. The metadata of the first is kept, with
+    ``averaged_from`` listing the stems.
+
+    Raises:
+        ValueError: if ``stems`` is empty or the checkpoints do not match.
+    """
+    if not stems:
+        raise ValueError("stems: give at least one checkpoint to average")
+    loaded = [load_trained_net(s) for s in stems]
+    net, meta = loaded[0]
+    for (other, m), stem in zip(loaded[1:], stems[1:], strict=True):
+        if m["kind"] != meta["kind"] or m["net_config"] != meta["net_config"]:
+            raise ValueError(f"stems: {stem} is not the same net as {stems[0]}")
+        for (name, a), b in zip(net.named_buffers(), other.buffers(), strict=True):
+            if not torch.equal(a, b):
+                raise ValueError(f"stems: {stem} has a different buffer {name!r}")
+    with torch.no_grad():
+        params = [dict(n.named_parameters()) for n, _ in loaded]
+        for name, p in net.named_parameters():
+            p.copy_(sum(d[name].double() for d in params).div(len(params)).to(p.dtype))
+    tc = TrainConfig.from_dict(meta["train_config"])
+    extra = {k: meta[k] for k in ("recipe", "metrics", "step") if k in meta}
+    extra["averaged_from"] = [str(s) for s in stems]
+    _save_run(Path(out), net, tc, extra)
+    return net, {"kind": meta["kind"], **extra}
+
+
 def initial_net(tc: TrainConfig) -> PhysicsNet | BeliefNet:
     """The net a run with ``tc.init`` starts from (see ``TrainConfig.init``)."""
     if tc.init.startswith("release:"):

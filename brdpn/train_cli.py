@@ -232,6 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-traj", type=int, default=10_000)
     s.add_argument("--allow-partial", action="store_true")
     s.add_argument("--threads", type=int, default=1)
+    s = sub.add_parser("average", help="average the parameters of checkpoints of one net")
+    s.add_argument("checkpoint", nargs="+", help="training checkpoint stems")
+    s.add_argument("--out", required=True, help="checkpoint stem to write")
     s = sub.add_parser("package", help="combine a physics and a belief checkpoint into a model")
     s.add_argument("--physics", required=True)
     s.add_argument("--belief", required=True)
@@ -251,6 +254,16 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.command == "package":
         return _package(args)
+    if args.command == "average":
+        from brdpn.train import average_checkpoints
+
+        try:
+            average_checkpoints(args.checkpoint, args.out)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"brdpn-train average: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.out}.safetensors and {args.out}.json")
+        return 0
     torch.set_num_threads(args.threads)
     if args.command == "evaluate":
         return _evaluate(args)

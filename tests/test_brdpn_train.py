@@ -160,3 +160,34 @@ def test_multi_step_loss_is_the_error_of_the_nets_own_rollout(toy: tuple) -> Non
     g1 = torch.autograd.grad(loss1, list(net.parameters()), allow_unused=True)
     diff = sum(float((a - c).abs().sum()) for a, c in zip(g3, g1, strict=True) if a is not None)
     assert diff > 0
+
+
+def test_average_checkpoints_is_the_parameter_mean(toy: tuple, tmp_path: Path) -> None:
+    from brdpn.train import average_checkpoints
+
+    tr, va = toy
+    tc = TrainConfig(net="physics", joints="fixed", max_steps=6, eval_every=3, batch_size=4,
+                     val_horizon=10, val_max_traj=2, lr=0.01)  # fmt: skip
+    train(tc, tr, va, tmp_path / "a", progress=False)
+    train(TrainConfig(**{**tc.to_dict(), "lr": 0.001}), tr, va, tmp_path / "b", progress=False)
+    train(TrainConfig(**{**tc.to_dict(), "seed": 1}), tr, va, tmp_path / "c", progress=False)
+    stems = [tmp_path / "a" / "last", tmp_path / "b" / "last"]
+    a, b = (load_trained_net(s)[0] for s in stems)
+    avg, meta = average_checkpoints(stems, tmp_path / "avg")
+    assert meta["kind"] == "physics" and isinstance(avg, type(a))
+    back, back_meta = load_trained_net(tmp_path / "avg")
+    assert back_meta["averaged_from"] == [str(s) for s in stems]
+    pa, pb, pm = (dict(n.named_parameters()) for n in (a, b, back))
+    assert any(not torch.equal(pa[k], pb[k]) for k in pa)  # two different nets
+    for k in pm:
+        torch.testing.assert_close(pm[k], (pa[k] + pb[k]) / 2)
+    btc = TrainConfig(net="belief", joints="fixed", max_steps=1, eval_every=1, batch_size=2,
+                      window=8, loss_from=2, val_max_traj=2)  # fmt: skip
+    train(btc, tr, va, tmp_path / "bel", progress=False)
+    with pytest.raises(ValueError, match="not the same net"):
+        average_checkpoints([stems[0], tmp_path / "bel" / "last"], tmp_path / "bad")
+    with pytest.raises(ValueError, match="different buffer"):  # norms fitted on other samples
+        average_checkpoints([stems[0], tmp_path / "c" / "last"], tmp_path / "bad")
+    with pytest.raises(ValueError, match="at least one"):
+        average_checkpoints([], tmp_path / "bad")
+    assert not (tmp_path / "bad.json").exists()
