@@ -224,7 +224,7 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         f"{meta['wall_s_episodes'] / 60:.1f} min summed over episodes "
         f"({meta['wall_s_this_call'] / 60:.1f} min in the last call, which resumes from "
         f"`{meta['episodes']}`){dirty}; torch 1 thread, one process on the shared 2-core machine. "
-        f"Models (`BRDPN.version`): {models} (episodes: {ep_models}). "
+        f"Models (`BRDPN.version`) of the episodes: {ep_models} (loaded as {models}). "
         f"Raw per-episode results: `{meta['results_json']}` "
         "(git-ignored).",
         "",

@@ -557,9 +557,6 @@ class EpisodeLog:
     def key(rec: dict) -> tuple:
         return rec["suite"], rec["family"], rec["variant"], rec["scene"], rec["planner"]
 
-    def done(self) -> set[tuple]:
-        return {self.key(r) for r in self.records}
-
     def add(self, rec: dict) -> None:
         self.records.append(rec)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -594,16 +591,24 @@ def git_commit() -> str:
 def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict], dict]:
     """Run (or resume) both suites; returns the records of this configuration and the run's
     metadata. Episodes go to ``out_dir/episodes-<fingerprint>.jsonl`` as they end (see
-    `EvalConfig.fingerprint`: a larger run reuses the episodes of a smaller one)."""
+    `EvalConfig.fingerprint`: a larger run reuses the episodes of a smaller one). Only
+    episodes of the models loaded now count: when a default model is replaced, the episodes
+    it plays a part in run again (the old ones stay in the file)."""
     t0 = time.perf_counter()
     path = out_dir / f"episodes-{cfg.fingerprint()}.jsonl"
     if fresh and path.exists():
         path.unlink()
-    elog = EpisodeLog(path)
-    done = elog.done()
-    if done:
-        log.info("resuming: %d episodes already in %s", len(done), path)
     models = {v: BRDPN.load(cfg.model_name(v)) for v in sorted({*cfg.variants, "mixed"})}
+    versions = {v: m.version for v, m in models.items()}
+
+    def current(rec: dict) -> bool:
+        variant = rec["variant"] if rec["suite"] == "task" else "mixed"
+        return rec["model"] == versions.get(variant)
+
+    elog = EpisodeLog(path)
+    done = {elog.key(r) for r in elog.records if current(r)}
+    if done:
+        log.info("resuming: %d episodes of models %s already in %s", len(done), versions, path)
     commit = git_commit()
     for task in tasks(cfg):
         model = models[task.variant]
@@ -627,7 +632,7 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
                 acc = [c["accuracy"] for c in rec["curve"]]
                 log.info("explore %s #%d %-8s accuracy %.2f -> %.2f (%.1f s)", family, k,
                          explorer, acc[0], acc[-1], rec["wall_s"])  # fmt: skip
-    records = [r for r in elog.records if cfg.selects(r)]
+    records = [r for r in elog.records if cfg.selects(r) and current(r)]
     for rec in records:  # episodes written before records had it
         if rec["suite"] == "task" and "goal_group" not in rec:
             t = make_task(rec["family"], rec["variant"], rec["scene"], cfg)

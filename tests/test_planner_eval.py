@@ -190,3 +190,21 @@ def test_run_returns_this_configurations_records(tmp_path, fixed_model: BRDPN) -
     assert [json.dumps(r) for r in again] == [same]  # only this configuration's episodes
     assert replace(cfg, scenes=5).fingerprint() == cfg.fingerprint()
     assert replace(cfg, max_pushes=2).fingerprint() != cfg.fingerprint()
+
+
+def test_a_replaced_model_runs_its_episodes_again(tmp_path) -> None:
+    stem = tmp_path / "model"
+    BRDPN.untrained("fixed", seed=0).save(stem)
+    cfg = EvalConfig(
+        scenes=1, families=("sparse",), variants=("fixed",), n_objects=3, max_pushes=1,
+        sample_budget=4, n_hypotheses=1, planners=("propnet_n",), explore_scenes=0,
+        models=(("fixed", str(stem)), ("mixed", "default-mixed")),
+    )  # fmt: skip
+    first, _ = run(cfg, tmp_path / "out")
+    assert [r["model"] for r in first] == ["untrained-fixed-seed0"]
+    BRDPN.untrained("fixed", seed=1).save(stem)  # the same name, another model
+    second, meta = run(cfg, tmp_path / "out")
+    assert [r["model"] for r in second] == ["untrained-fixed-seed1"]
+    assert meta["episode_models"] == ["untrained-fixed-seed1"]
+    lines = next((tmp_path / "out").glob("episodes-*.jsonl")).read_text().splitlines()
+    assert len(lines) == 2  # the old episode is kept in the file, not reported
