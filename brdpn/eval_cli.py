@@ -97,6 +97,8 @@ class EvalConfig:
         physics_ablation: (label, training-checkpoint stem) pairs of extra physics nets
             measured with true joints only on the sparse and dense sets of their joint
             variant (the ablation section); empty: none.
+        ablation_sets: name prefixes of the sets the ablation checkpoints are measured on
+            (e.g. ("sparse-fixed-9", "dense")); empty: every sparse and dense set.
         command: the command line recorded in the report.
     """
 
@@ -119,6 +121,7 @@ class EvalConfig:
     belief_stride: int = 1
     rescore: RescoreConfig = field(default_factory=RescoreConfig)
     physics_ablation: tuple[tuple[str, str], ...] = ()
+    ablation_sets: tuple[str, ...] = ()
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -659,9 +662,10 @@ def _ablations(run: Run) -> list[str]:
     trained = [m for m in run.joints if not m.startswith(("untrained-", "release-"))]
     if run.ablation:
         add(
-            "**Multi-step training** (physics net with true joints, same protocol as above; "
-            "each row is a training checkpoint given by `--physics-ablation LABEL=STEM`, "
-            "see docs/MODEL.md for how each was trained). Mean Euclidean error in cm.\n"
+            "**Multi-step training and checkpoint averaging** (physics net with true joints, "
+            "same protocol and trajectories as above; each row is a "
+            "training checkpoint given by `--physics-ablation LABEL=STEM`, see docs/MODEL.md "
+            "for how each was trained). Mean Euclidean error in cm.\n"
         )
         sets = {s.name: s for s in run.sets}
         cols = list(dict.fromkeys((sets[n].family, sets[n].size) for _, n in run.ablation))
@@ -868,6 +872,30 @@ def variants_for(spec: str) -> tuple[str, ...]:
     return ev.VARIANTS
 
 
+def ablation_set(s: TestSet, joints: str, prefixes: Sequence[str] = ()) -> bool:
+    """Whether a physics ablation checkpoint is measured on set ``s``: sparse and dense sets
+    of its joint variant whose name starts with one of ``prefixes`` (empty: all)."""
+    if s.variant != joints or s.family == "shifted":
+        return False
+    return not prefixes or any(s.name.startswith(p) for p in prefixes)
+
+
+def _run_ablation_job(
+    config: EvalConfig, label: str, stem: str, s: TestSet
+) -> tuple[str, str, ev.ErrorStats]:
+    """PropNet_gt of one physics ablation checkpoint on one set (here or in a worker)."""
+    if ("ablation", stem) not in _CACHE:
+        _CACHE[("ablation", stem)] = _ablation_model(stem, label)
+    if ("data", s.name) not in _CACHE:
+        _CACHE[("data", s.name)] = load_set(s, config.allow_partial)
+    data = _CACHE[("data", s.name)]
+    idx = subsample(len(data), config.limit(s.family), config.seed, s.name)
+    st = ev.physics_true_joints(
+        _CACHE[("ablation", stem)], data, protocol_for(s, config.quick), idx
+    )
+    return label, s.name, st
+
+
 def _init_worker(threads: int, level: int) -> None:
     torch.set_num_threads(threads)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s[%(process)d] %(message)s")
@@ -909,9 +937,18 @@ def run_eval(config: EvalConfig) -> Run:
     if skipped:
         log.info("skipping %s: no model of their joint variant", skipped)
     jobs.sort(key=lambda j: -_job_cost(*j))
+    ab_jobs = [
+        (label, stem, s)
+        for label, stem in config.physics_ablation
+        for s in sets
+        if ablation_set(s, ablation_models[label].joints, config.ablation_sets)
+        and models_for_set(s, models)
+    ]
     done: list[tuple[str, str, int, ev.SetResult]] = []
-    if config.workers <= 1 or len(jobs) <= 1:
+    ab_done: list[tuple[str, str, ev.ErrorStats]] = []
+    if config.workers <= 1 or len(jobs) + len(ab_jobs) <= 1:
         done = [_run_job(config, spec, s) for spec, s in jobs]
+        ab_done = [_run_ablation_job(config, *j) for j in ab_jobs]
     else:
         ctx = mp.get_context("spawn")
         level = logging.getLogger().getEffectiveLevel()
@@ -920,7 +957,9 @@ def run_eval(config: EvalConfig) -> Run:
             initargs=(config.threads, level),
         ) as pool:  # fmt: skip
             futures = [pool.submit(_run_job, config, spec, s) for spec, s in jobs]
+            ab_futures = [pool.submit(_run_ablation_job, config, *j) for j in ab_jobs]
             done = [f.result() for f in futures]
+            ab_done = [f.result() for f in ab_futures]
     sizes = {name: n for _, name, n, _ in done}
     results = {(spec, name): r for spec, name, _, r in done}
     order = {s.name: k for k, s in enumerate(sets)}
@@ -939,17 +978,8 @@ def run_eval(config: EvalConfig) -> Run:
         seconds=0.0,
         figures=[],
     )
-    for label, net_model in ablation_models.items():
-        run.ablation_joints[label] = net_model.joints
-        for s in run.sets:
-            if s.family == "shifted" or s.variant != net_model.joints:
-                continue
-            if ("data", s.name) not in _CACHE:
-                _CACHE[("data", s.name)] = load_set(s, config.allow_partial)
-            data = _CACHE[("data", s.name)]
-            idx = subsample(len(data), config.limit(s.family), config.seed, s.name)
-            proto = protocol_for(s, config.quick)
-            run.ablation[(label, s.name)] = ev.physics_true_joints(net_model, data, proto, idx)
+    run.ablation_joints = {label: m.joints for label, m in ablation_models.items()}
+    run.ablation = {(label, name): st for label, name, st in ab_done}
     run.figures = make_figures(run)
     run.seconds = time.time() - t_start
     config.out.parent.mkdir(parents=True, exist_ok=True)
@@ -1045,6 +1075,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--physics-ablation", default="",
                     help="comma-separated LABEL=STEM physics training checkpoints measured "
                     "with true joints for the ablation section")  # fmt: skip
+    ap.add_argument("--ablation-sets", default="",
+                    help="comma-separated set-name prefixes for --physics-ablation "
+                    "(default: every sparse and dense set)")  # fmt: skip
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(
@@ -1079,6 +1112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for x in a.physics_ablation.split(",")
                 if x
             ),
+            ablation_sets=tuple(x for x in a.ablation_sets.split(",") if x),
             command="brdpn-eval " + shlex.join(args),
         )
         run = run_eval(config)
