@@ -305,7 +305,7 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         verdict = "**met**" if t["met"] else "**not met**"
         L.append(
             f"- Success at least {ORACLE_SHARE_TARGET:.0%} of the PyBullet oracle's: BRDPN "
-            f"{t['brdpn']:.0%} vs oracle {t['oracle']:.0%} = {_fmt(t['share'], '.0%')} of it: "
+            f"{t['brdpn']:.1%} vs oracle {t['oracle']:.1%} = {_fmt(t['share'], '.1%')} of it: "
             f"{verdict}."
         )
     e = targets.get("explore")
