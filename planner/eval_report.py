@@ -66,7 +66,9 @@ def _task_stats(recs: list[dict]) -> dict[str, float]:
 def task_summary(records: list[dict]) -> dict[str, dict[str, dict[str, float]]]:
     """{cell or "all": {planner: stats}} over the task episodes (cells in run order)."""
     task = [r for r in records if r["suite"] == "task"]
-    cells = list(dict.fromkeys(_cell(r) for r in task))
+    order = {f"{f}-{v}": k for k, (f, v) in enumerate(
+        (f, v) for f in ("sparse", "dense", "shifted") for v in ("fixed", "mixed"))}  # fmt: skip
+    cells = sorted(dict.fromkeys(_cell(r) for r in task), key=lambda c: order.get(c, 99))
     planners = list(dict.fromkeys(r["planner"] for r in task))
     out: dict[str, dict[str, dict[str, float]]] = {}
     for cell in [*cells, ALL]:
