@@ -564,6 +564,17 @@ class EpisodeLog:
             f.write(json.dumps(rec) + "\n")
 
 
+def weights_hash(model: BRDPN) -> str:
+    """Short hash of a model's weights (a model re-shipped under the same version string
+    gets another hash)."""
+    h = hashlib.sha1()
+    for net in (model.physics, model.belief_net):
+        for name, t in sorted(net.state_dict().items()):
+            h.update(name.encode())
+            h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:10]
+
+
 def dirty_paths() -> list[str]:
     """Which of planner/, brdpn/, sim/ have uncommitted changes (empty outside git)."""
     try:
@@ -600,10 +611,11 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
         path.unlink()
     models = {v: BRDPN.load(cfg.model_name(v)) for v in sorted({*cfg.variants, "mixed"})}
     versions = {v: m.version for v, m in models.items()}
+    hashes = {v: weights_hash(m) for v, m in models.items()}
 
     def current(rec: dict) -> bool:
         variant = rec["variant"] if rec["suite"] == "task" else "mixed"
-        return rec["model"] == versions.get(variant)
+        return rec["model"] == versions.get(variant) and rec.get("model_hash") == hashes[variant]
 
     elog = EpisodeLog(path)
     done = {elog.key(r) for r in elog.records if current(r)}
@@ -617,7 +629,7 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
             if key in done:
                 continue
             rec = task_episode(task, planner, model, cfg)
-            elog.add({**rec, "commit": commit})
+            elog.add({**rec, "commit": commit, "model_hash": hashes[task.variant]})
             log.info("task %s-%s #%d %-10s success %s in %d pushes, %.3f m (%.1f s)",
                      task.family, task.variant, task.number, planner, rec["success"],
                      rec["pushes"], rec["final_m"], rec["wall_s"])  # fmt: skip
@@ -628,7 +640,7 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
                 if ("explore", family, "mixed", k, explorer) in done:
                     continue
                 rec = explore_episode(scene, seed, explorer, models["mixed"], cfg, family, k)
-                elog.add({**rec, "commit": commit})
+                elog.add({**rec, "commit": commit, "model_hash": hashes["mixed"]})
                 acc = [c["accuracy"] for c in rec["curve"]]
                 log.info("explore %s #%d %-8s accuracy %.2f -> %.2f (%.1f s)", family, k,
                          explorer, acc[0], acc[-1], rec["wall_s"])  # fmt: skip
@@ -639,7 +651,7 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
             rec["goal_group"] = len(_connected(t.scene, t.index))
     meta = {
         "config": asdict(cfg), "fingerprint": cfg.fingerprint(), "episodes": str(path),
-        "models": {v: m.version for v, m in models.items()}, "commit": commit,
+        "models": versions, "model_hashes": hashes, "commit": commit,
         "dirty": dirty_paths(),
         "episode_commits": sorted({r.get("commit", "?") for r in records}),
         "episode_models": sorted({r["model"] for r in records}),

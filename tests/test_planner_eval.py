@@ -202,9 +202,13 @@ def test_a_replaced_model_runs_its_episodes_again(tmp_path) -> None:
     )  # fmt: skip
     first, _ = run(cfg, tmp_path / "out")
     assert [r["model"] for r in first] == ["untrained-fixed-seed0"]
-    BRDPN.untrained("fixed", seed=1).save(stem)  # the same name, another model
+    other = BRDPN.untrained("fixed", seed=1)  # the same name and version, other weights
+    other.meta["version"] = "untrained-fixed-seed0"
+    other.save(stem)
     second, meta = run(cfg, tmp_path / "out")
-    assert [r["model"] for r in second] == ["untrained-fixed-seed1"]
-    assert meta["episode_models"] == ["untrained-fixed-seed1"]
+    assert [r["model"] for r in second] == ["untrained-fixed-seed0"]
+    assert second[0]["model_hash"] == meta["model_hashes"]["fixed"] != first[0]["model_hash"]
     lines = next((tmp_path / "out").glob("episodes-*.jsonl")).read_text().splitlines()
     assert len(lines) == 2  # the old episode is kept in the file, not reported
+    third, _ = run(cfg, tmp_path / "out")
+    assert json.dumps(third) == json.dumps(second)  # nothing new to run
