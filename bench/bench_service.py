@@ -140,6 +140,9 @@ def main() -> None:
     ap.add_argument(
         "--compile-model", action="store_true", help="pass --compile-model to the service"
     )
+    ap.add_argument(
+        "--service-threads", type=int, default=None, help="pass --torch-threads N to the service"
+    )
     ap.add_argument("--out", default="bench/out/bench_service.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -151,10 +154,13 @@ def main() -> None:
         "loadavg_start": os.getloadavg(),
         "hypotheses": H,
         "compile_model": args.compile_model,
+        "service_threads": args.service_threads,
     }
     with tempfile.TemporaryDirectory() as state:
         port = free_port()
         extra = ["--compile-model"] if args.compile_model else []
+        if args.service_threads is not None:
+            extra += ["--torch-threads", str(args.service_threads)]
         proc = spawn_service(
             Path(state), port, model=args.model, extra=extra, log_path=Path(state) / "service.log"
         )
