@@ -7,8 +7,10 @@ batches, soft relations, scenes without edges, and chunking; and check that grad
 training-mode dropout still take the reference path.
 
 "Equal to float32 rounding" is checked two ways: a few frames agree to 1e-6 m, and over a
-long contact-rich rollout (where a 1e-7 m change of the start grows to a millimetre) the
-fast path is no further from the same loop run in float64 than the float32 reference is.
+long contact-rich rollout (where a 1e-7 m change of the start grows to millimetres) the
+fast path is no further from the same loop run in float64 than float32 rounding takes the
+reference: the envelope of the float32 reference itself and of the reference started from
+positions moved by at most 1e-7 m (a few float32 ulps).
 """
 
 from __future__ import annotations
@@ -81,6 +83,24 @@ def _as_float64(net: PhysicsNet, sc: dict[str, torch.Tensor]) -> torch.Tensor:
         return rollout_reference(net64, **{k: v.double() for k, v in sc.items()}).float()
 
 
+def _rounding_envelope(
+    net: PhysicsNet, sc: dict[str, torch.Tensor], exact: torch.Tensor, n: int = 4, **kw
+) -> float:
+    """Largest distance from ``exact`` of float32 reference rollouts whose start positions
+    differ by at most 1e-7 m (and of the unperturbed one): what rounding alone can do.
+
+    Shapes: exact (B, T, N, 2) -> float (m)
+    """
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        env = float((rollout_reference(net, **sc, **kw) - exact).abs().max())
+        for _ in range(n):
+            jitter = (torch.rand(sc["pos0"].shape, generator=g) - 0.5) * 2e-7
+            moved = rollout_reference(net, **{**sc, "pos0": sc["pos0"] + jitter}, **kw)
+            env = max(env, float((moved - exact).abs().max()))
+    return env
+
+
 @pytest.mark.parametrize(("name", "net"), _nets(), ids=[n for n, _ in _nets()])
 def test_inference_rollout_equals_the_reference_loop(name: str, net: PhysicsNet) -> None:
     sc = _scenes(1, B=6, N=7, C=net.config.n_classes)
@@ -93,8 +113,8 @@ def test_inference_rollout_equals_the_reference_loop(name: str, net: PhysicsNet)
     assert float(moved.max()) > 0.005, "the pushes must move objects for this test to bite"
     torch.testing.assert_close(fast[:, :3], ref[:, :3], atol=SHORT_ATOL_M, rtol=0)
     err_fast = float((fast - exact).abs().max())
-    err_ref = float((ref - exact).abs().max())
-    assert err_fast <= 3 * err_ref + SHORT_ATOL_M, (err_fast, err_ref)
+    envelope = _rounding_envelope(net, sc, exact)
+    assert err_fast <= 2 * envelope + SHORT_ATOL_M, (err_fast, envelope)
 
 
 def test_padded_batches_and_scenes_without_edges_match_the_reference() -> None:
@@ -110,9 +130,10 @@ def test_padded_batches_and_scenes_without_edges_match_the_reference() -> None:
         ref = rollout_reference(net, **sc, counts=counts)
         fast = rollout(net, **sc, counts=counts)
     torch.testing.assert_close(fast[:, :3], ref[:, :3], atol=SHORT_ATOL_M, rtol=0)
-    err_fast = float((fast - _as_float64(net, {**sc, "counts": counts})).abs().max())
-    err_ref = float((ref - _as_float64(net, {**sc, "counts": counts})).abs().max())
-    assert err_fast <= 3 * err_ref + SHORT_ATOL_M, (err_fast, err_ref)
+    exact = _as_float64(net, {**sc, "counts": counts})
+    err_fast = float((fast - exact).abs().max())
+    envelope = _rounding_envelope(net, sc, exact, counts=counts)
+    assert err_fast <= 2 * envelope + SHORT_ATOL_M, (err_fast, envelope)
     torch.testing.assert_close(fast[3], ref[3], atol=SHORT_ATOL_M, rtol=0)
     assert torch.all(fast[1, :, 3:] == 0) and torch.all(fast[2, :, 1:] == 0)
 
