@@ -27,14 +27,7 @@ from brdpn.configs import release_physics_config, session_physics_config
 from brdpn.physics import PhysicsNet
 from brdpn.system import fast_rollout, rollout, rollout_reference
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: the machine's cores are shared (and results must not care)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 SHORT_ATOL_M = 1e-6  # a few frames: float32 rounding of positions of about 0.3 m

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from brdpn.api import BRDPN
 from planner.api import (
@@ -25,12 +24,7 @@ POS = np.array([[0.0, 0.0], [0.13, 0.02], [-0.15, 0.12], [0.1, 0.2]])
 D = np.array([0.1, 0.12, 0.09, 0.1])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> None:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import torch
 
 from brdpn.api import BRDPN
 from brdpn.joints import JointType
@@ -19,13 +18,7 @@ from planner.oracle import PyBulletDynamics
 from sim.scenes import Scene, make_joint
 from sim.world import World, WorldConfig
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> None:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from brdpn.api import BRDPN
 from brdpn.joints import JointType
@@ -14,13 +13,7 @@ from planner.ur10 import REST_Q
 from sim.scenes import JointSpec, Scene
 from sim.world import World, WorldConfig
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> None:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_two_rounds_with_the_simulated_arm() -> None:
