@@ -189,33 +189,16 @@ def test_regenerating_keeps_the_planner_block_and_reports_rescoring(
     train(tc, toy, toy, tmp_path / "tiny", progress=False)
     out = tmp_path / "RESULTS.md"
     out.write_text("# old report\n\nstale numbers\n\n" + PLANNER_BLOCK + "\n\ntrailing junk\n")
+
+    def regenerate(ablation: str) -> int:
+        args = ("--sets", "sparse-fixed-4", "--gifs", "0", "--physics-ablation", ablation)
+        return _run(test_sets, tmp_path, *args)
+
+    stem = tmp_path / "tiny" / "best"
+
     for _ in range(2):  # twice: the block is kept once, verbatim, at the end
-        assert (
-            _run(
-                test_sets,
-                tmp_path,
-                "--sets",
-                "sparse-fixed-4",
-                "--gifs",
-                "0",
-                "--physics-ablation",
-                f"tiny=runs {tmp_path / 'tiny' / 'best'}",
-            )
-            == 2
-        )
-        assert (
-            _run(
-                test_sets,
-                tmp_path,
-                "--sets",
-                "sparse-fixed-4",
-                "--gifs",
-                "0",
-                "--physics-ablation",
-                f"tiny net={tmp_path / 'tiny' / 'best'}",
-            )
-            == 0
-        )
+        assert regenerate(f"tiny=runs {stem}") == 2
+        assert regenerate(f"tiny net={stem}") == 0
         md = out.read_text()
         assert md.count(PLANNER_BLOCK) == 1 and md.rstrip().endswith(PLANNER_BLOCK)
         assert "stale numbers" not in md and "trailing junk" not in md
