@@ -7,6 +7,14 @@ lazily so that the model library needs no simulator at run time). Anything with 
 
 Shapes: M trajectories, T frames (padded; ``lengths`` gives the real ones), N objects
 (padded; ``counts``), S samples in a batch, W belief-window steps, C joint classes.
+
+Symmetry augmentation (``augment_physics``, ``augment_belief``): the table's physics
+(isotropic friction, disks, joints that move with the bodies) is invariant under rotations
+of the whole scene about the vertical axis and under mirroring, and the nets only see
+table-frame vectors (differences and displacements), so each training sample may be
+rotated by a uniform random angle and mirrored with probability 1/2: every position of
+the sample (objects, hand, targets) goes through the same orthogonal map, joint classes
+are unchanged.
 """
 
 from __future__ import annotations
@@ -14,12 +22,14 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 log = logging.getLogger(__name__)
+
+AUGMENT_MODES: tuple[str, ...] = ("none", "rotate_mirror")
 
 
 @dataclass(frozen=True)
@@ -237,3 +247,68 @@ def belief_batch(
         joint_type=data.joint_type[m],
         counts=data.counts[m],
     )
+
+
+# ---------------------------------------------------------------------- augmentation
+def random_orthogonal(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Per-sample random 2-D orthogonal maps: a uniform rotation, preceded by a mirror
+    (y -> -y) with probability 1/2.
+
+    Shapes:
+        -> (S, 2, 2), each ``rot(theta) @ diag(1, +-1)``
+    """
+    theta = rng.uniform(0.0, 2.0 * np.pi, size)
+    flip = np.where(rng.random(size) < 0.5, -1.0, 1.0)
+    c, s = np.cos(theta), np.sin(theta)
+    # columns: rot @ e_x, rot @ (flip * e_y)
+    return np.stack([np.stack([c, -s * flip], -1), np.stack([s, c * flip], -1)], -2)
+
+
+def transform_vectors(x: np.ndarray, maps: np.ndarray) -> np.ndarray:
+    """Apply sample s's map to every 2-vector of sample s (about the table origin).
+
+    Shapes:
+        x (S, ..., 2), maps (S, 2, 2) -> (S, ..., 2)
+    """
+    flat = x.reshape(x.shape[0], -1, 2)  # (S, K, 2)
+    return np.matmul(flat, maps.transpose(0, 2, 1)).reshape(x.shape)
+
+
+def _augment_maps(mode: str, rng: np.random.Generator, size: int) -> np.ndarray | None:
+    """The per-sample maps of ``mode`` (None for "none", drawing nothing from ``rng``)."""
+    if mode not in AUGMENT_MODES:
+        raise ValueError(f"augment must be one of {AUGMENT_MODES}, got {mode!r}")
+    return None if mode == "none" else random_orthogonal(rng, size)
+
+
+def augment_physics(b: PhysicsBatch, mode: str, rng: np.random.Generator) -> PhysicsBatch:
+    """The batch under one random rotation/mirror per sample (``"none"``: ``b`` itself,
+    and ``rng`` is not touched). Positions, previous displacements, the hand path and the
+    targets go through the same map; diameters, joints and counts are unchanged.
+
+    Shapes:
+        as ``PhysicsBatch``
+    """
+    maps = _augment_maps(mode, rng, len(b.counts))
+    if maps is None:
+        return b
+    return replace(
+        b,
+        pos0=transform_vectors(b.pos0, maps),
+        disp0=transform_vectors(b.disp0, maps),
+        hand=transform_vectors(b.hand, maps),
+        target=transform_vectors(b.target, maps),
+    )
+
+
+def augment_belief(b: BeliefBatch, mode: str, rng: np.random.Generator) -> BeliefBatch:
+    """The windows under one random rotation/mirror per window (see ``augment_physics``);
+    joint labels are unchanged.
+
+    Shapes:
+        as ``BeliefBatch``
+    """
+    maps = _augment_maps(mode, rng, len(b.counts))
+    if maps is None:
+        return b
+    return replace(b, pos=transform_vectors(b.pos, maps), hand=transform_vectors(b.hand, maps))

@@ -44,9 +44,12 @@ from brdpn.configs import (
     session_physics_config,
 )
 from brdpn.data import (
+    AUGMENT_MODES,
     BeliefBatch,
     PhysicsBatch,
     TrajectorySet,
+    augment_belief,
+    augment_physics,
     belief_batch,
     physics_batch,
 )
@@ -96,6 +99,12 @@ class TrainConfig:
         noise_pos_m: the "consistent" noise (metres).
         noise_corrected: targets are measured from the noisy input position (GNS), so
             the net learns to undo drift; off, they are the true displacements.
+        augment: symmetry augmentation of every training sample (physics samples and
+            belief windows): "none", or "rotate_mirror" (a uniform random rotation about
+            the vertical axis and a mirror with probability 1/2, the same for every
+            position, displacement, hand position and target of the sample; see
+            ``brdpn.data.augment_physics``). Configs saved before this field load as
+            "none" (what those runs did).
         val_horizon: frames of the validation rollouts (physics).
         val_max_traj: validation trajectories used.
         window, loss_from: belief windows of ``window`` steps, loss on steps >= loss_from.
@@ -129,6 +138,7 @@ class TrainConfig:
     noise_scale: float = 0.05
     noise_pos_m: float = 0.0005
     noise_corrected: bool = True
+    augment: str = "none"
     val_horizon: int = 100
     val_max_traj: int = 48
     window: int = 30
@@ -150,6 +160,10 @@ class TrainConfig:
                 "TrainConfig.noise_corrected: the release's noise (1.5 cm position jumps) is "
                 "meant for uncorrected targets; set noise_corrected=false with noise=release"
             )
+        if self.augment not in AUGMENT_MODES:
+            raise ValueError(
+                f"TrainConfig.augment must be one of {AUGMENT_MODES}, got {self.augment!r}"
+            )
         if self.loss not in ("mse", "l1"):
             raise ValueError(f"TrainConfig.loss must be 'mse' or 'l1', got {self.loss!r}")
         for name in ("batch_size", "rollout_steps", "eval_every", "window", "val_horizon"):
@@ -166,12 +180,19 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+    def from_dict(cls, d: dict[str, Any], saved: bool = True) -> TrainConfig:
+        """A config from a dict: ``saved`` (a checkpoint's config) fills fields added
+        since with what older runs did (``_LEGACY_DEFAULTS``); otherwise (a new run's
+        settings) missing fields take the dataclass defaults."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"TrainConfig: unknown fields {sorted(unknown)}")
-        return cls(**d)
+        # fields added later, with the value that runs saved before them actually used
+        return cls(**{**(_LEGACY_DEFAULTS if saved else {}), **d})
+
+
+_LEGACY_DEFAULTS: dict[str, Any] = {"augment": "none"}
 
 
 # ---------------------------------------------------------------------- construction
@@ -673,9 +694,11 @@ def train(
         t0 = time.perf_counter()
         if tc.net == "physics":
             b = physics_batch(train_set, rng, tc.batch_size, tc.rollout_steps, n_classes)
+            b = augment_physics(b, tc.augment, rng)
             loss = physics_loss(net, b, tc, rng, (pos_std, disp_std))
         else:
             bb = belief_batch(train_set, rng, tc.batch_size, tc.window, tc.start0_prob)
+            bb = augment_belief(bb, tc.augment, rng)
             loss = belief_loss(net, bb, tc, class_weights)
         opt.zero_grad(set_to_none=True)
         loss.backward()

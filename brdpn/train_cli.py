@@ -81,7 +81,7 @@ def _train(args: argparse.Namespace) -> int:
         **_parse_assignments(args.set, "--set"),
     }
     try:
-        tc = TrainConfig.from_dict(fields)
+        tc = TrainConfig.from_dict(fields, saved=False)
     except (TypeError, ValueError) as e:
         print(f"brdpn-train: invalid configuration: {e}", file=sys.stderr)
         return 2

@@ -11,7 +11,7 @@ import torch
 
 from brdpn import checkpoint
 from brdpn.api import BRDPN
-from brdpn.data import Record, TrajectorySet, physics_batch
+from brdpn.data import PhysicsBatch, Record, TrajectorySet, physics_batch
 from brdpn.joints import JointType
 from brdpn.toy import toy_push, toy_set
 from brdpn.train import TrainConfig, load_trained_net, train
@@ -191,3 +191,143 @@ def test_average_checkpoints_is_the_parameter_mean(toy: tuple, tmp_path: Path) -
     with pytest.raises(ValueError, match="at least one"):
         average_checkpoints([], tmp_path / "bad")
     assert not (tmp_path / "bad.json").exists()
+
+
+# ---------------------------------------------------------------------- symmetry augmentation
+def _gram(*parts: np.ndarray) -> np.ndarray:
+    """Per-sample inner products of every 2-vector of the sample (positions, displacements,
+    hand, targets). Shapes: parts (S, ..., 2) -> (S, K, K)."""
+    v = np.concatenate([p.reshape(p.shape[0], -1, 2) for p in parts], 1)
+    return v @ v.transpose(0, 2, 1)
+
+
+def _explicit_map(x: np.ndarray, theta: np.ndarray, flip: np.ndarray) -> np.ndarray:
+    """Mirror (y -> -y where ``flip``), then rotate by ``theta``, with complex numbers."""
+    z = x[..., 0] + 1j * x[..., 1]
+    shape = (-1,) + (1,) * (z.ndim - 1)
+    z = np.where(flip.reshape(shape), np.conj(z), z) * np.exp(1j * theta).reshape(shape)
+    return np.stack([z.real, z.imag], -1)
+
+
+def _explicit_draws(seed: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)  # the draws of brdpn.data.random_orthogonal, in order
+    return rng.uniform(0.0, 2.0 * np.pi, size), rng.random(size) < 0.5
+
+
+def test_augmentation_is_one_orthogonal_map_per_sample_and_keeps_labels(toy: tuple) -> None:
+    from brdpn.data import augment_belief, augment_physics, belief_batch
+
+    tr, _ = toy
+    b = physics_batch(tr, np.random.default_rng(3), 200, 3, 2)
+    a = augment_physics(b, "rotate_mirror", np.random.default_rng(5))
+    # every inner product of every vector of a sample is kept: distances between objects,
+    # hand and targets, displacement lengths and angles, all under one map per sample
+    np.testing.assert_allclose(
+        _gram(a.pos0, a.disp0, a.hand, a.target), _gram(b.pos0, b.disp0, b.hand, b.target),
+        atol=1e-12,
+    )  # fmt: skip
+    assert np.abs(a.pos0 - b.pos0).max() > 0.05 and np.abs(a.target - b.target).max() > 0.05
+    for name in ("diameters", "hand_diameter", "relations", "counts"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+    # mirrored samples flip the orientation of (object 0 -> object 1, object 0 -> hand)
+    def orient(x: PhysicsBatch) -> np.ndarray:
+        u, w = x.pos0[:, 1] - x.pos0[:, 0], x.hand[:, 0] - x.pos0[:, 0]
+        return np.sign(u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0])
+
+    flipped = orient(a) != orient(b)
+    assert 0.3 < flipped.mean() < 0.7
+    # the augmented sample is exactly the explicit rotation/mirror of the original
+    theta, flip = _explicit_draws(5, 200)
+    assert np.array_equal(flipped, flip)
+    for name in ("pos0", "disp0", "hand", "target"):
+        want = _explicit_map(getattr(b, name), theta, flip)
+        np.testing.assert_allclose(getattr(a, name), want, atol=1e-12, err_msg=name)
+    bb = belief_batch(tr, np.random.default_rng(4), 50, 12)
+    ab = augment_belief(bb, "rotate_mirror", np.random.default_rng(6))
+    np.testing.assert_allclose(_gram(ab.pos, ab.hand), _gram(bb.pos, bb.hand), atol=1e-12)
+    assert np.abs(ab.pos - bb.pos).max() > 0.05
+    assert np.array_equal(ab.joint_type, bb.joint_type) and np.array_equal(ab.counts, bb.counts)
+    with pytest.raises(ValueError, match="augment"):
+        augment_physics(b, "rotate", np.random.default_rng(0))
+
+
+def test_augment_none_leaves_batches_and_the_rng_untouched(toy: tuple) -> None:
+    from brdpn.data import augment_belief, augment_physics, belief_batch
+
+    tr, _ = toy
+    b = physics_batch(tr, np.random.default_rng(3), 8, 2, 2)
+    bb = belief_batch(tr, np.random.default_rng(3), 4, 10)
+    rng = np.random.default_rng(9)
+    state = rng.bit_generator.state
+    assert augment_physics(b, "none", rng) is b and augment_belief(bb, "none", rng) is bb
+    assert rng.bit_generator.state == state  # runs without augmentation draw what they drew
+
+
+def test_losses_on_augmented_batches_are_the_losses_of_rotated_inputs(toy: tuple) -> None:
+    from dataclasses import replace
+
+    from brdpn.data import augment_belief, augment_physics, belief_batch
+    from brdpn.train import belief_loss, physics_loss
+
+    tr, _ = toy
+    model = BRDPN.untrained("fixed", seed=0)
+    net = model.physics.train(False)
+    tc = TrainConfig(net="physics", joints="fixed", rollout_steps=3, noise="none",
+                     augment="rotate_mirror")  # fmt: skip
+    b = physics_batch(tr, np.random.default_rng(3), 16, 3, 2)
+    theta, flip = _explicit_draws(7, 16)
+    rot = replace(b, **{k: _explicit_map(getattr(b, k), theta, flip)
+                        for k in ("pos0", "disp0", "hand", "target")})  # fmt: skip
+    with torch.no_grad():
+        aug = augment_physics(b, tc.augment, np.random.default_rng(7))
+        la = float(physics_loss(net, aug, tc, np.random.default_rng(0), (1.0, 1.0)))
+        lr_ = float(physics_loss(net, rot, tc, np.random.default_rng(0), (1.0, 1.0)))
+        l0 = float(physics_loss(net, b, tc, np.random.default_rng(0), (1.0, 1.0)))
+    assert la == pytest.approx(lr_, rel=1e-5)
+    assert abs(la - l0) > 1e-4 * l0  # the (untrained) net is not rotation invariant
+    bnet = model.belief_net.train(False)
+    btc = TrainConfig(net="belief", joints="fixed", window=12, loss_from=2)
+    bb = belief_batch(tr, np.random.default_rng(4), 8, 12)
+    theta, flip = _explicit_draws(8, 8)
+    brot = replace(bb, pos=_explicit_map(bb.pos, theta, flip),
+                   hand=_explicit_map(bb.hand, theta, flip))  # fmt: skip
+    with torch.no_grad():
+        ba = float(
+            belief_loss(
+                bnet, augment_belief(bb, "rotate_mirror", np.random.default_rng(8)), btc, None
+            )
+        )
+        br = float(belief_loss(bnet, brot, btc, None))
+        b0 = float(belief_loss(bnet, bb, btc, None))
+    assert ba == pytest.approx(br, rel=1e-5)
+    assert abs(ba - b0) > 1e-6
+
+
+def test_augment_field_round_trips_and_old_configs_load_as_none(toy: tuple, tmp_path: Path) -> None:
+    from brdpn.train import average_checkpoints
+
+    tc = TrainConfig(net="physics", joints="fixed", augment="rotate_mirror")
+    assert TrainConfig.from_dict(tc.to_dict()) == tc
+    old = {k: v for k, v in tc.to_dict().items() if k != "augment"}
+    assert TrainConfig.from_dict(old).augment == "none"  # saved before the field: no augmentation
+    assert TrainConfig.from_dict(old, saved=False).augment == TrainConfig().augment
+    with pytest.raises(ValueError, match="augment"):
+        TrainConfig(augment="rotate")
+    tr, va = toy
+    run = TrainConfig(net="physics", joints="fixed", max_steps=4, eval_every=2, batch_size=4,
+                      val_horizon=10, val_max_traj=2, augment="rotate_mirror")  # fmt: skip
+    train(run, tr, va, tmp_path / "a", progress=False)
+    _, meta = load_trained_net(tmp_path / "a" / "last")
+    assert meta["train_config"]["augment"] == "rotate_mirror"
+    # a checkpoint written before the field existed
+    js = tmp_path / "a" / "best.json"
+    m = json.loads(js.read_text())
+    del m["train_config"]["augment"]
+    js.write_text(json.dumps(m))
+    _, avg_meta = average_checkpoints([tmp_path / "a" / "best"], tmp_path / "avg")
+    saved = json.loads((tmp_path / "avg.json").read_text())
+    assert saved["train_config"]["augment"] == "none" and avg_meta["kind"] == "physics"
+    bad = ["physics", "--joints", "fixed", "--toy", "4", "--out", str(tmp_path / "x"),
+           "--set", "augment=rotate"]  # fmt: skip
+    assert train_main(bad) == 2
