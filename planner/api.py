@@ -151,11 +151,16 @@ class PlanRequest:
             trajectory starts here.
         goal: what the task should achieve; required for mode "task" and "auto", optional
             for "explore" (there it focuses the exploration on the goal's objects).
-        mode: "task", "explore" or "auto" (explore while the uncertainty that matters for
-            the goal is high, else the task).
+        mode: "task", "explore" or "auto" (plan the task push under the belief, and explore
+            instead only when the goal-relevant uncertainty is at stake for it and an
+            exploring push resolves much more of it: a value-of-information rule, see
+            docs/PLANNER.md; the result's ``mode`` and ``mode_reason`` say which and why).
         time_budget_s: wall-clock budget for the search; None for no time limit.
         sample_budget: number of candidate pushes to score; None for no sample limit. At
             least one of the two budgets must be set; the search stops at the first reached.
+            (In "auto" the task search gets the whole sample budget, as in "task"; an
+            exploring search, when the rule considers one, gets
+            ``ScoreConfig.auto_task_share``'s complement of it on top.)
         seed: seeds every random choice; the same request on the same model and belief
             gives the same plan when the sample budget (not the time budget) binds.
         n_hypotheses: joint hypotheses sampled from the belief to score candidates (H).
@@ -166,6 +171,9 @@ class PlanRequest:
         speed: pushing speed along the path, m/s.
         warm_start: push parameters of an earlier plan (``PushSpec.params`` rows) to seed
             the search with, e.g. the remaining pushes of the previous sequence.
+        pushes_left: how many pushes the caller may still execute for this goal, this one
+            included (None: unknown). "auto" never explores with fewer than
+            ``ScoreConfig.explore_min_pushes_left`` left.
     """
 
     q_start: tuple[float, ...]
@@ -180,6 +188,7 @@ class PlanRequest:
     risk_aversion: float = 0.5
     speed: float = 0.2
     warm_start: tuple[tuple[float, ...], ...] = ()
+    pushes_left: int | None = None
 
 
 # --------------------------------------------------------------------------- result
@@ -381,9 +390,11 @@ def validate_request(req: PlanRequest, n_objects: int, n_joints: int = 6) -> Non
         math.isfinite(req.time_budget_s) and req.time_budget_s > 0
     ):
         raise PlanRequestError("time_budget_s", f"must be > 0 s, got {req.time_budget_s!r}")
-    for name in ("sample_budget", "n_hypotheses", "n_pushes", "seed", "n_alternatives"):
+    for name in (
+        "sample_budget", "n_hypotheses", "n_pushes", "seed", "n_alternatives", "pushes_left",
+    ):  # fmt: skip
         v = getattr(req, name)
-        if name == "sample_budget" and v is None:
+        if name in ("sample_budget", "pushes_left") and v is None:
             continue
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
             raise PlanRequestError(name, f"must be an int, got {v!r}")
@@ -397,6 +408,8 @@ def validate_request(req: PlanRequest, n_objects: int, n_joints: int = 6) -> Non
         raise PlanRequestError("n_alternatives", "must be in 0..32")
     if req.seed < 0:
         raise PlanRequestError("seed", "must be >= 0")
+    if req.pushes_left is not None and req.pushes_left < 1:
+        raise PlanRequestError("pushes_left", "must be >= 1 (or None: unknown)")
     if not (math.isfinite(req.risk_aversion) and req.risk_aversion >= 0):
         raise PlanRequestError("risk_aversion", "must be >= 0")
     if not (math.isfinite(req.speed) and 0.01 <= req.speed <= 0.5):

@@ -84,7 +84,18 @@ class OptimiserConfig:
 
 @dataclass(frozen=True)
 class ScoreConfig:
-    """Weights of the task cost, the information gain and the explore/exploit switch."""
+    """Weights of the task cost and the information gain, and auto mode's value-of-information
+    rule (see docs/PLANNER.md, "Auto mode").
+
+    Auto plans the task push under the belief first, then explores only if all of these
+    hold: pushes are left for the task after exploring (``explore_min_pushes_left``); the
+    uncertainty is at stake for the task push (it meets the goal under less than
+    ``explore_goal_p`` of the belief, and its cost spread across hypotheses is at least
+    ``explore_spread`` tolerances or knowing the hypothesis would save at least
+    ``explore_regret`` tolerances of cost); and the best exploring push tells at least
+    ``min_info_gain`` nats about the goal-relevant joints, ``explore_info_margin`` nats and
+    ``explore_resolve`` of their entropy more than the task push itself does.
+    """
 
     keep_out_weight: float = 10.0  # per metre of penetration
     still_weight: float = 10.0  # per metre of unwanted motion
@@ -93,9 +104,39 @@ class ScoreConfig:
     # at the target, not at the tolerance's edge, where execution noise fails the goal)
     info_sigma: float = 0.01  # metres: observation noise of the information-gain estimate
     info_frames: int = 4  # frames (evenly spaced, last included) the estimate compares
-    explore_entropy: float = 0.4  # nats: auto explores above this goal-relevant entropy
-    explore_task_weight: float = 1.0  # task cost weight inside auto's exploration objective
-    min_info_gain: float = 0.02  # nats: below this, auto falls back to the task
+    explore_task_weight: float = 1.0  # task score weight inside auto's exploring objective
+    min_info_gain: float = 0.02  # nats: least goal-relevant gain of an exploring push
+    explore_min_pushes_left: int = 3  # auto explores only with this many pushes left
+    # (this one included): the exploring push and at least two task pushes after it
+    explore_goal_p: float = 0.75  # no exploring when the task push meets the goal under
+    # this share of the belief's weight
+    explore_spread: float = 1.0  # tolerances: std_h of the task push's cost that is at stake
+    explore_regret: float = 0.5  # tolerances: expected cost saved by knowing the hypothesis
+    # before choosing among the candidates scored under every hypothesis (EVPI)
+    explore_info_margin: float = 0.1  # nats the exploring push must tell beyond the task's
+    explore_resolve: float = 0.25  # ... and as a share of the goal-relevant entropy
+    cost_scale: float = 0.03  # metres: the "tolerance" of goals without targets (regions)
+    auto_task_share: float = 0.6  # share of a time budget auto gives the task search when
+    # it may explore; a sample budget goes whole to the task search, the exploring search
+    # gets (1 - share) of it on top
+
+    def __post_init__(self) -> None:
+        for name in (
+            "keep_out_weight", "still_weight", "effort_weight", "centre_weight",
+            "explore_task_weight", "min_info_gain", "explore_spread", "explore_regret",
+            "explore_info_margin", "explore_resolve",
+        ):  # fmt: skip
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        for name in ("info_sigma", "cost_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("info_frames", "explore_min_pushes_left"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("explore_goal_p", "auto_task_share"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: must be in (0, 1], got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)

@@ -267,6 +267,7 @@ class Outcome:
     status: str
     n_scored: int = 0
     predicted_m: float = float("nan")
+    mode: str = ""
 
 
 def random_push(
@@ -381,7 +382,7 @@ class PlannerPolicy(Policy):
             mode=PlanMode.AUTO if self.name == "brdpn_auto" else PlanMode.TASK,
             time_budget_s=None, sample_budget=self.cfg.sample_budget,
             n_hypotheses=self.cfg.n_hypotheses, n_alternatives=0, speed=self.speed,
-            seed=_seed(self.task.seed, 11, round_),
+            seed=_seed(self.task.seed, 11, round_), pushes_left=self.cfg.max_pushes - round_,
         )  # fmt: skip
         res = plan_scene(dyn, scene, req, DEFAULT_CONFIG, self.model.version)
         pred = float("nan")
@@ -390,7 +391,7 @@ class PlannerPolicy(Policy):
             pred = float(np.linalg.norm(res.pred_mean[-1, self.task.index] - tgt))
         path = res.push.path_xy if res.ok else None
         return Outcome(path, self.speed, res.planning_time_s, res.status.value, res.n_scored,
-                       pred)  # fmt: skip
+                       pred, res.mode.value)  # fmt: skip
 
     def observe(self, rec_pos: np.ndarray, rec_hand: np.ndarray) -> None:
         if self.believes:
@@ -434,7 +435,8 @@ def task_episode(task: Task, planner: str, model: BRDPN, cfg: EvalConfig) -> dic
                 q = world.arm.joint_positions() if world.arm is not None else np.array(REST_Q)
                 out = policy.choose(world, pos, vel, q, k)
                 row = {"status": out.status, "planning_s": out.planning_s,
-                       "n_scored": out.n_scored, "predicted_m": out.predicted_m}  # fmt: skip
+                       "n_scored": out.n_scored, "predicted_m": out.predicted_m,
+                       "mode": out.mode}  # fmt: skip
                 if out.path is not None:
                     try:
                         rec = _execute(world, out.path, out.speed, cfg.arm)

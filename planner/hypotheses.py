@@ -12,7 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["one_hot", "pair_entropy", "relevant_entropy", "sample_hypotheses"]
+__all__ = [
+    "one_hot",
+    "pair_entropy",
+    "relevant_classes",
+    "relevant_entropy",
+    "sample_hypotheses",
+]
 
 
 def _check_belief(belief: np.ndarray) -> np.ndarray:
@@ -35,6 +41,18 @@ def pair_entropy(belief: np.ndarray) -> np.ndarray:
     return ent
 
 
+def _relevant_pairs(n: int, objects: tuple[int, ...] | None) -> np.ndarray:
+    """Shapes: -> (n, n) bool, the pairs touching one of ``objects`` (all when None)."""
+    mask = np.ones((n, n), dtype=bool)
+    if objects is not None:
+        mask[:] = False
+        idx = np.asarray(objects, dtype=int)
+        mask[idx, :] = True
+        mask[:, idx] = True
+    np.fill_diagonal(mask, False)
+    return mask
+
+
 def relevant_entropy(belief: np.ndarray, objects: tuple[int, ...] | None) -> float:
     """Largest pair entropy (nats) among pairs that touch one of ``objects`` (all when None).
 
@@ -42,16 +60,22 @@ def relevant_entropy(belief: np.ndarray, objects: tuple[int, ...] | None) -> flo
     what a push does to it. Shapes: belief (N, N, C) -> scalar.
     """
     ent = pair_entropy(belief)
-    n = ent.shape[0]
-    mask = np.zeros((n, n), dtype=bool)
-    if objects is None:
-        mask[:] = True
-    else:
-        idx = np.asarray(objects, dtype=int)
-        mask[idx, :] = True
-        mask[:, idx] = True
-    np.fill_diagonal(mask, False)
+    mask = _relevant_pairs(ent.shape[0], objects)
     return float(ent[mask].max()) if mask.any() else 0.0
+
+
+def relevant_classes(hypotheses: np.ndarray, objects: tuple[int, ...] | None) -> np.ndarray:
+    """Label hypotheses by their classes on the pairs that touch one of ``objects`` (all
+    pairs when None): hypotheses with one label agree on every goal-relevant pair.
+
+    Labels are 0, 1, ... in order of first appearance. Shapes: hypotheses (H, N, N) -> (H,).
+    """
+    hyp = np.asarray(hypotheses)
+    H, N = hyp.shape[:2]
+    rows = hyp[:, np.triu(_relevant_pairs(N, objects), k=1)].reshape(H, -1)
+    _, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    rank = np.argsort(np.argsort(first))  # unique rows -> order of first appearance
+    return rank[inverse.reshape(-1)].astype(np.int64)
 
 
 def sample_hypotheses(

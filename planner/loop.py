@@ -66,7 +66,8 @@ def closed_loop(
     """Plan and execute up to ``max_pushes`` pushes, re-planning after each one.
 
     Stops early when a plan fails (its result is the last step's, with empty recordings)
-    or the observed state meets the goal. Each round's seed is ``req.seed + round``.
+    or the observed state meets the goal. Each round's seed is ``req.seed + round``, its
+    ``pushes_left`` is ``max_pushes - round``.
 
     Returns the steps and the final belief state.
     """
@@ -75,7 +76,8 @@ def closed_loop(
     for k in range(max_pushes):
         arm = getattr(world, "arm", None)
         q = tuple(map(float, arm.joint_positions())) if arm is not None else req.q_start
-        res = planner.plan(state, replace(req, q_start=q, seed=req.seed + k))
+        left = max_pushes - k  # auto never explores on the last pushes
+        res = planner.plan(state, replace(req, q_start=q, seed=req.seed + k, pushes_left=left))
         if not res.ok:
             log.info("round %d: %s (%s)", k, res.status.value, res.message)
             empty = np.zeros((0, len(res.pred_mean[0]), 2))

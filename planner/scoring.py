@@ -16,7 +16,15 @@ import numpy as np
 from planner.api import Goal
 from planner.config import ScoreConfig
 
-__all__ = ["GoalArrays", "goal_arrays", "goal_met_now", "info_gain", "risk", "task_cost"]
+__all__ = [
+    "GoalArrays",
+    "goal_arrays",
+    "goal_met_now",
+    "info_gain",
+    "relevant_info_gain",
+    "risk",
+    "task_cost",
+]
 
 
 @dataclass(frozen=True)
@@ -181,3 +189,34 @@ def info_gain(
     w = np.asarray(weights, dtype=float)
     kernel = (w[None, None, :] * np.exp(-d2 / (8.0 * sigma**2))).sum(-1)  # (K, H)
     return np.maximum(-(w[None] * np.log(kernel)).sum(-1), 0.0)
+
+
+def relevant_info_gain(
+    traj: np.ndarray,
+    weights: np.ndarray,
+    classes: np.ndarray,
+    sigma: float,
+    n_frames: int,
+    lengths: np.ndarray | None = None,
+) -> np.ndarray:
+    """Expected information (nats) a push gives about which *class* of hypotheses holds.
+
+    Hypotheses with the same ``classes`` label agree on everything that matters (e.g. on
+    every pair touching a goal object); telling them apart is worth nothing. By the chain
+    rule I(Y; Z) = I(Y; H) - sum_z W_z I(Y; H | Z = z), each term by `info_gain`'s pairwise
+    bound (within a class: its hypotheses with renormalised weights); clipped at 0. It
+    equals `info_gain` when every hypothesis is its own class and is 0 with one class.
+
+    Shapes: traj (H, K, T+1, N, 2), weights (H,), classes (H,) int, lengths (K,) int -> (K,).
+    """
+    w = np.asarray(weights, dtype=float)
+    classes = np.asarray(classes)
+    total = info_gain(traj, w, sigma, n_frames, lengths)
+    for z in np.unique(classes):
+        members = np.flatnonzero(classes == z)
+        if len(members) < 2:
+            continue
+        wz = w[members]
+        within = info_gain(traj[members], wz / wz.sum(), sigma, n_frames, lengths)
+        total = total - wz.sum() * within
+    return np.maximum(total, 0.0)

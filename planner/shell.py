@@ -42,9 +42,17 @@ from planner.api import (
     validate_request,
 )
 from planner.config import PlannerConfig
-from planner.hypotheses import one_hot, relevant_entropy, sample_hypotheses
+from planner.hypotheses import one_hot, relevant_classes, relevant_entropy, sample_hypotheses
 from planner.optimizer import Search, minimise
-from planner.scoring import GoalArrays, goal_arrays, goal_met_now, info_gain, risk, task_cost
+from planner.scoring import (
+    GoalArrays,
+    goal_arrays,
+    goal_met_now,
+    info_gain,
+    relevant_info_gain,
+    risk,
+    task_cost,
+)
 from planner.trajectory import FRAME_DT, RobotPlan, UnreachableError, build_trajectory
 from planner.ur10 import BASE_XY, JOINT_NAMES, LIMITS
 
@@ -183,14 +191,27 @@ class _Choice:
     alternatives: tuple[Alternative, ...]
 
 
-_VALUE_KEYS = ("score", "cost", "cost_std", "info", "goal_p")
+_VALUE_KEYS = ("score", "cost", "cost_std", "info", "info_rel", "goal_p")
 
 
 class _Objective:
-    """Turns predicted outcomes into the minimised score of the mode (resolved once)."""
+    """Turns predicted outcomes into the minimised score of the mode (resolved once).
 
-    def __init__(self, mode: PlanMode, goal: Goal | None, cfg: PlannerConfig, aversion: float):
-        self.mode, self.cfg, self.aversion = mode, cfg, aversion
+    ``classes`` (H,) labels the stage's hypotheses by their goal-relevant pairs (None: each
+    its own class); the search scores a prefix of the hypotheses, so a prefix is used.
+    Mode AUTO is auto's exploring search: goal-relevant information first, the task score
+    as a tie-breaker.
+    """
+
+    def __init__(
+        self,
+        mode: PlanMode,
+        goal: Goal | None,
+        cfg: PlannerConfig,
+        aversion: float,
+        classes: np.ndarray | None = None,
+    ):
+        self.mode, self.cfg, self.aversion, self.classes = mode, cfg, aversion, classes
         self.goal: GoalArrays = goal_arrays(goal)
         g = goal or Goal()
         self.constraints = goal_arrays(Goal(keep_out=g.keep_out, still=g.still))
@@ -213,18 +234,23 @@ class _Objective:
         cost, met = task_cost(traj, hand, length, self.goal, sc)
         mean, std, risky = risk(cost, w, self.aversion)
         info = info_gain(traj, w, sc.info_sigma, sc.info_frames, frames)
+        info_rel = info
+        if self.classes is not None:
+            cls = self.classes[: traj.shape[0]]
+            info_rel = relevant_info_gain(traj, w, cls, sc.info_sigma, sc.info_frames, frames)
         if self.mode is PlanMode.TASK:
             score = risky
         elif self.mode is PlanMode.EXPLORE:
             c_cost, _ = task_cost(traj, hand, length, self.constraints, sc)
             score = -info + risk(c_cost, w, self.aversion)[2]
-        else:  # exploration inside "auto": information first, the task as a tie-breaker
-            score = -info + self.task_weight * risky
+        else:  # auto's exploring search: relevant information first, the task as tie-breaker
+            score = -info_rel + self.task_weight * risky
         return {
             "score": score,
             "cost": mean,
             "cost_std": std,
             "info": info,
+            "info_rel": info_rel,
             "goal_p": (w[:, None] * met).sum(0),
         }
 
@@ -454,10 +480,11 @@ def _verify(
     cfg: PlannerConfig,
     req: PlanRequest,
     clock: _Clock,
+    soft_deadline: float,
     hard_deadline: float,
 ) -> tuple[_Choice | None, PlanStatus, str]:
     """Best first through IK + Ruckig; the first that passes is the plan, the next few that
-    pass are its ranked alternatives."""
+    pass (before ``soft_deadline``) are its ranked alternatives."""
     space = cfg.push
     order = _ranked(search, cfg.max_verify, space)
     if len(order) == 0:
@@ -475,7 +502,7 @@ def _verify(
         if chosen and len(chosen) > req.n_alternatives:
             break
         now = time.perf_counter()
-        if chosen and now > clock.deadline:
+        if chosen and now > soft_deadline:
             break  # alternatives only within the budget
         if now > hard_deadline and r > 0:
             timed_out = True
@@ -528,7 +555,9 @@ def _verify(
 # --------------------------------------------------------------------------- the call
 
 
-def _choose_mode(req: PlanRequest, belief: np.ndarray, cfg: PlannerConfig) -> tuple[PlanMode, str]:
+def _requested(req: PlanRequest, belief: np.ndarray) -> tuple[PlanMode, str]:
+    """The mode asked for and the first words of its reason (auto stays auto unless the
+    goal has no target, which leaves nothing but exploring)."""
     mode = PlanMode(req.mode)
     goal = req.goal
     objects = goal.relevant_objects() if goal is not None and goal.has_target else None
@@ -540,13 +569,7 @@ def _choose_mode(req: PlanRequest, belief: np.ndarray, cfg: PlannerConfig) -> tu
         return mode, f"requested exploration ({where} pair entropy {ent:.2f} nats)"
     if goal is None or not goal.has_target:
         return PlanMode.EXPLORE, "auto: the goal has no target, explore"
-    if ent > cfg.score.explore_entropy:
-        return PlanMode.AUTO, (
-            f"auto: explore, {where} pair entropy {ent:.2f} > {cfg.score.explore_entropy} nats"
-        )
-    return PlanMode.TASK, (
-        f"auto: task, {where} pair entropy {ent:.2f} <= {cfg.score.explore_entropy} nats"
-    )
+    return PlanMode.AUTO, "auto"
 
 
 def _limits_applied(req: PlanRequest, cfg: PlannerConfig) -> LimitsApplied:
@@ -570,12 +593,12 @@ def _layout(scene: Scene, pos: np.ndarray, goal: Goal | None, mode: PlanMode) ->
                 targets[i] = centre
         moving = [i for i in rel if i not in goal.still]
         if moving:  # push the goal's objects mostly (exploring: their joints matter)
-            focus = np.full(N, 0.3 if mode is PlanMode.EXPLORE else 0.15)
+            focus = np.full(N, 0.15 if mode is PlanMode.TASK else 0.3)
             focus[moving] = 1.0
         for i in goal.still:
             focus[i] = 0.05
-    if mode is PlanMode.EXPLORE:
-        targets[:] = np.nan  # exploration: any heading
+    if mode is not PlanMode.TASK:
+        targets[:] = np.nan  # exploration (auto's exploring search too): any heading
     return cand.Layout(pos, scene.diameters / 2, scene.hand_diameter / 2, focus, targets, BASE_XY)
 
 
@@ -624,6 +647,180 @@ def _empty_result(
     )
 
 
+def _regret(key: bytes, cache: Cache, stage: _Stage, objective: _Objective,
+            cfg: PlannerConfig) -> tuple[float, float, int]:  # fmt: skip
+    """What knowing the hypothesis would save on this push's decision (EVPI), among the
+    candidates rolled out under every hypothesis (``cache``):
+    ``sum_h w_h (cost_h(chosen) - min_k cost_h(k))``, metres of task cost; also the weight
+    of the hypotheses under which another candidate is better by more than 1 mm, and how
+    many candidates were compared.
+    """
+    keys = [key] + [k for k in cache if k != key]
+    U = np.stack([np.frombuffer(k, dtype=np.float64) for k in keys])
+    _, lengths = cand.contact_paths(U, cfg.push)
+    cost = np.empty((len(stage.weights), len(keys)))
+    for j, k in enumerate(keys):
+        hand, traj = cache[k]
+        c, _ = task_cost(traj[:, None], hand[None], lengths[j : j + 1], objective.goal,
+                         cfg.score)  # fmt: skip
+        cost[:, j] = c[:, 0]
+    cost = np.where(np.isfinite(cost), cost, np.inf)  # a non-finite prediction never wins
+    loss = cost[:, 0] - cost.min(1)  # (H,) >= 0
+    w = stage.weights
+    return float((w * loss).sum()), float(w[loss > 1e-3].sum()), len(keys)
+
+
+def _plan_sequence(
+    dynamics: Dynamics,
+    scene: Scene,
+    req: PlanRequest,
+    mode: PlanMode,
+    objective: _Objective,
+    cfg: PlannerConfig,
+    clock: _Clock,
+    rng: np.random.Generator,
+    stage: _Stage,
+    deadline: float,
+    budget: float | None,
+    sample_total: int | None,
+    n_pushes: int,
+    warm: np.ndarray | None,
+) -> tuple[list[_Choice], PlanStatus, str]:
+    """Search and verify ``n_pushes`` pushes in turn, each from the previous one's predicted
+    outcomes, within ``deadline`` (``budget`` seconds for this part, None: no time limit) and
+    ``sample_total`` candidates. A task search's first choice also carries its regret."""
+    shares = np.array([0.6] + [0.4 / max(n_pushes - 1, 1)] * (n_pushes - 1))
+    shares = shares / shares.sum()
+    reserve = 0.05 * (1 + req.n_alternatives)  # seconds kept for IK + Ruckig of the winners
+    choices: list[_Choice] = []
+    status, message = PlanStatus.SUCCESS, ""
+    for p in range(n_pushes):
+        now = time.perf_counter()
+        if budget is None:
+            stage_deadline = np.inf
+        else:
+            margin = cfg.budget_margin * budget  # for the estimates' error (shared CPUs)
+            left = deadline - margin - now - reserve * (n_pushes - p)
+            stage_deadline = now + max(left, 0.0) * shares[p] / shares[p:].sum()
+        sample_budget = None
+        if sample_total is not None:
+            sample_budget = max(int(sample_total * shares[p]), 1)
+        layout = _layout(scene, stage.pos0[0], req.goal, mode)
+        stage_warm = None if warm is None or p >= len(warm) else warm[p:]
+        cache: Cache = {}
+        search = _search_push(
+            dynamics, stage, layout, objective, cfg, req, rng, clock, stage_deadline,
+            sample_budget, stage_warm, cache,
+        )  # fmt: skip
+        hard = deadline + 0.5 * budget if budget is not None else np.inf
+        choice, st, msg = _verify(
+            search, stage, dynamics, objective, cache, cfg, req, clock, deadline, hard
+        )
+        if choice is None:
+            if p == 0:
+                status, message = st, msg
+            break
+        if p == 0 and mode is PlanMode.TASK:
+            regret, disagree, n_cmp = _regret(choice.params.tobytes(), cache, stage, objective, cfg)
+            choice.values.update(regret=regret, disagree=disagree, n_compared=float(n_cmp))
+        choices.append(choice)
+        stage = replace(
+            stage,
+            pos0=choice.traj[:, -1],  # (H, N, 2): the next push starts from this outcome
+            vel0=(choice.traj[:, -1] - choice.traj[:, -2]) / FRAME_DT,
+            q_start=choice.robot.trajectory.q[-1],
+        )
+    return choices, status, message
+
+
+def _entropy(w: np.ndarray) -> float:
+    w = np.asarray(w, dtype=float)
+    w = w[w > 0]
+    return float(-(w * np.log(w)).sum())
+
+
+def _plan_auto(
+    dynamics: Dynamics,
+    scene: Scene,
+    req: PlanRequest,
+    cfg: PlannerConfig,
+    clock: _Clock,
+    rng: np.random.Generator,
+    stage: _Stage,
+    warm: np.ndarray | None,
+    version: str,
+) -> PlanResult:
+    """Auto mode by the value of information: plan the task under the belief; explore
+    instead only if the rule of `ScoreConfig` says the exploring push pays for itself."""
+    sc = cfg.score
+    goal = req.goal
+    assert goal is not None  # _requested sends auto without a target to exploration
+    budget = req.time_budget_s
+    H = len(stage.weights)
+    classes = relevant_classes(stage.hyps, goal.relevant_objects())
+    z_w = np.bincount(classes, weights=stage.weights)  # weight of each goal-relevant class
+    h_rel = _entropy(z_w)
+    ruled_out = ""
+    if H == 1:
+        ruled_out = "certain belief (1 hypothesis)"
+    elif len(z_w) == 1:
+        ruled_out = f"the {H} hypotheses agree on every pair touching the goal's objects"
+    elif req.pushes_left is not None and req.pushes_left < sc.explore_min_pushes_left:
+        ruled_out = (f"{req.pushes_left} push(es) left < {sc.explore_min_pushes_left}: "
+                     "no exploring on the last pushes")  # fmt: skip
+    share = 1.0 if ruled_out else sc.auto_task_share
+    task_budget = None if budget is None else share * budget
+    task_deadline = clock.deadline if budget is None else clock.start + task_budget
+    task_obj = _Objective(PlanMode.TASK, goal, cfg, req.risk_aversion, classes)
+    task, status, message = _plan_sequence(
+        dynamics, scene, req, PlanMode.TASK, task_obj, cfg, clock, rng, stage, task_deadline,
+        task_budget, req.sample_budget, req.n_pushes, warm,
+    )  # fmt: skip
+    if not task:
+        return _empty_result(status, message, PlanMode.TASK, "auto: task (no task push found)",
+                             req, cfg, scene, clock, version)  # fmt: skip
+    if ruled_out:
+        return _result(task, PlanMode.TASK, f"auto: task, {ruled_out}", req, cfg, scene, clock,
+                       version, stage)  # fmt: skip
+    v = task[0].values
+    scale = min((t.tolerance for t in goal.targets), default=sc.cost_scale)
+    spread, regret = v["cost_std"] / scale, v["regret"] / scale
+    stake = (f"task push meets the goal under {v['goal_p']:.0%} of the belief, cost spread "
+             f"{spread:.2f} and regret {regret:.2f} tolerances ({v['cost_std'] * 100:.1f} / "
+             f"{v['regret'] * 100:.1f} cm; over {v['n_compared']:.0f} candidates, "
+             f"{v['disagree']:.0%} of the belief prefers another)")  # fmt: skip
+    if v["goal_p"] >= sc.explore_goal_p or (
+        spread < sc.explore_spread and regret < sc.explore_regret
+    ):
+        why = (f"auto: task, the joints' uncertainty does not change the task: {stake}; explore "
+               f"needs goal share < {sc.explore_goal_p:.0%} and spread >= {sc.explore_spread} "
+               f"or regret >= {sc.explore_regret}")  # fmt: skip
+        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
+    explore_budget = None if budget is None else budget - task_budget
+    explore_samples = None
+    if req.sample_budget is not None:
+        explore_samples = max(int(np.ceil((1.0 - share) * req.sample_budget)), 1)
+    exp_obj = _Objective(PlanMode.AUTO, goal, cfg, req.risk_aversion, classes)
+    explored, _, why_not = _plan_sequence(
+        dynamics, scene, req, PlanMode.AUTO, exp_obj, cfg, clock, rng, stage, clock.deadline,
+        explore_budget, explore_samples, 1, None,
+    )  # fmt: skip
+    if not explored:
+        why = f"auto: task, at stake ({stake}) but no exploring push was found ({why_not})"
+        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
+    e = explored[0].values
+    extra = e["info_rel"] - v["info_rel"]
+    info = (f"the exploring push tells {e['info_rel']:.2f} nats about the goal-relevant joints "
+            f"(of {h_rel:.2f}), the task push {v['info_rel']:.2f}: +{extra:.2f}")  # fmt: skip
+    need = max(sc.explore_info_margin, sc.explore_resolve * h_rel)
+    if e["info_rel"] < sc.min_info_gain or extra < need:
+        why = (f"auto: task, at stake ({stake}) but exploring does not pay: {info} < "
+               f"{need:.2f} nats needed")  # fmt: skip
+        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
+    why = f"auto: explore, at stake ({stake}) and {info} >= {need:.2f} nats needed"
+    return _result(explored, PlanMode.EXPLORE, why, req, cfg, scene, clock, version, stage)
+
+
 def plan_scene(
     dynamics: Dynamics,
     scene: Scene,
@@ -641,7 +838,7 @@ def plan_scene(
     budget = req.time_budget_s
     clock = _Clock(start, start + (budget if budget is not None else np.inf))
     rng = np.random.default_rng(req.seed)
-    mode, reason = _choose_mode(req, scene.belief, cfg)
+    mode, reason = _requested(req, scene.belief)
     if mode is not PlanMode.EXPLORE and goal_met_now(scene.pos, req.goal):
         return _empty_result(
             PlanStatus.GOAL_ALREADY_MET, "the current state already meets the goal",
@@ -658,57 +855,20 @@ def plan_scene(
         q_start=np.asarray(req.q_start, dtype=float),
     )
     clock.add("other", t0)
-    objective = _Objective(mode, req.goal, cfg, req.risk_aversion)
     warm = np.asarray(req.warm_start, dtype=float) if req.warm_start else None
     n_p = cand.n_params(cfg.push)
     if warm is not None and warm.shape[-1] != n_p:
         raise PlanRequestError("warm_start", f"rows must have {n_p} values, got {warm.shape}")
-    shares = np.array([0.6] + [0.4 / max(req.n_pushes - 1, 1)] * (req.n_pushes - 1))
-    shares = shares / shares.sum()
-    reserve = 0.05 * (1 + req.n_alternatives)  # seconds kept for IK + Ruckig of the winners
-    choices: list[_Choice] = []
-    status, message = PlanStatus.SUCCESS, ""
-    first_stage = stage
-    for p in range(req.n_pushes):
-        now = time.perf_counter()
-        if budget is None:
-            stage_deadline = np.inf
-        else:
-            margin = cfg.budget_margin * budget  # for the estimates' error (shared CPUs)
-            left = clock.deadline - margin - now - reserve * (req.n_pushes - p)
-            stage_deadline = now + max(left, 0.0) * shares[p] / shares[p:].sum()
-        sample_budget = None
-        if req.sample_budget is not None:
-            sample_budget = max(int(req.sample_budget * shares[p]), 1)
-        layout = _layout(scene, stage.pos0[0], req.goal, mode)
-        stage_warm = None if warm is None or p >= len(warm) else warm[p:]
-        cache: Cache = {}
-        search = _search_push(
-            dynamics, stage, layout, objective, cfg, req, rng, clock, stage_deadline,
-            sample_budget, stage_warm, cache,
-        )  # fmt: skip
-        hard = clock.deadline + 0.5 * budget if budget is not None else np.inf
-        choice, st, msg = _verify(search, stage, dynamics, objective, cache, cfg, req, clock, hard)
-        if choice is None:
-            if p == 0:
-                status, message = st, msg
-            break
-        choices.append(choice)
-        end = choice.traj[:, -1]  # (H, N, 2): the next push starts from this outcome
-        stage = replace(
-            stage,
-            pos0=end,
-            vel0=(choice.traj[:, -1] - choice.traj[:, -2]) / FRAME_DT,
-            q_start=choice.robot.trajectory.q[-1],
-        )
+    if mode is PlanMode.AUTO:
+        return _plan_auto(dynamics, scene, req, cfg, clock, rng, stage, warm, model_version)
+    objective = _Objective(mode, req.goal, cfg, req.risk_aversion)
+    choices, status, message = _plan_sequence(
+        dynamics, scene, req, mode, objective, cfg, clock, rng, stage, clock.deadline, budget,
+        req.sample_budget, req.n_pushes, warm,
+    )  # fmt: skip
     if not choices:
-        return _empty_result(status, message, _result_mode(mode), reason, req, cfg, scene, clock,
-                             model_version)  # fmt: skip
-    return _result(choices, mode, reason, req, cfg, scene, clock, model_version, first_stage)
-
-
-def _result_mode(mode: PlanMode) -> PlanMode:
-    return PlanMode.EXPLORE if mode is PlanMode.AUTO else mode
+        return _empty_result(status, message, mode, reason, req, cfg, scene, clock, model_version)
+    return _result(choices, mode, reason, req, cfg, scene, clock, model_version, stage)
 
 
 def _result(
@@ -728,11 +888,7 @@ def _result(
     w = weights[:, None, None, None]
     mean = (w * first.traj).sum(0)
     std = np.sqrt(np.maximum((w * (first.traj - mean) ** 2).sum(0), 0.0))
-    out_mode = _result_mode(mode)
     info = first.values["info"]
-    if mode is PlanMode.AUTO and info < cfg.score.min_info_gain:
-        out_mode = PlanMode.TASK
-        reason += f"; no informative push (best gain {info:.3f} nats), task instead"
     robot = first.robot
     T1 = len(first.hand)
     clock.add("other", t0)
@@ -740,7 +896,7 @@ def _result(
     return PlanResult(
         status=PlanStatus.SUCCESS,
         message=msg,
-        mode=out_mode,
+        mode=mode,
         mode_reason=reason,
         joint_names=JOINT_NAMES,
         q_start=np.asarray(req.q_start, dtype=float),

@@ -88,7 +88,25 @@ def test_explore_and_auto_on_brdpn(model: BRDPN) -> None:
     assert ex.ok and ex.mode is PlanMode.EXPLORE and ex.info_gain > 0.0
     auto = plan(model, state, _req(mode=PlanMode.AUTO))
     assert auto.ok and auto.mode in (PlanMode.EXPLORE, PlanMode.TASK)
-    assert "auto" in auto.mode_reason
+    assert auto.mode_reason.startswith("auto: " + auto.mode.value)
+    again = plan(model, state, _req(mode=PlanMode.AUTO))
+    assert again.push.params == auto.push.params and again.mode_reason == auto.mode_reason
+    task = plan(model, state, _req())
+    if auto.mode is PlanMode.TASK:  # the task search of auto is task mode's, sample for sample
+        assert auto.push.params == task.push.params
+    last = plan(model, state, _req(mode=PlanMode.AUTO, pushes_left=1))
+    assert last.mode is PlanMode.TASK and "1 push(es) left" in last.mode_reason
+    assert last.push.params == task.push.params
+
+
+def test_auto_on_a_certain_brdpn_belief_is_task_mode(model: BRDPN) -> None:
+    allowed = np.zeros((4, 4, 4), dtype=bool)
+    allowed[..., 0] = True  # only "none": the belief is certain
+    state = _observed(model, allowed)
+    auto = plan(model, state, _req(mode=PlanMode.AUTO))
+    task = plan(model, state, _req())
+    assert auto.mode is PlanMode.TASK and "certain belief" in auto.mode_reason
+    assert auto.push.params == task.push.params
 
 
 def test_fixed_joint_model_plans_with_two_classes() -> None:

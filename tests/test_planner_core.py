@@ -14,9 +14,9 @@ import pytest
 from planner import candidates as cand
 from planner.api import Goal, GroupTarget, ObjectTarget, Region
 from planner.config import OptimiserConfig, PushSpace, ScoreConfig
-from planner.hypotheses import pair_entropy, relevant_entropy, sample_hypotheses
+from planner.hypotheses import pair_entropy, relevant_classes, relevant_entropy, sample_hypotheses
 from planner.optimizer import minimise
-from planner.scoring import goal_arrays, info_gain, risk, task_cost
+from planner.scoring import goal_arrays, info_gain, relevant_info_gain, risk, task_cost
 from planner.toy import components, toy_dynamics
 
 
@@ -151,6 +151,37 @@ def test_info_gain_reaches_the_hypothesis_entropy_when_outcomes_separate() -> No
     w = np.array([0.3, 0.7])
     gain = info_gain(traj, w, sigma=0.01, n_frames=2)
     assert gain[0] == pytest.approx(-(w * np.log(w)).sum(), rel=1e-6)
+
+
+def test_relevant_classes_group_hypotheses_that_agree_on_the_goals_pairs() -> None:
+    hyps = np.zeros((4, 3, 3), dtype=int)
+    hyps[1, 1, 2] = hyps[1, 2, 1] = 1  # differs from 0 only on the pair 1-2
+    hyps[2, 0, 1] = hyps[2, 1, 0] = 2  # differs on 0-1
+    hyps[3] = hyps[2]
+    hyps[3, 1, 2] = hyps[3, 2, 1] = 1
+    np.testing.assert_array_equal(relevant_classes(hyps, (0,)), [0, 0, 1, 1])
+    np.testing.assert_array_equal(relevant_classes(hyps, None), [0, 1, 2, 3])
+    np.testing.assert_array_equal(relevant_classes(hyps, (2,)), [0, 1, 0, 1])
+
+
+def test_relevant_info_gain_counts_only_what_tells_the_classes_apart() -> None:
+    """Four hypotheses, every outcome separated: the whole entropy (log 4) about which
+    hypothesis holds, but only log 2 about which of two classes; one class: nothing."""
+    traj = np.zeros((4, 1, 3, 1, 2))
+    traj[:, 0, 1:, 0, 0] = np.array([0.0, 0.5, 1.0, 1.5])[:, None]
+    w = np.full(4, 0.25)
+    full = info_gain(traj, w, 0.01, 2)
+    assert full[0] == pytest.approx(np.log(4), rel=1e-6)
+    assert relevant_info_gain(traj, w, np.array([0, 0, 1, 1]), 0.01, 2)[0] == pytest.approx(
+        np.log(2), rel=1e-6
+    )
+    np.testing.assert_allclose(relevant_info_gain(traj, w, np.arange(4), 0.01, 2), full)
+    assert relevant_info_gain(traj, w, np.zeros(4, dtype=int), 0.01, 2)[0] == pytest.approx(0.0)
+    # a push that separates only the hypotheses inside each class tells nothing relevant
+    inside = np.zeros_like(traj)
+    inside[[1, 3], 0, 1:, 0, 0] = 0.5
+    assert relevant_info_gain(inside, w, np.array([0, 0, 1, 1]), 0.01, 2)[0] < 1e-9
+    assert info_gain(inside, w, 0.01, 2)[0] == pytest.approx(np.log(2), rel=1e-6)
 
 
 def test_two_object_literal_case_separating_push_is_most_informative() -> None:
@@ -331,3 +362,11 @@ def test_configs_refuse_bad_values_naming_the_field() -> None:
         OptimiserConfig(init_std=(0.1, 0.1))
     with pytest.raises(ValueError, match=r"^length_min"):
         PushSpace(length_min=0.5)
+    with pytest.raises(ValueError, match=r"^explore_goal_p"):
+        ScoreConfig(explore_goal_p=0.0)
+    with pytest.raises(ValueError, match=r"^explore_min_pushes_left"):
+        ScoreConfig(explore_min_pushes_left=0)
+    with pytest.raises(ValueError, match=r"^info_sigma"):
+        ScoreConfig(info_sigma=0.0)
+    with pytest.raises(ValueError, match=r"^explore_spread"):
+        ScoreConfig(explore_spread=-1.0)

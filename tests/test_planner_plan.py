@@ -22,6 +22,7 @@ from planner.api import (
     Region,
     validate_request,
 )
+from planner.hypotheses import relevant_entropy
 from planner.shell import Scene, plan_scene
 from planner.toy import toy_dynamics
 from planner.ur10 import JOINT_NAMES, REST_Q
@@ -128,16 +129,83 @@ def test_certain_belief_gives_zero_information() -> None:
     assert len(res.hypothesis_weights) == 1
 
 
-def test_auto_explores_while_the_goal_relevant_joint_is_uncertain() -> None:
-    unsure = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO))
-    assert unsure.mode is PlanMode.EXPLORE and "explore" in unsure.mode_reason
-    assert unsure.info_gain > 0.5
-    sure = plan_scene(DYN, _scene([0.02, 0.98, 0, 0]), _req(mode=PlanMode.AUTO))
-    assert sure.mode is PlanMode.TASK and "task" in sure.mode_reason
-    # an uncertain joint between objects the goal does not involve does not matter
-    goal = Goal(targets=(ObjectTarget(2, (-0.2, 0.25), 0.02),))
-    other = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO, goal=goal))
-    assert other.mode is PlanMode.TASK
+STILL_GOAL = Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), still=(1,))
+"""Object 0 to its target while object 1 stays put, the joint 0-1 fixed or absent (50/50):
+pushing 0 to the target fails the goal in one hypothesis of two, so the task's decision
+depends on the joint (see test_task_is_risk_aware_under_an_uncertain_joint)."""
+
+
+def test_auto_is_exactly_the_task_plan_when_the_belief_is_certain() -> None:
+    auto = plan_scene(DYN, _scene(), _req(mode=PlanMode.AUTO))
+    task = plan_scene(DYN, _scene(), _req(mode=PlanMode.TASK))
+    assert auto.ok and auto.mode is PlanMode.TASK
+    assert auto.mode_reason == "auto: task, certain belief (1 hypothesis)"
+    assert auto.push.params == task.push.params and auto.n_scored == task.n_scored
+    np.testing.assert_array_equal(auto.trajectory.q, task.trajectory.q)
+
+
+def test_auto_does_not_explore_when_the_uncertain_pair_does_not_change_the_goal() -> None:
+    """The joint 0-1 is a coin toss. (a) The goal is object 2's: no hypothesis differs on a
+    pair touching it. (b) The goal is object 0's, and whether 1 is dragged along changes
+    nothing the goal asks for (the toy's objects do not push each other): the entropy
+    rule explored here (pair entropy log 2 > 0.4 nats); the task push meets the goal under
+    every hypothesis, so auto plans exactly the task."""
+    unsure = _scene([0.5, 0.5, 0, 0])
+    goal2 = Goal(targets=(ObjectTarget(2, (-0.2, 0.25), 0.02),))
+    far = plan_scene(DYN, unsure, _req(mode=PlanMode.AUTO, goal=goal2))
+    assert far.ok and far.mode is PlanMode.TASK
+    assert "agree on every pair touching the goal's objects" in far.mode_reason
+    assert relevant_entropy(unsure.belief, (0,)) == pytest.approx(np.log(2))
+    auto = plan_scene(DYN, unsure, _req(mode=PlanMode.AUTO))
+    task = plan_scene(DYN, unsure, _req(mode=PlanMode.TASK))
+    assert auto.ok and auto.mode is PlanMode.TASK
+    assert "does not change the task" in auto.mode_reason
+    assert "under 100% of the belief" in auto.mode_reason
+    assert auto.push.params == task.push.params and auto.goal_probability == 1.0
+    assert auto.info_gain > 0.5  # the task push is informative itself (1 follows 0 or not)
+
+
+def test_auto_explores_when_the_hypotheses_predict_different_goal_outcomes() -> None:
+    res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO, goal=STILL_GOAL))
+    assert res.ok and res.mode is PlanMode.EXPLORE
+    assert res.mode_reason.startswith("auto: explore, at stake")
+    assert "regret" in res.mode_reason and "nats needed" in res.mode_reason
+    assert res.info_gain > 0.5
+    # the exploring push moves 0 or 1 so that whether the other follows tells the joint
+    assert res.pred_std[-1, :2].max() > 0.005
+    task = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.TASK, goal=STILL_GOAL))
+    assert task.ok and task.info_gain < 0.1 and task.goal_probability == 0.0
+    # under a time budget the task search and the exploring search share it
+    timed = plan_scene(
+        DYN, _scene([0.5, 0.5, 0, 0]),
+        _req(mode=PlanMode.AUTO, goal=STILL_GOAL, time_budget_s=1.0, sample_budget=None),
+    )  # fmt: skip
+    assert timed.ok and timed.mode is PlanMode.EXPLORE
+
+
+@pytest.mark.parametrize(("left", "explores"), [(1, False), (2, False), (3, True), (None, True)])
+def test_auto_never_explores_on_the_last_pushes(left: int | None, explores: bool) -> None:
+    req = _req(mode=PlanMode.AUTO, goal=STILL_GOAL, pushes_left=left)
+    res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), req)
+    assert res.ok and (res.mode is PlanMode.EXPLORE) is explores
+    if not explores:
+        assert res.mode_reason == (
+            f"auto: task, {left} push(es) left < 3: no exploring on the last pushes"
+        )
+        task = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), replace(req, mode=PlanMode.TASK))
+        assert res.push.params == task.push.params
+
+
+def test_auto_is_seeded() -> None:
+    req = _req(mode=PlanMode.AUTO, goal=STILL_GOAL, n_hypotheses=4)
+    a = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), req)
+    b = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), req)
+    assert a.mode is b.mode is PlanMode.EXPLORE and a.mode_reason == b.mode_reason
+    assert a.push.params == b.push.params and a.n_scored == b.n_scored
+    np.testing.assert_array_equal(a.trajectory.q, b.trajectory.q)
+    np.testing.assert_array_equal(a.pred_mean, b.pred_mean)
+    c = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), replace(req, seed=2))
+    assert c.push.params != a.push.params
 
 
 def test_group_region_goal() -> None:
@@ -204,6 +272,7 @@ def test_warm_start_seeds_the_search() -> None:
         ({"n_hypotheses": 0}, "n_hypotheses"),
         ({"mode": "dance"}, "mode"),
         ({"speed": 3.0}, "speed"),
+        ({"pushes_left": 0}, "pushes_left"),
     ],
 )
 def test_bad_requests_raise_naming_the_field(change: dict, field: str) -> None:
