@@ -31,7 +31,7 @@ from brdpn.configs import n_model_classes, session_belief_config, session_physic
 from brdpn.joints import JOINT_NAMES, NUM_JOINT_CLASSES
 from brdpn.physics import PhysicsConfig, PhysicsNet
 from brdpn.rescore import MAX_WINDOW, RescoreConfig, hypothesis_weights, pair_posterior
-from brdpn.system import belief_logits, pair_matrix, rollout
+from brdpn.system import auto_workers, belief_logits, pair_matrix, rollout
 
 log = logging.getLogger(__name__)
 
@@ -141,6 +141,7 @@ class BRDPN:
         belief: BeliefNet,
         meta: dict[str, Any] | None = None,
         device: str | torch.device = "cpu",
+        rollout_workers: int = 1,
     ) -> None:
         if physics.config.n_classes != belief.config.n_classes:
             raise ValueError(
@@ -160,6 +161,24 @@ class BRDPN:
         prior4 = np.zeros(NUM_JOINT_CLASSES)
         prior4[: self.model_classes] = prior
         self.class_prior: np.ndarray = prior4 / prior4.sum()
+        self.rollout_workers = rollout_workers
+
+    @property
+    def rollout_workers(self) -> int:
+        """Threads a batched rollout (``rollout``, ``predict``) is split over (1: serial).
+
+        0 when set means `brdpn.system.auto_workers` (the available cores divided by
+        torch's intra-op threads), resolved when set; batches of fewer than
+        `brdpn.system.PARALLEL_MIN_ROWS` scenes run serially. Results equal the serial
+        ones to float32 rounding.
+        """
+        return self._rollout_workers
+
+    @rollout_workers.setter
+    def rollout_workers(self, n: int) -> None:
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
+            raise ValueError(f"rollout_workers must be an integer >= 0, got {n!r}")
+        self._rollout_workers = int(n) if n else auto_workers()
 
     @property
     def supported_classes(self) -> tuple[str, ...]:
@@ -457,6 +476,7 @@ class BRDPN:
             torch.tensor(d, dtype=f32, device=dev).expand(K, N),
             torch.full((K,), float(hand_diameter), dtype=f32, device=dev),
             rel_t,
+            workers=self.rollout_workers,
         )
         return out.double().cpu().numpy()
 

@@ -12,6 +12,13 @@ Shapes: B scenes, N objects (padded), T frames, P ordered pairs, C joint classes
 
 from __future__ import annotations
 
+import math
+import os
+import threading
+from collections import deque
+from collections.abc import Callable
+from typing import Any, TypeVar
+
 import torch
 
 from brdpn.belief_net import BeliefNet
@@ -24,6 +31,8 @@ from brdpn.graph import (
     reverse_pairs,
 )
 from brdpn.physics import FAST_EDGE_DYNAMIC, FastPhysics, PhysicsNet
+
+T = TypeVar("T")
 
 
 def _counts(counts: torch.Tensor | None, B: int, N: int, device: torch.device) -> torch.Tensor:
@@ -140,13 +149,20 @@ def rollout(
     relations: torch.Tensor,
     counts: torch.Tensor | None = None,
     chunk: int | None = None,
+    workers: int = 1,
+    min_parallel_rows: int | None = None,
 ) -> torch.Tensor:
     """Roll the physics net out along given hand paths.
 
     Differentiable when gradients are enabled (or the net is in training mode): then it is
     `rollout_reference`. Otherwise (inference) it runs `fast_rollout` over chunks of at
     most ``chunk`` scenes (default `ROLLOUT_CHUNK`; scenes are independent, so the result
-    is the same), equal to `rollout_reference` to float32 rounding.
+    is the same), equal to `rollout_reference` to float32 rounding. With ``workers`` > 1
+    and at least ``min_parallel_rows`` scenes, the scenes are split into contiguous,
+    near-equal parts (at most ``chunk`` each, a multiple of ``workers`` of them) that the
+    calling thread and ``workers - 1`` persistent helper threads roll out concurrently
+    (`parallel_map`; each torch op runs on its calling thread and releases the GIL). The
+    result equals the serial one to float32 rounding.
 
     Args:
         pos0: object positions at the start frame (m).
@@ -157,6 +173,9 @@ def rollout(
             model's classes.
         counts: objects per scene (None: all N).
         chunk: scenes per chunk of the inference path (None: `ROLLOUT_CHUNK`).
+        workers: threads rolling the chunks out (1: serial, the caller alone).
+        min_parallel_rows: fewest scenes worth splitting over threads (None:
+            `PARALLEL_MIN_ROWS`).
 
     Shapes:
         pos0 (B, N, 2), disp0 (B, N, 2), hand (B, T+1, 2), diameters (B, N), hand_diameter (B,),
@@ -164,25 +183,148 @@ def rollout(
     """
     if chunk is not None and chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     args = (pos0, disp0, hand, diameters, hand_diameter, relations, counts)
     if net.training or (torch.is_grad_enabled() and _needs_grad(net, args)):
         return rollout_reference(net, *args)
     B = pos0.shape[0]
     size = chunk or ROLLOUT_CHUNK
+    fewest = max(2, PARALLEL_MIN_ROWS if min_parallel_rows is None else min_parallel_rows)
+    parallel = workers > 1 and fewest <= B
     with torch.no_grad():
         fast = net.fast()
-        if size >= B:
+        if size >= B and not parallel:
             return fast_rollout(fast, *args)
-        parts = []
-        for a in range(0, B, size):
-            sl = slice(a, a + size)
-            part = [x if x is None else x[sl] for x in args]
-            parts.append(fast_rollout(fast, *part))
-        return torch.cat(parts, 0)
+        bounds = _part_bounds(B, size, workers if parallel else 1)
+
+        def part(a: int, b: int) -> torch.Tensor:
+            return fast_rollout(fast, *[x if x is None else x[a:b] for x in args])
+
+        if not parallel:
+            return torch.cat([part(a, b) for a, b in bounds], 0)
+        inference = torch.is_inference_mode_enabled()
+
+        def task(a: int, b: int) -> torch.Tensor:
+            with torch.inference_mode(inference), torch.no_grad():  # thread-local modes
+                return part(a, b)
+
+        fns = [lambda a=a, b=b: task(a, b) for a, b in bounds]
+        return torch.cat(parallel_map(fns, workers), 0)
 
 
 ROLLOUT_CHUNK: int = 64
 """Scenes per chunk of an inference rollout (keeps the per-frame working set in cache)."""
+
+PARALLEL_MIN_ROWS: int = 4
+"""Default fewest scenes a rollout with ``workers`` > 1 splits over threads."""
+
+
+def _part_bounds(B: int, size: int, workers: int) -> list[tuple[int, int]]:
+    """Contiguous [a, b) parts of B scenes: at most ``size`` each, near-equal, and a
+    multiple of ``workers`` of them (when B allows), so that every thread gets as much."""
+    n = min(B, workers * math.ceil(B / (workers * size)))
+    q, r = divmod(B, n)
+    out, a = [], 0
+    for i in range(n):
+        b = a + q + (1 if i < r else 0)
+        out.append((a, b))
+        a = b
+    return out
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask; at least 1)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def auto_workers() -> int:
+    """Rollout threads that fill the cores without oversubscribing torch's own threads:
+    the available cores divided by torch's intra-op thread count (at least 1)."""
+    return max(1, available_cores() // max(1, torch.get_num_threads()))
+
+
+class _Helpers:
+    """Persistent daemon threads that run posted jobs (drains of `parallel_map` calls)."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._jobs: deque[Callable[[], None]] = deque()
+        self._threads: list[threading.Thread] = []
+
+    @property
+    def size(self) -> int:
+        """Helper threads started so far (they are started on demand and never stop)."""
+        with self._cv:
+            return len(self._threads)
+
+    def post(self, job: Callable[[], None], copies: int, threads: int) -> None:
+        """Queue ``copies`` runs of ``job``; start helpers until there are ``threads``."""
+        with self._cv:
+            while len(self._threads) < threads:
+                t = threading.Thread(
+                    target=self._loop, name=f"brdpn-rollout-{len(self._threads)}", daemon=True
+                )
+                t.start()
+                self._threads.append(t)
+            self._jobs.extend([job] * copies)
+            self._cv.notify(copies)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cv:
+                while not self._jobs:
+                    self._cv.wait()
+                job = self._jobs.popleft()
+            job()  # never raises: `parallel_map`'s drain keeps its own errors
+
+
+_HELPERS = _Helpers()
+
+
+def parallel_map(fns: list[Callable[[], T]], workers: int) -> list[T]:
+    """Call every function of ``fns`` on the calling thread and ``workers - 1`` helpers.
+
+    The caller and the helpers take the next not yet started function until none is
+    left, so a helper busy with another call never delays this one: the caller then runs
+    the rest itself and waits only for functions a helper has already started. Results
+    come back in order; the first exception raised by any of them is re-raised here.
+    """
+    n = len(fns)
+    if workers <= 1 or n <= 1:
+        return [f() for f in fns]
+    results: list[Any] = [None] * n
+    errors: list[BaseException] = []
+    lock = threading.Lock()
+    finished = threading.Event()
+    progress = {"next": 0, "done": 0}
+
+    def drain() -> None:
+        while True:
+            with lock:
+                i = progress["next"]
+                if i >= n:
+                    return
+                progress["next"] = i + 1
+            try:
+                results[i] = fns[i]()
+            except BaseException as e:  # re-raised by the caller
+                errors.append(e)
+            with lock:
+                progress["done"] += 1
+                if progress["done"] == n:
+                    finished.set()
+
+    helpers = min(workers, n) - 1
+    _HELPERS.post(drain, helpers, workers - 1)
+    drain()
+    finished.wait()
+    if errors:
+        raise errors[0]
+    return results
 
 
 def _needs_grad(net: PhysicsNet, args: tuple) -> bool:

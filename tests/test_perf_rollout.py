@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import threading
 
 import numpy as np
 import pytest
@@ -25,7 +26,7 @@ import torch
 from brdpn.api import BRDPN
 from brdpn.configs import release_physics_config, session_physics_config
 from brdpn.physics import PhysicsNet
-from brdpn.system import fast_rollout, rollout, rollout_reference
+from brdpn.system import auto_workers, fast_rollout, parallel_map, rollout, rollout_reference
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -162,19 +163,31 @@ def test_gradients_and_training_mode_take_the_reference_path() -> None:
     assert pos0.grad is not None and float(pos0.grad.abs().sum()) > 0
 
 
+def _observed(
+    model: BRDPN, seed: int, N: int, spacing: float, end_x: float, T: int, ys: tuple
+) -> tuple[np.ndarray, object, np.ndarray]:
+    """A row of N objects observed for 4 frames, and straight pushes along it at ``ys``.
+
+    Shapes: -> pos (N, 2), belief state, paths (len(ys), T + 1, 2)
+    """
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-0.15, 0.15, (N, 2)) * (spacing / 0.12)  # jitter scales with spacing
+    pos += np.arange(N)[:, None] * [spacing, 0.0]
+    state = model.new_belief(np.full(N, 0.1))
+    hand = np.stack([np.linspace(-0.4, -0.3, 4), np.zeros(4)], 1)
+    state = model.observe(state, np.repeat(pos[None], 4, 0), hand)
+    paths = np.stack(
+        [np.stack([np.linspace(-0.3, end_x, T + 1), np.full(T + 1, y)], 1) for y in ys]
+    )
+    return pos, state, paths
+
+
 def test_api_predict_is_unchanged_by_the_fast_path() -> None:
     """``BRDPN.predict`` through the fast rollout equals it through the reference loop."""
     import brdpn.api as api
 
     model = BRDPN.load("default-mixed")
-    rng = np.random.default_rng(0)
-    pos = rng.uniform(-0.15, 0.15, (5, 2)) + np.arange(5)[:, None] * [0.12, 0.0]
-    state = model.new_belief(np.full(5, 0.1))
-    hand = np.stack([np.linspace(-0.4, -0.3, 4), np.zeros(4)], 1)
-    state = model.observe(state, np.repeat(pos[None], 4, 0), hand)
-    paths = np.stack(
-        [np.stack([np.linspace(-0.3, 0.2, 41), np.full(41, y)], 1) for y in (-0.05, 0.0, 0.04)]
-    )
+    pos, state, paths = _observed(model, 0, 5, 0.12, 0.2, 40, (-0.05, 0.0, 0.04))
     fast = model.predict(state, paths, 6, np.random.default_rng(1))
     original = api.rollout
     api.rollout = lambda net, *a, **k: rollout_reference(net, *a)
@@ -188,3 +201,110 @@ def test_api_predict_is_unchanged_by_the_fast_path() -> None:
     np.testing.assert_allclose(fast.samples, ref.samples, atol=2e-5, rtol=0)  # measured 4e-6
     np.testing.assert_allclose(fast.most_likely, ref.most_likely, atol=2e-5, rtol=0)
     assert float(np.abs(ref.most_likely[:, -1] - pos).max()) > 0.05
+
+
+# ---------------------------------------------------------------------- parallel rollout
+
+
+@pytest.mark.parametrize(
+    ("B", "chunk", "workers"),
+    [(2, 64, 2), (5, 64, 2), (11, 64, 3), (11, 3, 2), (23, 4, 3)],
+    ids=["B2-w2", "B5-w2", "B11-w3", "B11-chunk3-w2", "B23-chunk4-w3"],
+)
+def test_parallel_rollout_equals_serial(B: int, chunk: int, workers: int) -> None:
+    """Rows split over threads give the serial result to float32 rounding (padded scenes,
+    soft relations): the first frames to 1e-6 m, the whole rollout within the envelope."""
+    net = BRDPN.load("default-mixed").physics
+    sc = _scenes(5 + B, B=B, N=6, C=4, T=20)
+    counts = torch.tensor([6 - (b % 4) for b in range(B)])
+    padded = {k: v.clone() for k, v in sc.items()}
+    for b, n in enumerate(counts.tolist()):
+        for k in ("pos0", "disp0", "diameters"):
+            padded[k][b, n:] = 0.0
+    kw = {"chunk": chunk, "workers": workers, "min_parallel_rows": 2}
+    for scenes, cnt in ((padded, counts), (sc, None)):
+        with torch.no_grad():
+            serial = rollout(net, **scenes, counts=cnt, chunk=chunk)
+            par = rollout(net, **scenes, counts=cnt, **kw)
+        assert float((serial[:, -1] - scenes["pos0"]).norm(dim=-1).max()) > 0.005
+        torch.testing.assert_close(par[:, :3], serial[:, :3], atol=SHORT_ATOL_M, rtol=0)
+        exact = _as_float64(net, scenes if cnt is None else {**scenes, "counts": cnt})
+        envelope = _rounding_envelope(net, scenes, exact, counts=cnt)
+        err = float((par - exact).abs().max())
+        assert err <= 2 * envelope + SHORT_ATOL_M, (err, envelope)
+    for b, n in enumerate(counts.tolist()):
+        assert torch.all(rollout(net, **padded, counts=counts, **kw)[b, :, n:] == 0)
+
+
+def test_parallel_rollout_under_inference_mode_and_argument_checks() -> None:
+    net = BRDPN.load("default-mixed").physics
+    sc = _scenes(9, B=8, N=5, C=4, T=10)
+    with torch.inference_mode():
+        serial = rollout(net, **sc)
+        par = rollout(net, **sc, workers=2, min_parallel_rows=2)
+    assert par.is_inference()
+    torch.testing.assert_close(par, serial, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="workers"):
+        rollout(net, **sc, workers=0)
+
+
+def test_parallel_map_runs_concurrently_in_order_and_reraises() -> None:
+    barrier = threading.Barrier(2)
+
+    def meet(i: int) -> int:
+        barrier.wait(timeout=30)  # raises unless a second thread runs the other one
+        return i
+
+    assert parallel_map([lambda: meet(0), lambda: meet(1)], 2) == [0, 1]
+    assert parallel_map([lambda i=i: i * i for i in range(7)], 3) == [0, 1, 4, 9, 16, 25, 36]
+
+    def boom() -> int:
+        raise ValueError("part failed")
+
+    with pytest.raises(ValueError, match="part failed"):
+        parallel_map([lambda: 1, boom, lambda: 3], 2)
+    assert parallel_map([lambda: 5, lambda: 6], 2) == [5, 6]  # still usable
+
+
+def test_parallel_map_does_not_wait_for_busy_helpers() -> None:
+    """With every helper blocked by another call, a call runs all its parts itself."""
+    from brdpn.system import _HELPERS
+
+    release = threading.Event()
+    helpers = max(1, _HELPERS.size)
+    started = threading.Semaphore(0)
+
+    def hold() -> None:
+        started.release()
+        assert release.wait(timeout=60)
+
+    other = threading.Thread(target=parallel_map, args=([hold] * (helpers + 1), helpers + 1))
+    other.start()
+    try:
+        for _ in range(helpers + 1):  # every helper and the other caller are now blocked
+            assert started.acquire(timeout=30)
+        done = parallel_map([lambda i=i: (i, threading.get_ident()) for i in range(4)], 2)
+        assert [i for i, _ in done] == [0, 1, 2, 3]
+        assert {t for _, t in done} == {threading.get_ident()}
+        assert not release.is_set()
+    finally:
+        release.set()
+        other.join(timeout=60)
+    assert not other.is_alive()
+
+
+def test_api_predict_parallel_equals_serial() -> None:
+    model = BRDPN.load("default-mixed")
+    _, state, paths = _observed(model, 3, 6, 0.1, 0.3, 30, (-0.04, 0.0, 0.03))
+    assert model.rollout_workers == 1
+    serial = model.predict(state, paths, 6, np.random.default_rng(2))
+    model.rollout_workers = 2
+    par = model.predict(state, paths, 6, np.random.default_rng(2))
+    np.testing.assert_array_equal(par.hypotheses, serial.hypotheses)
+    np.testing.assert_allclose(par.samples, serial.samples, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(par.most_likely, serial.most_likely, atol=1e-6, rtol=0)
+    model.rollout_workers = 0
+    assert model.rollout_workers == auto_workers() >= 1
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="rollout_workers"):
+            model.rollout_workers = bad
