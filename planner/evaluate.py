@@ -259,7 +259,8 @@ def tasks(cfg: EvalConfig) -> Iterator[Task]:
 @dataclass(frozen=True)
 class Outcome:
     """A policy's choice: the contact path to execute (None: nothing reachable), its speed,
-    the planning time, a status word, candidates scored and the predicted goal distance."""
+    the planning time, a status word, candidates scored, the predicted goal distance, and
+    the plan's mode and why (planners only)."""
 
     path: np.ndarray | None
     speed: float
@@ -268,6 +269,7 @@ class Outcome:
     n_scored: int = 0
     predicted_m: float = float("nan")
     mode: str = ""
+    mode_reason: str = ""
 
 
 def random_push(
@@ -391,7 +393,7 @@ class PlannerPolicy(Policy):
             pred = float(np.linalg.norm(res.pred_mean[-1, self.task.index] - tgt))
         path = res.push.path_xy if res.ok else None
         return Outcome(path, self.speed, res.planning_time_s, res.status.value, res.n_scored,
-                       pred, res.mode.value)  # fmt: skip
+                       pred, res.mode.value, res.mode_reason)  # fmt: skip
 
     def observe(self, rec_pos: np.ndarray, rec_hand: np.ndarray) -> None:
         if self.believes:
@@ -436,7 +438,7 @@ def task_episode(task: Task, planner: str, model: BRDPN, cfg: EvalConfig) -> dic
                 out = policy.choose(world, pos, vel, q, k)
                 row = {"status": out.status, "planning_s": out.planning_s,
                        "n_scored": out.n_scored, "predicted_m": out.predicted_m,
-                       "mode": out.mode}  # fmt: skip
+                       "mode": out.mode, "mode_reason": out.mode_reason}  # fmt: skip
                 if out.path is not None:
                     try:
                         rec = _execute(world, out.path, out.speed, cfg.arm)

@@ -811,7 +811,7 @@ def _plan_auto(
     e = explored[0].values
     extra = e["info_rel"] - v["info_rel"]
     info = (f"the exploring push tells {e['info_rel']:.2f} nats about the goal-relevant joints "
-            f"(of {h_rel:.2f}), the task push {v['info_rel']:.2f}: +{extra:.2f}")  # fmt: skip
+            f"(of {h_rel:.2f}), the task push {v['info_rel']:.2f}: {extra:+.2f}")  # fmt: skip
     need = max(sc.explore_info_margin, sc.explore_resolve * h_rel)
     if e["info_rel"] < sc.min_info_gain or extra < need:
         why = (f"auto: task, at stake ({stake}) but exploring does not pay: {info} < "
