@@ -12,6 +12,15 @@ and the matmul rate they imply (docs/SERVICE.md):
 
     python bench/bench_model.py --compare-reference --threads 1
 
+``--compare-paths`` times, interleaved call by call in one process, the inference
+rollout's variants on the same scene and pushes for B = 1, 2, 9, 64, 128, 576 rollouts
+(9 = one candidate x 9 distinct hypotheses, 576 = 64 x 9, 128 = 64 x 2): eager
+(``brdpn.physics.SCRIPTED = False``), TorchScript, and TorchScript split over
+``--workers`` threads (default: the available cores), with wall and process-CPU medians
+(docs/SERVICE.md):
+
+    python bench/bench_model.py --compare-paths --threads 1
+
 Training rates use ``--data`` (a simulator data set, partial allowed) or toy pushes.
 Rollouts use 9-object scenes (random sparse layouts, seeded) and 50-frame straight pushes.
 """
@@ -157,6 +166,58 @@ def bench_reference_comparison(model: BRDPN, repeat: int) -> list[dict]:
     return out
 
 
+def _bench_paths(K: int, T: int = 50) -> np.ndarray:
+    """bench_service.py's candidate pushes: 1 cm/frame from (-0.35, -0.2), fanned over
+    +-0.3 rad. Shapes: -> (K, T + 1, 2)"""
+    start = np.array([-0.35, -0.2])
+    ang = np.linspace(-0.3, 0.3, K)
+    steps = np.arange(T + 1)[None, :, None] * 0.01
+    return start[None, None] + steps * np.stack([np.cos(ang), np.sin(ang)], -1)[:, None]
+
+
+def bench_path_variants(model: BRDPN, repeat: int, workers: int) -> list[dict]:
+    """Eager vs TorchScript vs TorchScript on ``workers`` threads, interleaved call by call.
+
+    bench_service.py's 9-object scene (``sparse_scene``, seed 0) and pushes, random
+    relations (seeded); B rollouts of 50 frames. Wall and process CPU (all threads) medians.
+    """
+    from brdpn import physics
+    from sim.scenes import sparse_scene
+
+    rng = np.random.default_rng(0)
+    sc = sparse_scene(np.random.default_rng(0), 9, "mixed")
+    d, pos = sc.diameters, sc.positions
+    variants = {"eager": (False, 1), "script": (True, 1), f"script_w{workers}": (True, workers)}
+    out = []
+    try:
+        for B in (1, 2, 9, 64, 128, 576):
+            paths = _bench_paths(B)
+            rel = np.eye(4)[rng.integers(0, 4, (B, 9, 9))]
+            rel = 0.5 * (rel + rel.transpose(0, 2, 1, 3))
+            times: dict[str, list[tuple[float, float]]] = {v: [] for v in variants}
+            results = {}
+            n = repeat * 2 if B < 64 else max(1, repeat // 2 if B < 500 else 1)
+            for i in range(n + 1):
+                for name, (scripted, w) in variants.items():
+                    physics.SCRIPTED, model.rollout_workers = scripted, w
+                    t, c = time.perf_counter(), time.process_time()
+                    results[name] = model.rollout(pos, np.zeros((9, 2)), paths, d, rel)
+                    if i:  # the first round warms up (and compiles)
+                        times[name].append((time.perf_counter() - t, time.process_time() - c))
+            row: dict = {"B": B, "T": 50, "loadavg": round(os.getloadavg()[0], 2)}
+            for name, ts in times.items():
+                row[f"{name}_wall_ms"] = round(1e3 * float(np.median([t[0] for t in ts])), 1)
+                row[f"{name}_cpu_ms"] = round(1e3 * float(np.median([t[1] for t in ts])), 1)
+            row["max_diff_m"] = max(
+                float(np.abs(results[v] - results["eager"]).max()) for v in variants
+            )
+            out.append(row)
+            print(json.dumps(row), flush=True)
+    finally:
+        physics.SCRIPTED, model.rollout_workers = True, 1
+    return out
+
+
 def bench_api(model: BRDPN, rng: np.random.Generator, repeat: int) -> dict:
     d, pos = _scene(rng)
     T = 40
@@ -221,6 +282,12 @@ def main() -> None:
         action="store_true",
         help="only: inference rollout vs the reference loop (K = 1, 9, 64, 576)",
     )
+    ap.add_argument(
+        "--compare-paths",
+        action="store_true",
+        help="only: eager vs TorchScript vs TorchScript on --workers threads (B = 1 .. 576)",
+    )
+    ap.add_argument("--workers", type=int, default=0, help="rollout threads (0: the cores)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     rng = np.random.default_rng(a.seed)
@@ -231,6 +298,19 @@ def main() -> None:
             "threads": a.threads,
             "matmul_gflops_512": matmul_gflops(),
             "rollouts": bench_reference_comparison(model, a.repeat),
+        }
+        print(json.dumps(res, indent=1))
+        return
+    if a.compare_paths:
+        from brdpn.system import auto_workers
+
+        workers = a.workers or auto_workers()
+        res = {
+            "model": model.version,
+            "threads": a.threads,
+            "workers": workers,
+            "matmul_gflops_512": matmul_gflops(),
+            "rollouts": bench_path_variants(model, a.repeat, workers),
         }
         print(json.dumps(res, indent=1))
         return

@@ -18,7 +18,13 @@ Shapes: V nodes, E edges (only the active ones), L propagation steps.
 
 from __future__ import annotations
 
+import functools
+import logging
+import threading
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -32,6 +38,8 @@ from brdpn.features import (
     n_edge_features,
 )
 from brdpn.nets import MLP, InputNorm
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -246,22 +254,6 @@ def _norm_args(mlp: MLP) -> tuple[tuple[int, ...], torch.Tensor, torch.Tensor, f
     return (n.normalized_shape, n.weight.detach().clone(), n.bias.detach().clone(), n.eps)
 
 
-def _mlp_tail(
-    layers: tuple[_Dense, ...], norm: tuple | None, h: torch.Tensor, activated: bool = False
-) -> torch.Tensor:
-    """Rest of an MLP from its first layer's pre-activation ``h`` (relu in place).
-
-    ``activated``: ``h`` is already relu'd (then a one-layer MLP must not get it).
-
-    Shapes: h (M, sizes[0]) -> (M, sizes[-1])
-    """
-    for i, layer in enumerate(layers):
-        h = layer(h if activated and i == 0 else torch.relu_(h))
-    if norm is not None:
-        h = torch.nn.functional.layer_norm(h, *norm)
-    return h
-
-
 @dataclass(frozen=True)
 class FastPhysics:
     """The physics net's eval-mode function with its input handling folded into its weights.
@@ -348,6 +340,32 @@ class FastPhysics:
         x = torch.stack([diameter, is_hand.to(diameter.dtype)], 1)
         return self.obj_static(x)
 
+    @functools.cached_property
+    def packed(self) -> FastWeights:
+        """The same weights as one `FastWeights` value, as the TorchScript code takes them."""
+        return FastWeights(
+            edge_in_wt=self.edge_in.wt,
+            edge_in_b=self.edge_in.b,
+            edge=_tail(self.edge_layers, self.edge_norm),
+            obj_disp=self.obj_disp,
+            obj=_tail(self.obj_layers, self.obj_norm),
+            prop_c_wt=self.prop_c.wt,
+            prop_c_b=self.prop_c.b,
+            prop=_tail(self.prop_layers, self.prop_norm),
+            p_proj=self.p_proj,
+            op_c_wt=self.op_c.wt,
+            op_c_b=self.op_c.b,
+            op_a=self.op_a,
+            op_hidden=_tail(self.op_hidden, None),
+            out_state_wt=self.op_out_state.wt,
+            out_state_b=self.op_out_state.b,
+            out_disp_wt=self.op_out_disp.wt,
+            out_disp_b=self.op_out_disp.b,
+            steps=self.steps,
+            cut2=self.cutoff * self.cutoff,
+            extra=self.extra,
+        )
+
     def __call__(
         self,
         edge_x: torch.Tensor,
@@ -363,41 +381,215 @@ class FastPhysics:
             metres and m/frame, receiver minus sender; obj_pre (V, H_o) from
             `object_static`; disp (V, 2) m/frame; senders (E,), receivers (E,) -> (V, 2)
         """
-        V = disp.shape[0]
-        c_r = torch.relu_(_mlp_tail(self.edge_layers, self.edge_norm, self.edge_in(edge_x)))
-        c_o = torch.relu_(
-            _mlp_tail(self.obj_layers, self.obj_norm, torch.addmm(obj_pre, disp, self.obj_disp))
-        )
-        E, H = c_r.shape[0], self.prop_c.b.shape[0]
-        # rows [p W_s (V); p W_r (V); base (E)]: each step's f_R input is one bag sum per edge
-        table = c_r.new_empty(2 * V + E, H)
-        base = torch.addmm(self.prop_c.b, c_r, self.prop_c.wt, out=table[2 * V :])
-        bags = torch.stack(
-            [torch.arange(2 * V, 2 * V + E, device=c_r.device), senders, receivers + V], 1
-        ).reshape(-1)
-        offsets = torch.arange(0, 3 * E, 3, device=c_r.device)
-        co = self.op_c(c_o)  # (V, H_op): the c_o block of f_O's first layer, once
-        ws, wr, _ = self.widths
-        p = None
-        for step in range(self.steps):
-            if p is None:  # p^0 = 0: the p blocks vanish
-                first, pp = (torch.relu(base) if self.prop_layers else base), None
-            else:
-                torch.mm(p, self.p_proj[:, :ws], out=table[:V])
-                torch.mm(p, self.p_proj[:, ws : ws + wr], out=table[V : 2 * V])
-                pp = p @ self.p_proj[:, ws + wr :]
-                first = torch.nn.functional.embedding_bag(bags, table, offsets, mode="sum")
-            activated = p is None and bool(self.prop_layers)
-            e = _mlp_tail(self.prop_layers, self.prop_norm, first, activated=activated)
-            agg = torch.tanh_(e.new_zeros(V, e.shape[1]).index_add_(0, receivers, e))
-            h = torch.addmm(co, agg, self.op_a)
-            if pp is not None:
-                h.add_(pp)
-            for layer in self.op_hidden:
-                h = layer(torch.relu_(h))
+        return _compiled()[0](self.packed, edge_x, obj_pre, disp, senders, receivers)
+
+    def roll(
+        self,
+        traj: torch.Tensor,
+        disp: torch.Tensor,
+        hand_nodes: torch.Tensor,
+        hand_step: torch.Tensor,
+        edge_x: torch.Tensor,
+        n_static: int,
+        senders: torch.Tensor,
+        receivers: torch.Tensor,
+        obj_pre: torch.Tensor,
+    ) -> None:
+        """Run T frames in place: ``traj[t + 1] = traj[t] + predicted displacement``.
+
+        Every frame: the hand's displacement ``hand_step[t]`` is imposed on its nodes, the
+        pair differences of ``[pos, disp]`` are written into the dynamic columns of
+        ``edge_x`` (after ``n_static`` static ones; then the centre distance if ``extra``),
+        the pairs closer than the cutoff become the edges and the net predicts every node's
+        next displacement, which is the next frame's ``disp``. One TorchScript call (no
+        Python, no GIL between ops) unless TorchScript is unavailable (`SCRIPTED`).
+
+        Shapes:
+            traj (T + 1, V, 2) with traj[0] set (m), disp (V, 2) m/frame (overwritten),
+            hand_nodes (B,), hand_step (T, B, 2) m/frame, edge_x (P, n_static + 4 [+ 1]),
+            senders (P,), receivers (P,) over all ordered pairs, obj_pre (V, H_o)
+        """
+        _compiled()[1](
+            self.packed, traj, disp, hand_nodes, hand_step, edge_x, n_static, senders,
+            receivers, obj_pre,
+        )  # fmt: skip
+
+
+class MlpTail(NamedTuple):
+    """An MLP after its first layer: (weight^T, bias) per layer, relu before each, then an
+    optional LayerNorm (``norm`` is [] or [weight, bias])."""
+
+    wt: list[torch.Tensor]
+    b: list[torch.Tensor]
+    norm: list[torch.Tensor]
+    eps: float
+
+
+class FastWeights(NamedTuple):
+    """`FastPhysics` as one value for TorchScript (fields as `FastPhysics`; ``cut2`` is
+    the squared cutoff)."""
+
+    edge_in_wt: torch.Tensor
+    edge_in_b: torch.Tensor
+    edge: MlpTail
+    obj_disp: torch.Tensor
+    obj: MlpTail
+    prop_c_wt: torch.Tensor
+    prop_c_b: torch.Tensor
+    prop: MlpTail
+    p_proj: torch.Tensor
+    op_c_wt: torch.Tensor
+    op_c_b: torch.Tensor
+    op_a: torch.Tensor
+    op_hidden: MlpTail
+    out_state_wt: torch.Tensor
+    out_state_b: torch.Tensor
+    out_disp_wt: torch.Tensor
+    out_disp_b: torch.Tensor
+    steps: int
+    cut2: float
+    extra: bool
+
+
+def _tail(layers: tuple[_Dense, ...], norm: tuple | None) -> MlpTail:
+    if norm is None:
+        return MlpTail([d.wt for d in layers], [d.b for d in layers], [], 0.0)
+    return MlpTail([d.wt for d in layers], [d.b for d in layers], [norm[1], norm[2]], norm[3])
+
+
+def _mlp_tail(m: MlpTail, h: torch.Tensor, activated: bool) -> torch.Tensor:
+    """Rest of an MLP from its first layer's pre-activation ``h`` (relu in place).
+
+    ``activated``: ``h`` is already relu'd (then a one-layer MLP must not get it).
+
+    Shapes: h (M, sizes[0]) -> (M, sizes[-1])
+    """
+    for i in range(len(m.wt)):
+        if not (activated and i == 0):
             h = torch.relu_(h)
-            if step == self.steps - 1:
-                return self.op_out_disp(h)
-            o = self.op_out_state(h)
-            p = torch.tanh_(o if p is None else o.add_(p))
-        raise AssertionError("unreachable")
+        h = torch.addmm(m.b[i], h, m.wt[i])
+    if len(m.norm) == 2:
+        h = torch.nn.functional.layer_norm(h, [m.norm[0].shape[0]], m.norm[0], m.norm[1], m.eps)
+    return h
+
+
+def _net(
+    w: FastWeights,
+    edge_x: torch.Tensor,
+    obj_pre: torch.Tensor,
+    disp: torch.Tensor,
+    senders: torch.Tensor,
+    receivers: torch.Tensor,
+) -> torch.Tensor:
+    """`FastPhysics.__call__` (TorchScript-compatible).
+
+    The f_R input of step l is ``base + p W_s [sender] + p W_r [receiver]``: the rows
+    ``[p W_s, p W_r (, p W_o)]`` of every node are one matmul written into one table
+    (node i's rows are 3i, 3i + 1, 3i + 2 when the object propagator's p block is as wide
+    as f_R's first layer, else 2i, 2i + 1), ``base`` is appended, and each edge's input is
+    one ``embedding_bag`` sum of its three rows.
+
+    Shapes: as `FastPhysics.__call__`
+    """
+    V = disp.shape[0]
+    c_r = torch.relu_(_mlp_tail(w.edge, torch.addmm(w.edge_in_b, edge_x, w.edge_in_wt), False))
+    c_o = torch.relu_(_mlp_tail(w.obj, torch.addmm(obj_pre, disp, w.obj_disp), False))
+    E, H = c_r.shape[0], w.prop_c_b.shape[0]
+    fused = w.p_proj.shape[1] == 3 * H
+    n = 3 if fused else 2  # table rows per node
+    table = torch.empty([n * V + E, H], dtype=c_r.dtype, device=c_r.device)
+    base = torch.addmm(w.prop_c_b, c_r, w.prop_c_wt, out=table[n * V :])
+    ar = torch.arange(n * V, n * V + E, device=c_r.device)
+    bags = torch.stack([ar, senders * n, receivers * n + 1], 1).reshape(-1)
+    offsets = torch.arange(0, 3 * E, 3, device=c_r.device)
+    co = torch.addmm(w.op_c_b, c_o, w.op_c_wt)  # (V, H_op): f_O's c_o block, once
+    has_layers = len(w.prop.wt) > 0
+    p = co  # p^0 = 0: its blocks vanish in step 0 (p is first set at its end)
+    out = co
+    for step in range(w.steps):
+        pp = co
+        if step == 0:
+            first = torch.relu(base) if has_layers else base
+        else:
+            if fused:
+                torch.mm(p, w.p_proj, out=table[: 3 * V].view(V, 3 * H))
+                pp = table[: 3 * V].view(V, 3, H)[:, 2]
+            else:
+                torch.mm(p, w.p_proj[:, : 2 * H], out=table[: 2 * V].view(V, 2 * H))
+                pp = torch.mm(p, w.p_proj[:, 2 * H :])
+            first = torch.nn.functional.embedding_bag(bags, table, offsets, mode="sum")
+        e = _mlp_tail(w.prop, first, step == 0 and has_layers)
+        agg = torch.zeros([V, e.shape[1]], dtype=e.dtype, device=e.device)
+        agg = torch.tanh_(agg.index_add_(0, receivers, e))
+        h = torch.addmm(co, agg, w.op_a)
+        if step > 0:
+            h.add_(pp)
+        for i in range(len(w.op_hidden.wt)):
+            h = torch.addmm(w.op_hidden.b[i], torch.relu_(h), w.op_hidden.wt[i])
+        h = torch.relu_(h)
+        if step == w.steps - 1:
+            out = torch.addmm(w.out_disp_b, h, w.out_disp_wt)
+        else:
+            o = torch.addmm(w.out_state_b, h, w.out_state_wt)
+            p = torch.tanh_(o if step == 0 else o.add_(p))
+    return out
+
+
+def _frames(
+    w: FastWeights,
+    traj: torch.Tensor,
+    disp: torch.Tensor,
+    hand_nodes: torch.Tensor,
+    hand_step: torch.Tensor,
+    edge_x: torch.Tensor,
+    n_static: int,
+    senders: torch.Tensor,
+    receivers: torch.Tensor,
+    obj_pre: torch.Tensor,
+) -> None:
+    """`FastPhysics.roll` (TorchScript-compatible). Shapes: as `FastPhysics.roll`"""
+    V = traj.shape[1]
+    state = torch.empty([V, 4], dtype=traj.dtype, device=traj.device)  # [pos, disp] per node
+    dyn = edge_x[:, n_static : n_static + 4]
+    for t in range(hand_step.shape[0]):
+        disp.index_copy_(0, hand_nodes, hand_step[t])
+        state[:, :2] = traj[t]
+        state[:, 2:] = disp
+        torch.sub(state.index_select(0, receivers), state.index_select(0, senders), out=dyn)
+        d2 = dyn[:, 0].square() + dyn[:, 1].square()
+        if w.extra:
+            torch.sqrt(d2, out=edge_x[:, -1])
+        e = torch.nonzero(d2 < w.cut2).squeeze(1)
+        pred = _net(w, edge_x.index_select(0, e), obj_pre, disp, senders[e], receivers[e])
+        pred.index_copy_(0, hand_nodes, hand_step[t])
+        torch.add(traj[t], pred, out=traj[t + 1])
+        disp = pred
+
+
+SCRIPTED: bool = True
+"""Run `FastPhysics` through TorchScript (the same operations in the same order, so the
+same numbers, without Python between them); False, or TorchScript failing to compile
+(logged once), runs the same functions eagerly."""
+
+_COMPILED: dict[bool, tuple[Callable[..., Any], Callable[..., Any]]] = {}
+_COMPILE_LOCK = threading.Lock()
+
+
+def _compiled() -> tuple[Callable[..., Any], Callable[..., Any]]:
+    """(`_net`, `_frames`), TorchScript-compiled once per process when `SCRIPTED`."""
+    want = SCRIPTED
+    fns = _COMPILED.get(want)
+    if fns is not None:
+        return fns
+    with _COMPILE_LOCK:
+        if want not in _COMPILED:
+            fns = (_net, _frames)
+            if want:
+                try:
+                    with warnings.catch_warnings():  # torch.jit is deprecated, not removed
+                        warnings.simplefilter("ignore", DeprecationWarning)
+                        fns = (torch.jit.script(_net), torch.jit.script(_frames))
+                except Exception as e:  # no source, or a torch without TorchScript
+                    log.warning("TorchScript unavailable (%s); FastPhysics runs eagerly", e)
+            _COMPILED[want] = fns
+        return _COMPILED[want]

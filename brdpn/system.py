@@ -348,7 +348,9 @@ def fast_rollout(
     Per frame only the pair differences, the gating and the net run: the relation and
     diameter inputs of every pair and the object encoder's static part are built once,
     the hand's steps are applied in place and the positions are written into one buffer
-    that is gathered to the padded layout at the end. No gradients.
+    that is gathered to the padded layout at the end. The T frames are one call of
+    `FastPhysics.roll` (TorchScript: no Python and no GIL between operations, so rollouts
+    on several threads run in parallel). No gradients.
 
     Shapes:
         as `rollout` -> (B, T, N, 2)
@@ -366,27 +368,12 @@ def fast_rollout(
     # per-pair input buffer: static columns once, dynamic ones rewritten every frame
     x_all = static.new_empty(static.shape[0], n_static + n_dyn + int(fast.extra))
     x_all[:, :n_static] = static
-    dyn = x_all[:, n_static : n_static + n_dyn]
     obj_pre = fast.object_static(diameter, is_hand)
-    cut2 = fast.cutoff * fast.cutoff
-    V = graph.n_nodes
-    traj = pos0.new_empty(T + 1, V, 2)
+    traj = pos0.new_empty(T + 1, graph.n_nodes, 2)
     traj[0] = nodes["pos"]
-    state = pos0.new_empty(V, 4)  # [pos, disp] per node
-    disp = nodes["disp"].clone()
-    for t in range(T):
-        disp.index_copy_(0, hand_nodes, hand_step[t])
-        state[:, :2] = traj[t]
-        state[:, 2:] = disp
-        torch.sub(state.index_select(0, r_all), state.index_select(0, s_all), out=dyn)
-        d2 = dyn[:, 0].square() + dyn[:, 1].square()
-        if fast.extra:
-            torch.sqrt(d2, out=x_all[:, -1])
-        e = torch.nonzero(d2 < cut2).squeeze(1)
-        pred = fast(x_all.index_select(0, e), obj_pre, disp, s_all[e], r_all[e])
-        pred.index_copy_(0, hand_nodes, hand_step[t])
-        torch.add(traj[t], pred, out=traj[t + 1])
-        disp = pred
+    fast.roll(
+        traj, nodes["disp"].clone(), hand_nodes, hand_step, x_all, n_static, s_all, r_all, obj_pre
+    )
     idx, mask = nodes["index"], nodes["mask"]
     out = traj[1:].index_select(1, idx.reshape(-1)).reshape(T, B, N, 2).transpose(0, 1)
     return torch.where(mask[:, None, :, None], out, 0.0)

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 import torch
 
+from brdpn import physics
 from brdpn.api import BRDPN
 from brdpn.configs import release_physics_config, session_physics_config
 from brdpn.physics import PhysicsNet
@@ -109,6 +110,36 @@ def test_inference_rollout_equals_the_reference_loop(name: str, net: PhysicsNet)
     err_fast = float((fast - exact).abs().max())
     envelope = _rounding_envelope(net, sc, exact)
     assert err_fast <= 2 * envelope + SHORT_ATOL_M, (err_fast, envelope)
+
+
+@pytest.mark.parametrize(("name", "net"), _nets(), ids=[n for n, _ in _nets()])
+def test_torchscript_frames_equal_the_eager_functions(
+    name: str, net: PhysicsNet, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`FastPhysics` runs TorchScript here, with the eager functions' numbers (one frame of
+    the net on a hand-made graph, and whole rollouts)."""
+    assert isinstance(physics._compiled()[1], torch.jit.ScriptFunction)
+    c = net.config
+    sc = _scenes(6, B=5, N=6, C=c.n_classes, T=25)
+    g = torch.Generator().manual_seed(0)
+    frame_in = (
+        torch.rand(7, c.n_classes + 8 + int(c.edge_extra), generator=g) * 0.2,  # edge_x
+        torch.rand(4, c.object_encoder[0], generator=g),  # obj_pre
+        torch.rand(4, 2, generator=g) * 0.01,  # disp
+        torch.tensor([0, 1, 2, 3, 3, 1, 0]),  # senders
+        torch.tensor([1, 0, 3, 2, 1, 2, 2]),  # receivers
+    )
+    results = []
+    for scripted in (True, False):
+        monkeypatch.setattr(physics, "SCRIPTED", scripted)
+        with torch.no_grad():
+            results.append((rollout(net, **sc), net.fast()(*frame_in)))
+    assert physics._compiled()[1] is physics._frames  # the eager run was eager
+    (roll_s, frame_s), (roll_e, frame_e) = results
+    assert float((roll_s[:, -1] - sc["pos0"]).norm(dim=-1).max()) > 0.005
+    torch.testing.assert_close(roll_s, roll_e, atol=1e-7, rtol=0)
+    assert frame_s.shape == (4, 2) and float(frame_s.abs().max()) > 0
+    torch.testing.assert_close(frame_s, frame_e, atol=1e-7, rtol=0)
 
 
 def test_padded_batches_and_scenes_without_edges_match_the_reference() -> None:
