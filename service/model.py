@@ -53,6 +53,29 @@ class Backend:
             raise ValueError(f"model.joint_classes: unknown names {sorted(unknown)}")
 
     @property
+    def rollout_workers(self) -> int:
+        """Threads a predict's rollout batch is split over (1 for a model without the option)."""
+        return int(getattr(self.model, "rollout_workers", 1))
+
+    def set_rollout_workers(self, n: int) -> None:
+        """``n`` threads per rollout batch (0: `brdpn.system.auto_workers`, resolved now)."""
+        if hasattr(self.model, "rollout_workers"):
+            self.model.rollout_workers = n
+
+    def warm_up(self) -> None:
+        """One small rollout, so that the first predict does not pay for compiling the
+        TorchScript inference loop (about 0.3 s) and its first profiled runs."""
+        rollout = getattr(self.model, "rollout", None)
+        if rollout is None:
+            return
+        pos = np.array([[0.0, 0.0], [0.12, 0.0]])
+        paths = np.stack([np.linspace(-0.2, 0.1, 4), np.zeros(4)], 1)[None].repeat(4, 0)
+        rel = np.zeros((1, 2, 2, len(JOINT_NAMES)))
+        rel[..., 0] = 1.0
+        for _ in range(3):
+            rollout(pos, np.zeros((2, 2)), paths, np.full(2, 0.1), rel)
+
+    @property
     def info(self) -> wire.ModelInfo:
         return wire.ModelInfo(
             self.name, str(self.model.version), self.supported, self.frame_dt, self.trained

@@ -98,6 +98,8 @@ class Service:
         import torch
 
         torch.set_num_threads(self.config.torch_threads)
+        self.backend.set_rollout_workers(self.config.rollout_workers)  # 0: resolved now
+        self.backend.warm_up()
         if self.config.compile_model:
             compile_physics(self.backend)
         conf = zenoh_config(
@@ -349,6 +351,7 @@ class Service:
             "uptime_s": round(time.monotonic() - self.started_at, 3),
             "idle_timeout_s": self.config.idle_timeout_s,
             "workers": self.config.workers,
+            "rollout_workers": self.backend.rollout_workers,
         }
 
     def _op_health(self, obj: dict[str, Any]) -> wire.HealthReply:
@@ -587,7 +590,14 @@ def build_config(args: argparse.Namespace) -> ServiceConfig:
         v = getattr(args, flag) or env.get(envname)
         if v:
             over[key] = v
-    for flag in ("idle_timeout_s", "workers", "torch_threads", "mode", "instance_id"):
+    for flag in (
+        "idle_timeout_s",
+        "workers",
+        "torch_threads",
+        "rollout_workers",
+        "mode",
+        "instance_id",
+    ):
         if getattr(args, flag) is not None:
             over[flag] = getattr(args, flag)
     if args.listen is not None:
@@ -644,6 +654,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--workers", type=int)
     p.add_argument("--torch-threads", dest="torch_threads", type=int)
+    p.add_argument(
+        "--rollout-workers",
+        dest="rollout_workers",
+        type=int,
+        help="threads one predict's rollouts are split over (0: cores / torch threads; 1: serial)",
+    )
     p.add_argument("--instance-id", dest="instance_id")
     p.add_argument("--max-sessions", dest="max_sessions", type=int)
     p.add_argument("--max-objects", dest="max_objects", type=int)

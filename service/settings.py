@@ -29,6 +29,10 @@ class ServiceConfig:
         idle_timeout_s: a session untouched this long is closed and deleted.
         workers: worker threads serving queries.
         torch_threads: torch intra-op threads (per process).
+        rollout_workers: threads one predict/plan rollout batch is split over (the calling
+            worker plus persistent helpers; `brdpn.api.BRDPN.rollout_workers`); 0 = the
+            available cores divided by ``torch_threads`` (2 on this 2-core machine with 1
+            torch thread); 1 = serial.
         compile_model: accepted for old settings files and ignored (logged): the eager
             inference rollout is faster than its torch.compile'd form on CPU.
         limits: request limits (reported by ``info``).
@@ -44,6 +48,7 @@ class ServiceConfig:
     idle_timeout_s: float = 3600.0
     workers: int = 4
     torch_threads: int = 1
+    rollout_workers: int = 0
     compile_model: bool = False
     limits: Limits = field(default_factory=Limits)
     zenoh_config: Path | None = None
@@ -65,6 +70,9 @@ class ServiceConfig:
             raise ValueError(f"workers: must be >= 1, got {self.workers}")
         if self.torch_threads < 1:
             raise ValueError(f"torch_threads: must be >= 1, got {self.torch_threads}")
+        rw = self.rollout_workers
+        if isinstance(rw, bool) or not isinstance(rw, int) or rw < 0:
+            raise ValueError(f"rollout_workers: must be an integer >= 0 (0 = auto), got {rw!r}")
         for f in fields(self.limits):
             if getattr(self.limits, f.name) <= 0:
                 raise ValueError(f"limits.{f.name}: must be > 0")

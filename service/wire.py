@@ -1085,7 +1085,7 @@ class CandidatePrediction:
     """The prediction for one candidate push.
 
     Shapes: pusher (T+1, 2) the pusher path on the frame grid (frame 0: now);
-    mean, std, most_likely (T+1, N, 2) object positions (frame 0: the current state),
+    mean, std, most_likely (T, N, 2) object positions at frames 1..T (docs/PROTOCOL.md),
     std across hypotheses; most_likely under the single most likely joint assignment.
     """
 
