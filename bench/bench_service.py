@@ -7,6 +7,7 @@ service overhead. Seeded; prints a markdown table and writes JSON.
 
     python bench/bench_service.py                      # full run (several minutes)
     python bench/bench_service.py --quick              # fewer repeats
+    python bench/bench_service.py --quick --rollout-workers 1   # serial rollouts (A/B)
 
 Run it on an otherwise idle machine: the figures in docs/SERVICE.md say how loaded the
 machine was.
@@ -143,6 +144,12 @@ def main() -> None:
     ap.add_argument(
         "--service-threads", type=int, default=None, help="pass --torch-threads N to the service"
     )
+    ap.add_argument(
+        "--rollout-workers",
+        type=int,
+        default=None,
+        help="pass --rollout-workers N to the service (default: the service's, 0 = auto)",
+    )
     ap.add_argument("--out", default="bench/out/bench_service.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -155,12 +162,15 @@ def main() -> None:
         "hypotheses": H,
         "compile_model": args.compile_model,
         "service_threads": args.service_threads,
+        "rollout_workers_requested": args.rollout_workers,
     }
     with tempfile.TemporaryDirectory() as state:
         port = free_port()
         extra = ["--compile-model"] if args.compile_model else []
         if args.service_threads is not None:
             extra += ["--torch-threads", str(args.service_threads)]
+        if args.rollout_workers is not None:
+            extra += ["--rollout-workers", str(args.rollout_workers)]
         proc = spawn_service(
             Path(state), port, model=args.model, extra=extra, log_path=Path(state) / "service.log"
         )
@@ -169,6 +179,7 @@ def main() -> None:
             with BrdpnClient(connect=[endpoint(port)], timeout=600) as c:
                 info = c.info()
                 res["model"] = info.models[0].to_wire()
+                res["rollout_workers"] = info.load.get("rollout_workers")
                 sid = c.create(scene).session.session_id
                 c.observe(sid, wire.Frames(np.arange(100) * 0.05, pos, hand))
                 t_next = [100 * 0.05]
@@ -250,6 +261,8 @@ def main() -> None:
             stop(proc)
     # the model alone, in this process, on the same calls (service overhead = difference)
     be = load_backend(args.model)
+    be.set_rollout_workers(res["rollout_workers"] or 1)  # as the service ran
+    be.warm_up()
     if args.compile_model:
         compile_physics(be)
     st = be.observe(be.new_state(scene), pos, hand)
