@@ -202,6 +202,7 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
     """The planner-eval block's body."""
     cfg = meta["config"]
     task, explore, targets = summary["task"], summary["explore"], summary["targets"]
+    explore = {fam: rows for fam, rows in explore.items() if rows}  # --explore-scenes 0
     arm = "the simulated UR10 (`World(arm=True)`, \"lift\" approach)" if cfg["arm"] else (
         "the kinematic pusher (`World(arm=False)`: fallback, not the arm)")  # fmt: skip
     models = ", ".join(f"{v}: `{name}`" for v, name in sorted(meta["models"].items()))

@@ -80,8 +80,8 @@ log = logging.getLogger(__name__)
 
 PLANNERS: tuple[str, ...] = ("random", "brdpn", "propnet_n", "propnet_f", "propnet_gt", "oracle")
 OPTIONAL_PLANNERS: tuple[str, ...] = ("brdpn_auto",)
-"""Not in the default run: ``brdpn_auto`` is ``brdpn`` in mode "auto" (explores first while
-the goal-relevant joints are uncertain)."""
+"""Not in the default run: ``brdpn_auto`` is ``brdpn`` in mode "auto" (told the pushes left;
+explores instead of the task push when the value-of-information rule says it pays)."""
 EXPLORERS: tuple[str, ...] = ("explore", "random")
 
 

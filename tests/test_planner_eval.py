@@ -12,7 +12,7 @@ from brdpn.api import BRDPN
 from brdpn.joints import JointType
 from planner import candidates as cand
 from planner.config import PushSpace
-from planner.eval_report import BEGIN, END, replace_block, summarise
+from planner.eval_report import BEGIN, END, markdown, replace_block, summarise
 from planner.evaluate import EvalConfig, Task, main, make_task, run, task_episode
 from planner.oracle import PyBulletDynamics
 from sim.scenes import Scene, make_joint
@@ -137,6 +137,9 @@ def test_suite_end_to_end_resumes_and_reports_consistently(tmp_path) -> None:
     assert sorted(e["planner"] for e in eps if e["suite"] == "explore") == ["explore", "random"]
     for e in task:
         assert e["pushes"] == len(e["rounds"]) <= 1
+        if e["planner"] == "brdpn_auto":  # one push of a budget of one: never exploring
+            assert e["rounds"][0]["mode"] == "task"
+            assert e["rounds"][0]["mode_reason"].startswith("auto: task, ")
         assert e["success"] == (e["final_m"] <= e["tolerance"])
         assert 1 <= e["goal_group"] <= e["n_joints"] + 1
     for p, s in data["summary"]["task"]["all"].items():
@@ -173,6 +176,9 @@ def test_run_returns_this_configurations_records(tmp_path, fixed_model: BRDPN) -
     )  # fmt: skip
     records, meta = run(cfg, tmp_path)
     assert len(records) == 1 and records[0]["family"] == "dense" and records[0]["n_objects"] == 6
+    meta = {**meta, "command": "python -m planner.evaluate", "results_json": "r.json"}
+    text = markdown(summarise(records, meta), meta, {})  # no exploration episodes: no section
+    assert "### Task suite: dense-fixed" in text and "### Exploration" not in text
     assert meta["fingerprint"] == cfg.fingerprint() != EvalConfig().fingerprint()
     assert meta["models"]["fixed"] == fixed_model.version
     # more scenes: the first episode is reused (not run again), the second one added
