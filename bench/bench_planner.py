@@ -276,10 +276,16 @@ def main(
 def default_table(
     model: BRDPN, s9: tuple[BeliefState, int, np.ndarray], repeats: int, report: dict
 ) -> None:
-    """The default request (2 s budget, auto, 8 hypotheses) at N = 9, ``repeats`` seeds."""
+    """The default request (2 s budget, auto, 8 hypotheses) at N = 9, ``repeats`` seeds, and
+    the same request in task mode; which mode each auto plan chose, and why."""
     res = [run(model, *s9, seed=s) for s in range(repeats)]
-    default = {"budget_s": PlanRequest(q_start=tuple(REST_Q)).time_budget_s, **summarise(res)}
+    budget = PlanRequest(q_start=tuple(REST_Q)).time_budget_s
+    default = {"budget_s": budget, **summarise(res)}
     report["default"] = [default]
+    report["default_modes"] = [r.mode.value for r, _ in res]
+    report["default_mode_reasons"] = [r.mode_reason for r, _ in res]
+    task = [run(model, *s9, seed=s, mode=PlanMode.TASK) for s in range(repeats)]
+    report["default_task_mode"] = [{"budget_s": budget, **summarise(task)}]
     report["default_request"] = {
         k: (v.value if hasattr(v, "value") else v)
         for k, v in asdict(PlanRequest(q_start=tuple(REST_Q))).items()
@@ -287,6 +293,10 @@ def default_table(
     }
     print()
     print(table("Default request (N = 9, auto, 2 s budget, 8 hypotheses)", "budget_s", [default]))
+    modes = report["default_modes"]
+    print(f"\nauto chose: {', '.join(f'{m} x{modes.count(m)}' for m in sorted(set(modes)))}")
+    print()
+    print(table("The same request in task mode", "budget_s", report["default_task_mode"]))
 
 
 def closed_loop_tables(release_dir: Path | None, report: dict) -> None:

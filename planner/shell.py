@@ -795,6 +795,16 @@ def _plan_auto(
         why = (f"auto: task, the joints' uncertainty does not change the task: {stake}; explore "
                f"needs goal share < {sc.explore_goal_p:.0%} and spread >= {sc.explore_spread} "
                f"or regret >= {sc.explore_regret}")  # fmt: skip
+        if budget is not None and req.sample_budget is None:  # the rest of the time: search
+            # on from the task plan (the time the exploring search would have had)
+            warm_task = np.array([c.params for c in task])
+            more, _, _ = _plan_sequence(
+                dynamics, scene, req, PlanMode.TASK, task_obj, cfg, clock, rng, stage,
+                clock.deadline, budget - task_budget, None, req.n_pushes, warm_task,
+            )  # fmt: skip
+            if more and more[0].values["score"] <= v["score"]:
+                task = more
+            why += "; task search continued for the rest of the time budget"
         return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
     explore_budget = None if budget is None else budget - task_budget
     explore_samples = None

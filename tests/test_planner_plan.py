@@ -163,6 +163,10 @@ def test_auto_does_not_explore_when_the_uncertain_pair_does_not_change_the_goal(
     assert "under 100% of the belief" in auto.mode_reason
     assert auto.push.params == task.push.params and auto.goal_probability == 1.0
     assert auto.info_gain > 0.5  # the task push is informative itself (1 follows 0 or not)
+    # under a time budget the time kept for exploring goes to the task search instead
+    timed = plan_scene(DYN, unsure, _req(mode=PlanMode.AUTO, time_budget_s=0.5, sample_budget=None))
+    assert timed.ok and timed.mode is PlanMode.TASK and timed.goal_probability == 1.0
+    assert timed.mode_reason.endswith("task search continued for the rest of the time budget")
 
 
 def test_auto_explores_when_the_hypotheses_predict_different_goal_outcomes() -> None:
