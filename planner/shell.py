@@ -850,6 +850,8 @@ def plan_scene(
     rng = np.random.default_rng(req.seed)
     mode, reason = _requested(req, scene.belief)
     if mode is not PlanMode.EXPLORE and goal_met_now(scene.pos, req.goal):
+        if mode is PlanMode.AUTO:
+            reason = "auto: task, the goal is already met"
         return _empty_result(
             PlanStatus.GOAL_ALREADY_MET, "the current state already meets the goal",
             PlanMode.TASK, reason, req, cfg, scene, clock, model_version,

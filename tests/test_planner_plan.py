@@ -227,6 +227,9 @@ def test_goal_already_met_plans_nothing() -> None:
     res = plan_scene(DYN, _scene(), _req(goal=goal))
     assert res.status is PlanStatus.GOAL_ALREADY_MET and res.trajectory is None
     assert res.goal_probability == 1.0
+    auto = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(goal=goal, mode=PlanMode.AUTO))
+    assert auto.status is PlanStatus.GOAL_ALREADY_MET and auto.mode is PlanMode.TASK
+    assert auto.mode_reason == "auto: task, the goal is already met"
 
 
 def test_objects_out_of_reach_give_no_reachable_candidate() -> None:
