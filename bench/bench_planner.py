@@ -11,6 +11,9 @@ picks a subset of the first four):
   toy         the planner's own cost: the same pipeline on planner.toy dynamics
   closed loop (with --release-dir) plan/push/observe on the simulated UR10, released weights:
               a task table and an exploration table (explore vs random object-centred pushes)
+  auto-still  (with --auto-still SCENES) closed loop on the simulated UR10, task vs auto
+              mode on goals whose outcome depends on a joint: move an object sideways
+              while its touching neighbour stays still
 
 Each row is the median over ``--repeats`` seeds. Latency is CPU time of the plan call
 (``time.process_time``, all threads): on a machine shared with other jobs it is the
@@ -226,6 +229,7 @@ def main(
     model_name: str | None,
     release_dir: Path | None,
     tables: tuple[str, ...] = TABLES,
+    auto_still: int = 0,
 ) -> None:
     torch.set_num_threads(threads)
     model = BRDPN.load(model_name) if model_name else BRDPN.untrained("mixed", seed=0)
@@ -265,6 +269,22 @@ def main(
         print()
         print(table("The planner without the model: toy dynamics (N = 9, 8 hypotheses)", "K", toy))
     closed_loop_tables(release_dir, report)
+    if auto_still:
+        still = auto_still_table(model, auto_still)
+        report["auto_still"] = still
+        print("\n### Task vs auto on still-neighbour goals (closed loop, simulated UR10)\n")
+        print(
+            "| mode, neighbour | tasks | success | target met | neighbour moved > 2 cm "
+            "| pushes (mean) | exploring pushes |"
+        )
+        print("|---|---|---|---|---|---|---|")
+        for key, rows in sorted(still.items()):
+            n = len(rows)
+            print(f"| {key} | {n} | {sum(r['success'] for r in rows)} "
+                  f"| {sum(r['target_met'] for r in rows)} "
+                  f"| {sum(r['still_moved_m'] > 0.02 for r in rows)} "
+                  f"| {np.mean([r['pushes'] for r in rows]):.2f} "
+                  f"| {sum(r['explore_pushes'] for r in rows)} |")  # fmt: skip
     report["load_after"] = os.getloadavg()[0]
     before, after = report["load_before"], report["load_after"]
     print(f"\nload average (1 min) before {before:.1f}, after {after:.1f}")
@@ -297,6 +317,76 @@ def default_table(
     print(f"\nauto chose: {', '.join(f'{m} x{modes.count(m)}' for m in sorted(set(modes)))}")
     print()
     print(table("The same request in task mode", "budget_s", report["default_task_mode"]))
+
+
+def still_tasks(scenes: int, seed: int = 1000) -> list[tuple[object, int, int, np.ndarray, bool]]:
+    """Goals where the joints decide the task: in sparse mixed scenes (6 objects), move
+    object i 10 cm sideways (perpendicular to the line to j) while a touching neighbour j
+    (surface gap <= 3 cm) must stay still. One task per scene and kind: the closest
+    unjointed touching pair (if any: exploring can show the goal is feasible) and the
+    closest jointed pair. Returns (scene, i, j, target, jointed) rows."""
+    from planner.ur10 import BASE_XY
+
+    rows = []
+    for k in range(scenes):
+        sc = sparse_scene(np.random.default_rng(seed + k), 6, "mixed")
+        p, r = sc.positions, sc.diameters / 2
+        jointed = {frozenset((j.i, j.j)) for j in sc.joints}
+        pairs = sorted(
+            (float(np.linalg.norm(p[a] - p[b]) - r[a] - r[b]), a, b)
+            for a in range(sc.n) for b in range(sc.n) if a != b
+        )  # fmt: skip
+        for want in (False, True):
+            for gap, i, j in pairs:
+                if gap > 0.03 or (frozenset((i, j)) in jointed) != want:
+                    continue
+                u = (p[i] - p[j]) / np.linalg.norm(p[i] - p[j])
+                found = None
+                for sign in (1.0, -1.0):
+                    tgt = p[i] + 0.10 * sign * np.array([-u[1], u[0]])
+                    others = [m for m in range(sc.n) if m not in (i, j)]
+                    clear = np.linalg.norm(p[others] - tgt, axis=1) - r[others] - r[i]
+                    reach = np.linalg.norm(tgt - np.asarray(BASE_XY))
+                    if np.linalg.norm(tgt) <= 0.35 and 0.45 <= reach <= 1.05 and clear.min() > 0.01:
+                        found = tgt
+                        break
+                if found is not None:
+                    rows.append((sc, i, j, found, want))
+                    break
+    return rows
+
+
+def auto_still_table(model: BRDPN, scenes: int, budget: int = 48) -> dict[str, object]:
+    """Closed loop on the simulated UR10: the same still-neighbour goals (`still_tasks`) in
+    task mode and in auto mode (value of information), up to 5 pushes, ``budget``
+    candidates per plan. Success: the target met (3 cm) and the neighbour never more than
+    2 cm from its start."""
+    from planner.loop import closed_loop
+    from sim.world import World, WorldConfig
+
+    out: dict[str, list[dict[str, object]]] = {}
+    for sc, i, j, tgt, jointed in still_tasks(scenes):
+        goal = Goal(targets=(ObjectTarget(i, tuple(map(float, tgt)), 0.03),), still=(j,),
+                    still_tolerance=0.02)  # fmt: skip
+        for mode in (PlanMode.TASK, PlanMode.AUTO):
+            state = observe_at_rest(model, model.new_belief(sc.diameters, 0.1), sc.positions)
+            req = PlanRequest(q_start=tuple(REST_Q), goal=goal, mode=mode, time_budget_s=None,
+                              sample_budget=budget, n_alternatives=0, seed=7)  # fmt: skip
+            with World(WorldConfig(arm=True)) as world:
+                world.reset(sc)
+                steps, _ = closed_loop(model, world, state, req, max_pushes=5)
+            done = [st for st in steps if st.result.ok]
+            moved = max((float(np.linalg.norm(st.pos[:, j] - sc.positions[j], axis=-1).max())
+                         for st in done), default=0.0)  # fmt: skip
+            final = done[-1].pos[-1, i] if done else sc.positions[i]
+            hit = float(np.linalg.norm(final - tgt)) <= 0.03
+            out.setdefault(f"{mode.value}-{'jointed' if jointed else 'free'}", []).append({
+                "success": bool(hit and moved <= 0.02), "target_met": bool(hit),
+                "still_moved_m": moved, "pushes": len(steps),
+                "explore_pushes": sum(st.result.mode is PlanMode.EXPLORE for st in done),
+                "reasons": [st.result.mode_reason for st in steps],
+            })  # fmt: skip
+    return out
 
 
 def closed_loop_tables(release_dir: Path | None, report: dict) -> None:
@@ -339,10 +429,15 @@ if __name__ == "__main__":
         "--tables", default=",".join(TABLES),
         help=f"comma-separated subset of {','.join(TABLES)} (default: all)",
     )  # fmt: skip
+    ap.add_argument(
+        "--auto-still", type=int, default=0, metavar="SCENES",
+        help="closed loop, task vs auto mode on still-neighbour goals in SCENES scenes",
+    )  # fmt: skip
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     tables = tuple(t.strip() for t in args.tables.split(",") if t.strip())
     unknown = [t for t in tables if t not in TABLES]
     if unknown:
         ap.error(f"--tables: unknown table(s) {unknown}; expected some of {TABLES}")
-    main(args.threads, args.repeats, args.out, args.model, args.release_dir, tables)
+    main(args.threads, args.repeats, args.out, args.model, args.release_dir, tables,
+         args.auto_still)  # fmt: skip

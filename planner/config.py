@@ -94,7 +94,8 @@ class ScoreConfig:
     ``explore_spread`` tolerances or knowing the hypothesis would save at least
     ``explore_regret`` tolerances of cost); and the best exploring push tells at least
     ``min_info_gain`` nats about the goal-relevant joints, ``explore_info_margin`` nats and
-    ``explore_resolve`` of their entropy more than the task push itself does.
+    ``explore_resolve`` of their entropy more than the task push itself does, without
+    breaking the goal's keep-out and still constraints more than the task push would.
     """
 
     keep_out_weight: float = 10.0  # per metre of penetration
@@ -105,6 +106,8 @@ class ScoreConfig:
     info_sigma: float = 0.01  # metres: observation noise of the information-gain estimate
     info_frames: int = 4  # frames (evenly spaced, last included) the estimate compares
     explore_task_weight: float = 1.0  # task score weight inside auto's exploring objective
+    explore_constraint_weight: float = 10.0  # ... and of its keep-out/still violations on
+    # top (an exploring push must not break what the goal needs kept)
     min_info_gain: float = 0.02  # nats: least goal-relevant gain of an exploring push
     explore_min_pushes_left: int = 3  # auto explores only with this many pushes left
     # (this one included): the exploring push and at least two task pushes after it
@@ -123,8 +126,8 @@ class ScoreConfig:
     def __post_init__(self) -> None:
         for name in (
             "keep_out_weight", "still_weight", "effort_weight", "centre_weight",
-            "explore_task_weight", "min_info_gain", "explore_spread", "explore_regret",
-            "explore_info_margin", "explore_resolve",
+            "explore_task_weight", "explore_constraint_weight", "min_info_gain",
+            "explore_spread", "explore_regret", "explore_info_margin", "explore_resolve",
         ):  # fmt: skip
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")

@@ -191,7 +191,7 @@ class _Choice:
     alternatives: tuple[Alternative, ...]
 
 
-_VALUE_KEYS = ("score", "cost", "cost_std", "info", "info_rel", "goal_p")
+_VALUE_KEYS = ("score", "cost", "cost_std", "info", "info_rel", "goal_p", "broken")
 
 
 class _Objective:
@@ -238,13 +238,16 @@ class _Objective:
         if self.classes is not None:
             cls = self.classes[: traj.shape[0]]
             info_rel = relevant_info_gain(traj, w, cls, sc.info_sigma, sc.info_frames, frames)
+        c_cost, _ = task_cost(traj, hand, length, self.constraints, sc)
+        c_mean, _, c_risky = risk(c_cost, w, self.aversion)
+        broken = c_mean - sc.effort_weight * np.asarray(length, dtype=float)  # keep-out, still
         if self.mode is PlanMode.TASK:
             score = risky
         elif self.mode is PlanMode.EXPLORE:
-            c_cost, _ = task_cost(traj, hand, length, self.constraints, sc)
-            score = -info + risk(c_cost, w, self.aversion)[2]
-        else:  # auto's exploring search: relevant information first, the task as tie-breaker
-            score = -info_rel + self.task_weight * risky
+            score = -info + c_risky
+        else:  # auto's exploring search: relevant information first, within the goal's
+            # constraints (an exploring push must not break what the task needs kept)
+            score = -info_rel + self.task_weight * risky + sc.explore_constraint_weight * broken
         return {
             "score": score,
             "cost": mean,
@@ -252,6 +255,7 @@ class _Objective:
             "info": info,
             "info_rel": info_rel,
             "goal_p": (w[:, None] * met).sum(0),
+            "broken": np.maximum(broken, 0.0),
         }
 
 
@@ -823,6 +827,11 @@ def _plan_auto(
     info = (f"the exploring push tells {e['info_rel']:.2f} nats about the goal-relevant joints "
             f"(of {h_rel:.2f}), the task push {v['info_rel']:.2f}: {extra:+.2f}")  # fmt: skip
     need = max(sc.explore_info_margin, sc.explore_resolve * h_rel)
+    if e["broken"] > v["broken"] + 1e-3:
+        why = (f"auto: task, at stake ({stake}) but the best exploring push would break the "
+               f"goal's keep-out/still constraints (expected cost {e['broken']:.3f} against the "
+               f"task push's {v['broken']:.3f})")  # fmt: skip
+        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
     if e["info_rel"] < sc.min_info_gain or extra < need:
         why = (f"auto: task, at stake ({stake}) but exploring does not pay: {info} < "
                f"{need:.2f} nats needed")  # fmt: skip

@@ -129,10 +129,14 @@ def test_certain_belief_gives_zero_information() -> None:
     assert len(res.hypothesis_weights) == 1
 
 
-STILL_GOAL = Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), still=(1,))
-"""Object 0 to its target while object 1 stays put, the joint 0-1 fixed or absent (50/50):
-pushing 0 to the target fails the goal in one hypothesis of two, so the task's decision
-depends on the joint (see test_task_is_risk_aware_under_an_uncertain_joint)."""
+def _keep_out_goal(lo: float = 0.06) -> Goal:
+    """Object 0 up to (0, 0.15); no object centre above y = ``lo`` in a box around object 1
+    (at y = 0.05). With the joint 0-1 a coin toss, pushing 0 up drags 1 into the box in one
+    hypothesis of two: with ``lo`` 0.06 any push up is at risk (the risk-aware task push
+    does not move 0 at all), with 0.07 a 2 cm push up is safe and tells the joint."""
+    return Goal(
+        targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), keep_out=(Region((0.12, lo), (0.28, 0.3)),)
+    )
 
 
 def test_auto_is_exactly_the_task_plan_when_the_belief_is_certain() -> None:
@@ -170,26 +174,43 @@ def test_auto_does_not_explore_when_the_uncertain_pair_does_not_change_the_goal(
 
 
 def test_auto_explores_when_the_hypotheses_predict_different_goal_outcomes() -> None:
-    res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO, goal=STILL_GOAL))
+    """The task push under the belief cannot move 0 safely (it stays put: no goal under any
+    hypothesis, nothing learnt), while the best push under "none" reaches the target: the
+    regret is large. A push of 0 sideways tells the joint (1 follows or not) and keeps 1
+    out of the box under both hypotheses: auto explores."""
+    goal = _keep_out_goal(0.06)
+    res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO, goal=goal))
     assert res.ok and res.mode is PlanMode.EXPLORE
     assert res.mode_reason.startswith("auto: explore, at stake")
     assert "regret" in res.mode_reason and "nats needed" in res.mode_reason
-    assert res.info_gain > 0.5
-    # the exploring push moves 0 or 1 so that whether the other follows tells the joint
-    assert res.pred_std[-1, :2].max() > 0.005
-    task = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.TASK, goal=STILL_GOAL))
+    assert res.info_gain == pytest.approx(np.log(2), rel=0.02)
+    assert res.pred_std[-1, 1].max() > 0.01  # 1 follows 0 in one hypothesis only
+    # 1 stays below the box under both hypotheses (two of weight 1/2: mean +- std)
+    assert (res.pred_mean[:, 1, 1] + res.pred_std[:, 1, 1]).max() < 0.06
+    task = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.TASK, goal=goal))
     assert task.ok and task.info_gain < 0.1 and task.goal_probability == 0.0
     # under a time budget the task search and the exploring search share it
     timed = plan_scene(
         DYN, _scene([0.5, 0.5, 0, 0]),
-        _req(mode=PlanMode.AUTO, goal=STILL_GOAL, time_budget_s=1.0, sample_budget=None),
+        _req(mode=PlanMode.AUTO, goal=goal, time_budget_s=1.0, sample_budget=None),
     )  # fmt: skip
     assert timed.ok and timed.mode is PlanMode.EXPLORE
 
 
+def test_auto_does_not_explore_when_the_task_push_tells_the_joint_itself() -> None:
+    """With room for a safe 2 cm push up, the task push moves 0 and tells whether 1 follows
+    (0.69 nats): an exploring push could tell no more, so auto plans the task."""
+    goal = _keep_out_goal(0.07)
+    auto = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO, goal=goal))
+    task = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.TASK, goal=goal))
+    assert auto.ok and auto.mode is PlanMode.TASK
+    assert "at stake" in auto.mode_reason and "exploring does not pay" in auto.mode_reason
+    assert auto.push.params == task.push.params and auto.info_gain > 0.6
+
+
 @pytest.mark.parametrize(("left", "explores"), [(1, False), (2, False), (3, True), (None, True)])
 def test_auto_never_explores_on_the_last_pushes(left: int | None, explores: bool) -> None:
-    req = _req(mode=PlanMode.AUTO, goal=STILL_GOAL, pushes_left=left)
+    req = _req(mode=PlanMode.AUTO, goal=_keep_out_goal(), pushes_left=left)
     res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), req)
     assert res.ok and (res.mode is PlanMode.EXPLORE) is explores
     if not explores:
@@ -201,7 +222,7 @@ def test_auto_never_explores_on_the_last_pushes(left: int | None, explores: bool
 
 
 def test_auto_is_seeded() -> None:
-    req = _req(mode=PlanMode.AUTO, goal=STILL_GOAL, n_hypotheses=4)
+    req = _req(mode=PlanMode.AUTO, goal=_keep_out_goal(), n_hypotheses=4)
     a = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), req)
     b = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), req)
     assert a.mode is b.mode is PlanMode.EXPLORE and a.mode_reason == b.mode_reason
