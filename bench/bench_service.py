@@ -214,6 +214,26 @@ def main() -> None:
                         1e3 * (_proc_cpu_s(proc.pid) - cpu0) / n, 1
                     )
                 res["belief"] = _pct(_timed(lambda: c.belief(sid), 50))
+                # observe latency while a 64 x 50 predict of another session is in flight
+                # (does a predict that fills both cores starve the observe lanes?)
+                busy = c.create(scene).session.session_id
+                c.observe(busy, wire.Frames(np.arange(100) * 0.05, pos, hand))
+                in_flight = threading.Event()
+
+                def predict_busy() -> None:
+                    try:
+                        c.predict(busy, _cands(64, 50), H)
+                    finally:
+                        in_flight.clear()
+
+                in_flight.set()
+                th = threading.Thread(target=predict_busy)
+                th.start()
+                during: list[float] = []
+                while in_flight.is_set():
+                    during += _timed(obs1, 1)
+                th.join()
+                res["observe_1_frame_during_predict_64x50"] = _pct(during)
                 # throughput: 8 clients, each its own Zenoh session and belief session
                 dur = 10.0 if q else 30.0
                 counts, errors = [0] * 8, []

@@ -381,7 +381,8 @@ class FastPhysics:
             metres and m/frame, receiver minus sender; obj_pre (V, H_o) from
             `object_static`; disp (V, 2) m/frame; senders (E,), receivers (E,) -> (V, 2)
         """
-        return _compiled()[0](self.packed, edge_x, obj_pre, disp, senders, receivers)
+        with torch.jit.optimized_execution(False):  # see `SCRIPTED`
+            return _compiled()[0](self.packed, edge_x, obj_pre, disp, senders, receivers)
 
     def roll(
         self,
@@ -409,10 +410,11 @@ class FastPhysics:
             hand_nodes (B,), hand_step (T, B, 2) m/frame, edge_x (P, n_static + 4 [+ 1]),
             senders (P,), receivers (P,) over all ordered pairs, obj_pre (V, H_o)
         """
-        _compiled()[1](
-            self.packed, traj, disp, hand_nodes, hand_step, edge_x, n_static, senders,
-            receivers, obj_pre,
-        )  # fmt: skip
+        with torch.jit.optimized_execution(False):  # see `SCRIPTED`
+            _compiled()[1](
+                self.packed, traj, disp, hand_nodes, hand_step, edge_x, n_static, senders,
+                receivers, obj_pre,
+            )  # fmt: skip
 
 
 class MlpTail(NamedTuple):
@@ -569,7 +571,11 @@ def _frames(
 SCRIPTED: bool = True
 """Run `FastPhysics` through TorchScript (the same operations in the same order, so the
 same numbers, without Python between them); False, or TorchScript failing to compile
-(logged once), runs the same functions eagerly."""
+(logged once), runs the same functions eagerly. The scripted functions run without the
+graph executor's optimisation (``torch.jit.optimized_execution(False)``): on CPU it fuses
+nothing here, it splits ``addmm`` into ``mm`` + ``add``, and its shape profiling, re-run
+as the edge count changes every frame, serialised rollouts on parallel threads (9 rows on
+2 threads: 1.0x with it, 1.4x without)."""
 
 _COMPILED: dict[bool, tuple[Callable[..., Any], Callable[..., Any]]] = {}
 _COMPILE_LOCK = threading.Lock()
