@@ -161,8 +161,11 @@ def rollout(
     and at least ``min_parallel_rows`` scenes, the scenes are split into contiguous,
     near-equal parts (at most ``chunk`` each, a multiple of ``workers`` of them) that the
     calling thread and ``workers - 1`` persistent helper threads roll out concurrently
-    (`parallel_map`; each torch op runs on its calling thread and releases the GIL). The
-    result equals the serial one to float32 rounding.
+    (`parallel_map`; the frames run in TorchScript without the GIL). Rollouts already
+    running in this process (other callers, e.g. concurrent service queries) count as
+    busy threads: with 2 workers a rollout splits only when it is the only one, so that
+    concurrent calls keep their throughput. The result equals the serial one to float32
+    rounding.
 
     Args:
         pos0: object positions at the start frame (m).
@@ -191,8 +194,10 @@ def rollout(
     B = pos0.shape[0]
     size = chunk or ROLLOUT_CHUNK
     fewest = max(2, PARALLEL_MIN_ROWS if min_parallel_rows is None else min_parallel_rows)
-    parallel = workers > 1 and fewest <= B
-    with torch.no_grad():
+    with _ACTIVE, torch.no_grad():
+        # threads other rollouts of this process are not already using (they fill cores too)
+        workers = max(1, workers - _ACTIVE.others())
+        parallel = workers > 1 and fewest <= B
         fast = net.fast()
         if size >= B and not parallel:
             return fast_rollout(fast, *args)
@@ -245,6 +250,31 @@ def auto_workers() -> int:
     """Rollout threads that fill the cores without oversubscribing torch's own threads:
     the available cores divided by torch's intra-op thread count (at least 1)."""
     return max(1, available_cores() // max(1, torch.get_num_threads()))
+
+
+class _ActiveRollouts:
+    """How many inference rollouts of this process are running (a context manager)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._n = 0
+
+    def __enter__(self) -> _ActiveRollouts:
+        with self._lock:
+            self._n += 1
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self._n -= 1
+
+    def others(self) -> int:
+        """Running rollouts besides the caller's own (call inside the context)."""
+        with self._lock:
+            return self._n - 1
+
+
+_ACTIVE = _ActiveRollouts()
 
 
 class _Helpers:

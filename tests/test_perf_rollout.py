@@ -324,6 +324,35 @@ def test_parallel_map_does_not_wait_for_busy_helpers() -> None:
     assert not other.is_alive()
 
 
+def test_concurrent_rollouts_split_only_over_free_threads() -> None:
+    """A rollout that starts while another runs counts that one's thread as busy (2 workers:
+    no split), and the concurrent results equal the serial ones."""
+    import brdpn.system as system
+
+    net = BRDPN.load("default-mixed").physics
+    sc = _scenes(12, B=8, N=5, C=4, T=15)
+    parts: list[int] = []
+    original = system.parallel_map
+
+    def counting(fns: list, workers: int) -> list:
+        parts.append(len(fns))
+        return original(fns, workers)
+
+    with torch.no_grad():
+        serial = rollout(net, **sc)
+        system.parallel_map = counting
+        try:
+            alone = rollout(net, **sc, workers=2)
+            with system._ACTIVE:  # as if another query's rollout were running
+                beside = rollout(net, **sc, workers=2)
+                three = rollout(net, **sc, workers=3)
+        finally:
+            system.parallel_map = original
+    assert parts == [2, 2]  # alone: 2 parts; beside another with 2 workers: serial; 3 -> 2
+    for out in (alone, beside, three):
+        torch.testing.assert_close(out, serial, atol=1e-6, rtol=0)
+
+
 def test_api_predict_parallel_equals_serial() -> None:
     model = BRDPN.load("default-mixed")
     _, state, paths = _observed(model, 3, 6, 0.1, 0.3, 30, (-0.04, 0.0, 0.03))
