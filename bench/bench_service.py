@@ -7,7 +7,8 @@ service overhead. Seeded; prints a markdown table and writes JSON.
 
     python bench/bench_service.py                      # full run (several minutes)
     python bench/bench_service.py --quick              # fewer repeats
-    python bench/bench_service.py --quick --rollout-workers 1   # serial rollouts (A/B)
+    python bench/bench_service.py --quick --rollout-workers 1   # serial rollouts
+    python bench/bench_service.py --ab-rollout-workers          # serial vs parallel, interleaved
 
 Run it on an otherwise idle machine: the figures in docs/SERVICE.md say how loaded the
 machine was.
@@ -133,6 +134,128 @@ def _cands(k: int, frames: int) -> list[wire.StraightPush]:
     return out
 
 
+def _throughput(port: int, scene: wire.Scene, pos, hand, H: int, dur: float) -> dict:
+    """8 clients, each its own Zenoh session and belief session, alternating a 1-frame
+    observe and a 1 x 50 predict for ``dur`` seconds."""
+    counts, errors = [0] * 8, []
+
+    def client_loop(i: int) -> None:
+        try:
+            with BrdpnClient(connect=[endpoint(port)], timeout=600) as ci:
+                s = ci.create(scene).session.session_id
+                ci.observe(s, wire.Frames(np.arange(100) * 0.05, pos, hand))
+                tn, end = 5.0, time.monotonic() + dur
+                cand = _cands(1, 50)
+                while time.monotonic() < end:
+                    ci.observe(s, wire.Frames(np.array([tn]), pos[-1:], hand[-1:]))
+                    tn += 0.05
+                    ci.predict(s, cand, H)
+                    counts[i] += 2
+        except Exception as e:
+            errors.append(repr(e))
+
+    ths = [threading.Thread(target=client_loop, args=(i,)) for i in range(8)]
+    t0 = time.monotonic()
+    for th in ths:
+        th.start()
+    for th in ths:
+        th.join()
+    wall = time.monotonic() - t0
+    return {
+        "ops_per_s": round(sum(counts) / wall, 1),
+        "ops": sum(counts),
+        "wall_s": round(wall, 1),
+        "mix": "observe 1 frame + predict 1x50, alternating",
+        "errors": errors,
+    }
+
+
+def _observe_during_predict(c: BrdpnClient, scene: wire.Scene, pos, hand, H: int, obs1) -> dict:
+    """1-frame observe latency while a 64 x 50 predict of another session is in flight
+    (does a predict that fills both cores starve the observe lanes?)."""
+    busy = c.create(scene).session.session_id
+    c.observe(busy, wire.Frames(np.arange(100) * 0.05, pos, hand))
+    in_flight = threading.Event()
+
+    def predict_busy() -> None:
+        try:
+            c.predict(busy, _cands(64, 50), H)
+        finally:
+            in_flight.clear()
+
+    in_flight.set()
+    th = threading.Thread(target=predict_busy)
+    th.start()
+    during: list[float] = []
+    while in_flight.is_set():
+        during += _timed(obs1, 1)
+    th.join()
+    return _pct(during)
+
+
+def ab_rollout_workers(args: argparse.Namespace) -> dict:
+    """Two services side by side (``--rollout-workers 1`` and the default, auto), calls
+    alternating between them so that both see the same machine load."""
+    scene, pos, hand = _scene()
+    variants = {"serial": ["--rollout-workers", "1"], "auto": []}
+    res: dict = {"cpu_count": os.cpu_count(), "loadavg_start": os.getloadavg(), "ab": {}}
+    with tempfile.TemporaryDirectory() as state:
+        procs, clients, sids, t_next = {}, {}, {}, {}
+        try:
+            for name, extra in variants.items():
+                port = free_port()
+                proc = spawn_service(Path(state) / name, port, model=args.model, extra=extra)
+                procs[name] = (proc, port)
+            for name, (proc, port) in procs.items():
+                wait_health(port, timeout=600, proc=proc)
+                clients[name] = c = BrdpnClient(connect=[endpoint(port)], timeout=600)
+                c.__enter__()
+                res["ab"][name] = {"rollout_workers": c.info().load.get("rollout_workers")}
+                sids[name] = c.create(scene).session.session_id
+                c.observe(sids[name], wire.Frames(np.arange(100) * 0.05, pos, hand))
+                t_next[name] = 5.0
+
+            def obs1(name: str) -> None:
+                f = wire.Frames(np.array([t_next[name]]), pos[-1:], hand[-1:])
+                clients[name].observe(sids[name], f)
+                t_next[name] += 0.05
+
+            calls = [("observe_1_frame", obs1, 20)]
+            for k, h, n in ((1, 8, 10), (1, 1, 10), (64, 1, 3), (64, 8, 2)):
+                cands = _cands(k, 50)
+
+                def pred(name: str, cands=cands, h=h) -> None:
+                    clients[name].predict(sids[name], cands, h)
+
+                calls.append((f"predict_{k}x50_H{h}", pred, n))
+            for label, fn, n in calls:
+                times: dict[str, list[float]] = {v: [] for v in variants}
+                for i in range(n + 1):
+                    for name in variants:
+                        t = _timed(lambda name=name, fn=fn: fn(name), 1)
+                        if i:  # the first round warms up
+                            times[name] += t
+                for name in variants:
+                    res["ab"][name][label] = _pct(times[name])
+                print(label, {v: res["ab"][v][label]["p50_ms"] for v in variants}, flush=True)
+            for rnd in range(2):
+                for name, (_, port) in procs.items():
+                    r = _throughput(port, scene, pos, hand, 8, 10.0)
+                    res["ab"][name][f"throughput_8_clients_round{rnd}"] = r
+                    print("throughput", name, r["ops_per_s"], flush=True)
+            for name in variants:
+                res["ab"][name]["observe_1_frame_during_predict_64x50"] = _observe_during_predict(
+                    clients[name], scene, pos, hand, 8, lambda name=name: obs1(name)
+                )
+        finally:
+            for c in clients.values():
+                c.__exit__(None, None, None)
+            for proc, _ in procs.values():
+                stop(proc)
+    res["loadavg_end"] = os.getloadavg()
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default="default-mixed")
@@ -150,9 +273,21 @@ def main() -> None:
         default=None,
         help="pass --rollout-workers N to the service (default: the service's, 0 = auto)",
     )
+    ap.add_argument(
+        "--ab-rollout-workers",
+        action="store_true",
+        help="only: services with --rollout-workers 1 and the default side by side, interleaved",
+    )
     ap.add_argument("--out", default="bench/out/bench_service.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.ab_rollout_workers:
+        res = ab_rollout_workers(args)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=1))
+        print(json.dumps(res, indent=1))
+        return
     q = args.quick
     H = args.hypotheses
     scene, pos, hand = _scene()
@@ -214,59 +349,13 @@ def main() -> None:
                         1e3 * (_proc_cpu_s(proc.pid) - cpu0) / n, 1
                     )
                 res["belief"] = _pct(_timed(lambda: c.belief(sid), 50))
-                # observe latency while a 64 x 50 predict of another session is in flight
-                # (does a predict that fills both cores starve the observe lanes?)
-                busy = c.create(scene).session.session_id
-                c.observe(busy, wire.Frames(np.arange(100) * 0.05, pos, hand))
-                in_flight = threading.Event()
-
-                def predict_busy() -> None:
-                    try:
-                        c.predict(busy, _cands(64, 50), H)
-                    finally:
-                        in_flight.clear()
-
-                in_flight.set()
-                th = threading.Thread(target=predict_busy)
-                th.start()
-                during: list[float] = []
-                while in_flight.is_set():
-                    during += _timed(obs1, 1)
-                th.join()
-                res["observe_1_frame_during_predict_64x50"] = _pct(during)
+                res["observe_1_frame_during_predict_64x50"] = _observe_during_predict(
+                    c, scene, pos, hand, H, obs1
+                )
                 # throughput: 8 clients, each its own Zenoh session and belief session
-                dur = 10.0 if q else 30.0
-                counts, errors = [0] * 8, []
-
-                def client_loop(i: int) -> None:
-                    try:
-                        with BrdpnClient(connect=[endpoint(port)], timeout=600) as ci:
-                            s = ci.create(scene).session.session_id
-                            ci.observe(s, wire.Frames(np.arange(100) * 0.05, pos, hand))
-                            tn, end = 5.0, time.monotonic() + dur
-                            cand = _cands(1, 50)
-                            while time.monotonic() < end:
-                                ci.observe(s, wire.Frames(np.array([tn]), pos[-1:], hand[-1:]))
-                                tn += 0.05
-                                ci.predict(s, cand, H)
-                                counts[i] += 2
-                    except Exception as e:
-                        errors.append(repr(e))
-
-                ths = [threading.Thread(target=client_loop, args=(i,)) for i in range(8)]
-                t0 = time.monotonic()
-                for th in ths:
-                    th.start()
-                for th in ths:
-                    th.join()
-                wall = time.monotonic() - t0
-                res["throughput_8_clients"] = {
-                    "ops_per_s": round(sum(counts) / wall, 1),
-                    "ops": sum(counts),
-                    "wall_s": round(wall, 1),
-                    "mix": "observe 1 frame + predict 1x50, alternating",
-                    "errors": errors,
-                }
+                res["throughput_8_clients"] = _throughput(
+                    port, scene, pos, hand, H, 10.0 if q else 30.0
+                )
                 # memory per session: 100 sessions with 100 observed frames each
                 rss0 = _rss_kib(proc.pid)
                 made = [c.create(scene).session.session_id for _ in range(100)]
