@@ -155,7 +155,8 @@ def compile_physics(backend: Backend) -> bool:
     once). Its ``torch.compile`` version measured slower on this 2-core machine (1 thread,
     default model, 50 frames: 29 -> 37 ms for 1 rollout, 91 -> 117 ms for 9, 508 -> 637 ms
     for 64), and compiling ``PhysicsNet.forward`` no longer touches the inference path, so
-    this logs that and changes nothing. Returns False (nothing compiled).
+    this logs that and changes nothing. (The inference loop itself runs as TorchScript,
+    always: `brdpn.physics.FastPhysics.roll`.) Returns False (nothing compiled).
     """
     log.warning(
         "compile_model: ignored; the eager inference rollout (brdpn.system.fast_rollout) "
