@@ -315,6 +315,16 @@ class _Helpers:
 _HELPERS = _Helpers()
 
 
+def _reset_after_fork() -> None:
+    """A forked child has none of the parent's threads: start with fresh helpers and locks."""
+    global _HELPERS, _ACTIVE
+    _HELPERS, _ACTIVE = _Helpers(), _ActiveRollouts()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_reset_after_fork)
+
+
 def parallel_map(fns: list[Callable[[], T]], workers: int) -> list[T]:
     """Call every function of ``fns`` on the calling thread and ``workers - 1`` helpers.
 

@@ -353,6 +353,37 @@ def test_concurrent_rollouts_split_only_over_free_threads() -> None:
         torch.testing.assert_close(out, serial, atol=1e-6, rtol=0)
 
 
+def _child_rollout(queue: object) -> None:
+    barrier = threading.Barrier(2)
+    try:  # needs a live helper thread in this child, not the parent's (gone) one
+        met = parallel_map([lambda: barrier.wait(timeout=20) >= 0] * 2, 2) == [True, True]
+    except threading.BrokenBarrierError:
+        met = False
+    net = BRDPN.load("default-mixed").physics
+    with torch.no_grad():
+        out = rollout(net, **_scenes(13, B=6, N=4, C=4, T=8), workers=2)
+    queue.put((met, out.numpy()))
+
+
+def test_parallel_rollout_in_a_forked_child() -> None:
+    """A child forked after the helpers started gets its own (the parent's threads are gone)."""
+    import multiprocessing
+
+    net = BRDPN.load("default-mixed").physics
+    sc = _scenes(13, B=6, N=4, C=4, T=8)
+    with torch.no_grad():
+        parent = rollout(net, **sc, workers=2)  # helpers running in this process
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_child_rollout, args=(queue,))
+    child.start()
+    met, got = queue.get(timeout=120)
+    child.join(timeout=60)
+    assert child.exitcode == 0
+    assert met, "no helper thread ran in the forked child"
+    np.testing.assert_allclose(got, parent.numpy(), atol=1e-6, rtol=0)
+
+
 def test_api_predict_parallel_equals_serial() -> None:
     model = BRDPN.load("default-mixed")
     _, state, paths = _observed(model, 3, 6, 0.1, 0.3, 30, (-0.04, 0.0, 0.03))
