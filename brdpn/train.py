@@ -103,8 +103,10 @@ class TrainConfig:
             belief windows): "none", or "rotate_mirror" (a uniform random rotation about
             the vertical axis and a mirror with probability 1/2, the same for every
             position, displacement, hand position and target of the sample; see
-            ``brdpn.data.augment_physics``). Configs saved before this field load as
-            "none" (what those runs did).
+            ``brdpn.data.augment_physics``). The default for new runs, because at matched
+            steps it beat the unaugmented control for both physics nets and the mixed
+            belief net (docs/MODEL.md, recipe step 6). Configs saved before this field
+            load as "none" (what those runs did).
         val_horizon: frames of the validation rollouts (physics).
         val_max_traj: validation trajectories used.
         window, loss_from: belief windows of ``window`` steps, loss on steps >= loss_from.
@@ -138,7 +140,7 @@ class TrainConfig:
     noise_scale: float = 0.05
     noise_pos_m: float = 0.0005
     noise_corrected: bool = True
-    augment: str = "none"
+    augment: str = "rotate_mirror"
     val_horizon: int = 100
     val_max_traj: int = 48
     window: int = 30

@@ -50,7 +50,7 @@ def test_physics_training_overfits_toy_pushes(toy: tuple, tmp_path: Path) -> Non
     tr, _ = toy
     tc = TrainConfig(
         net="physics", joints="fixed", max_steps=200, eval_every=50, batch_size=16,
-        noise_prob=0.0, val_horizon=20, budget_min=5,
+        noise_prob=0.0, val_horizon=20, budget_min=5, augment="none",
     )  # fmt: skip
     result = train(tc, tr, tr, tmp_path, progress=False)
     h = _history(tmp_path)
@@ -66,7 +66,7 @@ def test_belief_training_learns_jointed_vs_unjointed(toy: tuple, tmp_path: Path)
     tr, va = toy
     tc = TrainConfig(
         net="belief", joints="fixed", max_steps=100, eval_every=50, batch_size=8, window=25,
-        loss_from=5, budget_min=5,
+        loss_from=5, budget_min=5, augment="none",  # overfitting: the same samples every pass
     )  # fmt: skip
     result = train(tc, tr, va, tmp_path, progress=False)
     h = _history(tmp_path)
