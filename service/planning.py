@@ -48,7 +48,7 @@ def to_planner(q: wire.PlanQuery, object_ids: tuple[str, ...], explore: bool) ->
         mode=api.PlanMode.EXPLORE if explore else api.PlanMode(q.mode),
         time_budget_s=q.time_budget_s, sample_budget=q.sample_budget, seed=q.seed,
         n_hypotheses=q.n_hypotheses, n_pushes=q.n_pushes, n_alternatives=q.n_alternatives,
-        risk_aversion=q.risk_aversion, speed=q.speed,
+        risk_aversion=q.risk_aversion, speed=q.speed, pushes_left=q.pushes_left,
     )  # fmt: skip
 
 

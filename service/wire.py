@@ -1256,6 +1256,8 @@ class PlanQuery:
         q_start: (D,) current arm joint positions, radians.
         goal: plain map (object ids, metres), see docs/PROTOCOL.md; None for none.
         mode: "task" | "explore" | "auto" (``explore`` forces "explore").
+        pushes_left: pushes the caller may still execute for this goal, this one
+            included (auto mode never explores with fewer than 3 left); None: unknown.
         the rest: as in `planner.api.PlanRequest`.
     """
 
@@ -1270,6 +1272,7 @@ class PlanQuery:
     n_alternatives: int = _PlannerRequest.n_alternatives
     risk_aversion: float = _PlannerRequest.risk_aversion
     speed: float = _PlannerRequest.speed
+    pushes_left: int | None = None
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -1350,6 +1353,7 @@ class PlanQuery:
             f.int("n_alternatives", 0, 32, default=_PlannerRequest.n_alternatives),
             f.float("risk_aversion", 0.0, 100.0, default=_PlannerRequest.risk_aversion),
             f.float("speed", 0.01, 0.5, default=_PlannerRequest.speed),
+            f.int("pushes_left", 1, 10_000) if f.has("pushes_left") else None,
         )
 
 

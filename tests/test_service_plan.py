@@ -101,3 +101,13 @@ def test_bad_plan_requests_name_the_field(session, q: dict, code: str, field: st
     with pytest.raises(ServiceError) as e:
         c.plan(sid, _q(**q))
     assert (e.value.code, e.value.field) == (code, field)
+
+
+def test_pushes_left_reaches_the_planner(session) -> None:
+    c, sid = session
+    r = c.plan(sid, _q(mode="auto", pushes_left=1))
+    assert r.body["mode"] == "task"
+    assert "1 push(es) left" in r.body["mode_reason"]
+    with pytest.raises(ServiceError) as e:
+        c.plan(sid, _q(mode="auto", pushes_left=0))
+    assert (e.value.code, e.value.field) == ("out_of_range", "pushes_left")
