@@ -9,7 +9,8 @@
     brdpn-client predict SID --straight 0,0,0.3,0,0.15 [--straight ...] [--path path.json]
                          [--n-hypotheses 8] [--seed 0] [--plot out/pred.png]
     brdpn-client plan SID [--mode task|explore|auto] [--goal goal.json] [--q-start q0,...,q5]
-                      [--sample-budget 32 | --time-budget 2] [--seed 0]   # prints a summary
+                      [--sample-budget 32 | --time-budget 2] [--seed 0] [--pushes-left K]
+                      # prints a summary
     brdpn-client list
     brdpn-client close SID
 
@@ -106,6 +107,9 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--sample-budget", type=int)
             s.add_argument("--time-budget", type=float)
             s.add_argument("--seed", type=int, default=0)
+            s.add_argument(
+                "--pushes-left", type=int, help="pushes still allowed for this goal (auto mode)"
+            )
             s.add_argument("--full", action="store_true", help="print the whole result")
         if name == "predict":
             s.add_argument("--straight", action="append", default=[], help="x0,y0,x1,y1,speed")
@@ -186,6 +190,7 @@ def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
         time_budget_s=budget,
         sample_budget=args.sample_budget,
         seed=args.seed,
+        pushes_left=args.pushes_left,
     )
     reply = c.plan(args.session_id, q)
     if args.full:

@@ -75,6 +75,11 @@ def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.Captur
     rc, out = cli(port, "plan", sid, "--mode", "explore", "--sample-budget", "8", capsys=capsys)
     assert rc == 0 and out["mode"] == "explore" and out["n_scored"] >= 1
     assert out["status"] == "success" and len(out["push"]["path_xy"][0]) == 2
+    goal = tmp_path / "goal.json"
+    goal.write_text(json.dumps({"targets": [{"object": "box", "position": [0.0, 0.1]}]}))
+    rc, out = cli(port, "plan", sid, "--mode", "auto", "--sample-budget", "8",
+                  "--pushes-left", "1", "--goal", str(goal), capsys=capsys)  # fmt: skip
+    assert rc == 0 and out["mode"] == "task" and "1 push(es) left" in out["mode_reason"]
     rc, out = cli(port, "list", capsys=capsys)
     assert [s["session_id"] for s in out["sessions"]] == [sid]
     rc, out = cli(port, "close", sid, capsys=capsys)
