@@ -104,8 +104,8 @@ class TrainConfig:
             the vertical axis and a mirror with probability 1/2, the same for every
             position, displacement, hand position and target of the sample; see
             ``brdpn.data.augment_physics``). The default for new runs, because at matched
-            steps it beat the unaugmented control for both physics nets and the mixed
-            belief net (docs/MODEL.md, recipe step 6). Configs saved before this field
+            steps it beat the unaugmented control for all four nets (fixed/mixed physics
+            and belief; docs/MODEL.md, recipe step 6). Configs saved before this field
             load as "none" (what those runs did).
         val_horizon: frames of the validation rollouts (physics).
         val_max_traj: validation trajectories used.
