@@ -46,6 +46,17 @@ _PROB_TOL = 1e-6
 HISTORY_FRAMES: int = MAX_WINDOW + 2
 """Observed frames a ``BeliefState`` keeps for rescoring (``brdpn.rescore``)."""
 
+SEGMENT_MOVE_M: float = 0.01
+"""An object that moved more than this (m) from where a push segment began makes the
+segment evidence about every pair it belongs to (see ``BRDPN.observe``'s ``new_push``)."""
+
+EVIDENCE_FLOOR: float = 1e-6
+"""Probabilities are floored here before a segment's log-evidence is taken (so one push
+shifts a class's log-odds by at most log(1e6))."""
+
+REST_FRAMES: int = 2
+"""Frames at rest (objects still, pusher out of range) a new push segment starts with."""
+
 
 @dataclass(frozen=True, eq=False)
 class BeliefState:
@@ -68,6 +79,14 @@ class BeliefState:
         recent_pos: (F, N, 2) the last F <= ``HISTORY_FRAMES`` observed object positions
             (None before any), for rescoring hypotheses by reconstruction.
         recent_hand: (F, 2) the hand positions of the same frames.
+        evidence: (N, N, C) log-evidence of the closed push segments (None before the
+            first ``new_push``): per pair, the sum over the segments in which an object
+            of the pair moved of ``log belief_at_segment_end - log belief_at_rest``.
+        segment_start: (N, 2) object positions where the current push segment began
+            (None before any frame).
+        segment_moved: (N,) bool, objects that moved more than `SEGMENT_MOVE_M` from
+            ``segment_start`` during the current segment.
+        n_segments: push segments so far (1 from the first observed frame on).
     """
 
     diameters: np.ndarray
@@ -81,6 +100,10 @@ class BeliefState:
     lstm: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, repr=False)
     recent_pos: np.ndarray | None = field(default=None, repr=False)
     recent_hand: np.ndarray | None = field(default=None, repr=False)
+    evidence: np.ndarray | None = field(default=None, repr=False)
+    segment_start: np.ndarray | None = field(default=None, repr=False)
+    segment_moved: np.ndarray | None = field(default=None, repr=False)
+    n_segments: int = 0
 
     @property
     def n_objects(self) -> int:
@@ -284,10 +307,26 @@ class BRDPN:
         )
 
     @torch.inference_mode()
-    def observe(self, state: BeliefState, pos: Any, hand: Any) -> BeliefState:
+    def observe(
+        self, state: BeliefState, pos: Any, hand: Any, new_push: bool = False
+    ) -> BeliefState:
         """Fold T newly observed frames into the belief and return the new state.
 
         Cost is linear in T and independent of the frames observed before.
+
+        ``new_push``: these frames begin a new push (the pusher left the objects after the
+        last observed frame, and the gap between the two frames is not motion to learn
+        from). The current *push segment* is closed: for every pair with an object that
+        moved more than `SEGMENT_MOVE_M` in it, its evidence ``log belief_at_end -
+        log belief_at_rest`` (the net's belief at the segment's end against its belief
+        for the same objects at rest where the segment began) is added to
+        ``state.evidence``. The belief net then restarts from `REST_FRAMES` frames of the
+        objects at rest where they were last seen, the pusher out of range, so its
+        recurrent state never sees the jump between pushes nor an ever longer history;
+        ``belief`` multiplies the current segment's belief by the kept evidence (a product
+        of per-push likelihood ratios, each push an independent look at the joints). On
+        the first frames of a state the flag changes nothing. Without it a state is one
+        segment and its belief is the net's output over the whole history.
 
         Shapes:
             pos (T, N, 2) m, hand (T, 2) m -> BeliefState
@@ -302,33 +341,31 @@ class BRDPN:
             recent_hand = np.concatenate([state.recent_hand, h])[-HISTORY_FRAMES:]
         else:
             recent_pos, recent_hand = p[-HISTORY_FRAMES:], h[-HISTORY_FRAMES:]
-        if state.last_pos is not None:
+        raw, lstm, evidence = state.raw, state.lstm, state.evidence
+        seg_start, moved, n_seg = state.segment_start, state.segment_moved, state.n_segments
+        new_frames = p
+        if state.last_pos is None:
+            seg_start, moved, n_seg = p[0], np.zeros(N, dtype=bool), 1
+        elif new_push:
+            evidence = self._closed_evidence(state)
+            rest_hand = self._rest_hand(state.last_pos, state.diameters)
+            p = np.concatenate([np.repeat(state.last_pos[None], REST_FRAMES, 0), p])
+            h = np.concatenate([np.tile(rest_hand, (REST_FRAMES, 1)), h])
+            raw, lstm = None, None
+            seg_start, moved, n_seg = state.last_pos, np.zeros(N, dtype=bool), n_seg + 1
+        else:
             p = np.concatenate([state.last_pos[None], p])
             h = np.concatenate([state.last_hand[None], h])
-        raw, lstm = state.raw, state.lstm
         if p.shape[0] >= 2:
-            dev = self.device
-            logits, lstm, graph = belief_logits(
-                self.belief_net,
-                torch.tensor(p[None], dtype=torch.float32, device=dev),
-                torch.tensor(h[None], dtype=torch.float32, device=dev),
-                torch.tensor(state.diameters[None], dtype=torch.float32, device=dev),
-                torch.tensor([state.hand_diameter], dtype=torch.float32, device=dev),
-                None,
-                state.lstm,
-            )
-            probs = torch.softmax(logits[:, -1], dim=-1)
-            m = pair_matrix(graph, probs, N)[0].double().cpu().numpy()  # (N, N, Cm)
-            m = 0.5 * (m + m.transpose(1, 0, 2))
-            raw4 = np.zeros((N, N, NUM_JOINT_CLASSES))
-            raw4[..., : self.model_classes] = m
+            raw4, lstm = self._run_belief(p, h, state.diameters, state.hand_diameter, lstm)
             raw = _readonly(raw4)
+        moved = moved | (np.linalg.norm(new_frames - seg_start, axis=-1) > SEGMENT_MOVE_M).any(0)
         disp = p[-1] - p[-2] if p.shape[0] >= 2 else state.last_disp
         return BeliefState(
             diameters=state.diameters,
             hand_diameter=state.hand_diameter,
             allowed=state.allowed,
-            n_frames=state.n_frames + int(np.asarray(pos).shape[0]),
+            n_frames=state.n_frames + int(new_frames.shape[0]),
             last_pos=_readonly(p[-1]),
             last_hand=_readonly(h[-1]),
             last_disp=_readonly(disp),
@@ -336,7 +373,71 @@ class BRDPN:
             lstm=lstm,
             recent_pos=_readonly(recent_pos),
             recent_hand=_readonly(recent_hand),
+            evidence=evidence,
+            segment_start=_readonly(seg_start),
+            segment_moved=_readonly(moved),
+            n_segments=n_seg,
         )
+
+    def _run_belief(
+        self,
+        p: np.ndarray,
+        h: np.ndarray,
+        diameters: np.ndarray,
+        hand_diameter: float,
+        lstm: tuple[torch.Tensor, torch.Tensor] | None,
+    ) -> tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]]:
+        """The belief net over consecutive frames from ``lstm`` (None: a fresh state).
+
+        Shapes:
+            p (T, N, 2), h (T, 2), T >= 2 -> symmetric raw belief (N, N, C), LSTM state
+        """
+        N = p.shape[1]
+        dev = self.device
+        logits, lstm, graph = belief_logits(
+            self.belief_net,
+            torch.tensor(p[None], dtype=torch.float32, device=dev),
+            torch.tensor(h[None], dtype=torch.float32, device=dev),
+            torch.tensor(diameters[None], dtype=torch.float32, device=dev),
+            torch.tensor([hand_diameter], dtype=torch.float32, device=dev),
+            None,
+            lstm,
+        )
+        probs = torch.softmax(logits[:, -1], dim=-1)
+        m = pair_matrix(graph, probs, N)[0].double().cpu().numpy()  # (N, N, Cm)
+        m = 0.5 * (m + m.transpose(1, 0, 2))
+        raw4 = np.zeros((N, N, NUM_JOINT_CLASSES))
+        raw4[..., : self.model_classes] = m
+        return raw4, lstm
+
+    def _rest_hand(self, pos: np.ndarray, diameters: np.ndarray) -> np.ndarray:
+        """A pusher position out of every object's interaction range. Shapes: pos (N, 2)."""
+        centre = pos.mean(0)
+        reach = float(np.linalg.norm(pos - centre, axis=-1).max() + diameters.max())
+        return centre + np.array([reach + self.belief_net.config.cutoff + 1.0, 0.0])
+
+    def _closed_evidence(self, state: BeliefState) -> np.ndarray | None:
+        """``state.evidence`` plus the current segment's (see ``observe``'s ``new_push``).
+
+        Shapes: -> (N, N, C) or None (no segment with evidence yet)
+        """
+        if state.raw is None or state.segment_moved is None or not state.segment_moved.any():
+            return state.evidence
+        N = state.n_objects
+        start = state.segment_start
+        rest = self._rest_hand(start, state.diameters)
+        ref, _ = self._run_belief(
+            np.repeat(start[None], REST_FRAMES, 0), np.tile(rest, (REST_FRAMES, 1)),
+            state.diameters, state.hand_diameter, None,
+        )  # fmt: skip
+        moved = state.segment_moved
+        informative = (moved[:, None] | moved[None, :]) & ~np.eye(N, dtype=bool)
+        ev = np.log(np.clip(state.raw, EVIDENCE_FLOOR, 1.0)) - np.log(
+            np.clip(ref, EVIDENCE_FLOOR, 1.0)
+        )
+        total = np.zeros_like(ev) if state.evidence is None else np.array(state.evidence)
+        total[informative] += ev[informative]
+        return _readonly(total)
 
     def belief(self, state: BeliefState) -> np.ndarray:
         """Joint-class probabilities per object pair, prior (``allowed``) applied.
@@ -348,6 +449,11 @@ class BRDPN:
         """
         N = state.n_objects
         raw = state.raw if state.raw is not None else np.broadcast_to(self.class_prior, (N, N, 4))
+        if state.evidence is not None:  # closed push segments (see ``observe``'s new_push)
+            lp = np.log(np.maximum(raw, 1e-300)) + state.evidence
+            fused = np.exp(lp - lp.max(-1, keepdims=True)) * (raw > 0)
+            total = fused.sum(-1, keepdims=True)  # 0 on the diagonal (no belief there)
+            raw = np.where(total > 0, fused / np.where(total > 0, total, 1.0), raw)
         b = raw * state.allowed
         total = b.sum(-1, keepdims=True)
         # a pair whose net belief lies entirely on disallowed classes falls back to the prior

@@ -134,3 +134,70 @@ def test_shipped_default_models_load_by_name(joints: str) -> None:
     b = m.belief(m.observe(m.new_belief(d), pos, hand))
     assert b.shape == (N, N, 4)
     np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
+
+
+def _two_pushes(seed: int = 0) -> tuple[np.ndarray, tuple, tuple]:
+    """Push A moves objects 0 and 1 (`_scene`); push B, from elsewhere, moves object 3."""
+    d, pos_a, hand_a = _scene(seed)
+    T = 10
+    last = pos_a[-1]
+    pos_b = np.repeat(last[None], T, 0)
+    pos_b[:, 3] += np.arange(1, T + 1)[:, None] * [0.0, 0.008]
+    hand_b = last[3] + np.stack([np.zeros(T), -0.14 + 0.008 * np.arange(1, T + 1)], 1)
+    return d, (pos_a, hand_a), (pos_b, hand_b)
+
+
+def test_new_push_on_the_first_frames_changes_nothing(model: BRDPN) -> None:
+    d, pos, hand = _scene()
+    s0 = model.new_belief(d)
+    plain, flagged = model.observe(s0, pos, hand), model.observe(s0, pos, hand, new_push=True)
+    np.testing.assert_array_equal(model.belief(flagged), model.belief(plain))
+    assert flagged.n_segments == plain.n_segments == 1 and flagged.evidence is None
+
+
+def test_new_push_keeps_each_segments_evidence(model: BRDPN) -> None:
+    """belief = current segment's net belief x (end of A / A's objects at rest), on the
+    pairs an object of which moved in A; each factor recomputed here from fresh states."""
+    d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
+    s0 = model.new_belief(d)
+    a = model.observe(s0, pos_a, hand_a)
+    ab = model.observe(a, pos_b, hand_b, new_push=True)
+    assert ab.n_segments == 2 and ab.n_frames == len(pos_a) + len(pos_b)
+    np.testing.assert_array_equal(ab.segment_moved, [False, False, False, True])
+    far_a = model._rest_hand(pos_a[0], d)
+    ref_a = model.observe(s0, np.repeat(pos_a[:1], 2, 0), np.tile(far_a, (2, 1))).raw
+    far_b = model._rest_hand(pos_a[-1], d)
+    rest_b = model.observe(s0, np.repeat(pos_a[-1:], 2, 0), np.tile(far_b, (2, 1)))
+    raw_b = model.observe(rest_b, pos_b, hand_b).raw  # B seen alone, from rest
+    np.testing.assert_allclose(ab.raw, raw_b, atol=1e-6)
+    C = model.model_classes
+    ratio = np.ones_like(raw_b)
+    moved_a = np.array([True, True, False, False])
+    inf = (moved_a[:, None] | moved_a[None]) & ~np.eye(N, dtype=bool)
+    ratio[inf] = np.clip(a.raw[inf], 1e-6, 1) / np.clip(ref_a[inf], 1e-6, 1)
+    off = ~np.eye(N, dtype=bool)
+    want = raw_b[off][:, :C] * ratio[off][:, :C]
+    want /= want.sum(-1, keepdims=True)
+    np.testing.assert_allclose(model.belief(ab)[off][:, :C], want, atol=1e-5)
+    # pair (2, 3): nothing of it moved in A, so only B speaks for it
+    np.testing.assert_allclose(model.belief(ab)[2, 3, :C], raw_b[2, 3, :C], atol=1e-6)
+    assert np.abs(ab.evidence[0, 1]).max() > 0 and np.all(ab.evidence[2, 3] == 0)
+
+
+def test_new_push_segments_are_incremental_and_pure(model: BRDPN) -> None:
+    d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
+    s0 = model.new_belief(d)
+    a = model.observe(s0, pos_a, hand_a)
+    before = model.belief(a).copy()
+    whole = model.observe(a, pos_b, hand_b, new_push=True)
+    parts = model.observe(a, pos_b[:3], hand_b[:3], new_push=True)
+    parts = model.observe(parts, pos_b[3:], hand_b[3:])
+    np.testing.assert_allclose(model.belief(parts), model.belief(whole), atol=1e-5)
+    np.testing.assert_array_equal(model.belief(a), before)
+    # a third push that moves nothing closes B's evidence into the state
+    still, far = pos_b[-1:].repeat(4, 0), np.tile(hand_b[-1] + [1.0, 0.0], (4, 1))
+    abc = model.observe(whole, still, far, new_push=True)
+    assert abc.n_segments == 3 and not abc.segment_moved.any()
+    b = model.belief(abc)
+    np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(b, b.transpose(1, 0, 2), atol=1e-9)
