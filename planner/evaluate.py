@@ -102,6 +102,9 @@ class EvalConfig:
         explore_scenes, explore_pushes, explore_families: the exploration suite (mixed
             joints), and explorer sample budget ``explore_budget``.
         arm: execute with the simulated UR10 (False: kinematic pusher, a fallback only).
+        push_segments: observe each executed push as a new belief segment
+            (``BRDPN.observe(..., new_push=True)``); False: one continuous history, as
+            before 2026-12-14.
         models: BRDPN model per joint variant (name or path stem).
     """
 
@@ -122,6 +125,7 @@ class EvalConfig:
     explore_families: tuple[str, ...] = ("sparse", "dense")
     explore_budget: int = 48
     arm: bool = True
+    push_segments: bool = True
     models: tuple[tuple[str, str], ...] = (("fixed", "default-fixed"), ("mixed", "default-mixed"))
 
     def __post_init__(self) -> None:
@@ -397,7 +401,9 @@ class PlannerPolicy(Policy):
 
     def observe(self, rec_pos: np.ndarray, rec_hand: np.ndarray) -> None:
         if self.believes:
-            self.state = self.model.observe(self.state, rec_pos, rec_hand)
+            self.state = self.model.observe(
+                self.state, rec_pos, rec_hand, new_push=self.cfg.push_segments
+            )
 
 
 def make_policy(name: str, task: Task, model: BRDPN, cfg: EvalConfig, speed: float) -> Policy:
@@ -527,7 +533,7 @@ def explore_episode(
                 except ValueError as err:
                     row["status"] = f"not_executed: {err}"
                 else:
-                    state = model.observe(state, rec.pos, rec.hand)
+                    state = model.observe(state, rec.pos, rec.hand, new_push=cfg.push_segments)
             rounds.append(row)
             curve.append(_belief_stats(model.belief(state), truth))
     return {
@@ -693,6 +699,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--explore-families", default=",".join(d.explore_families))
     ap.add_argument("--explore-budget", type=int, default=d.explore_budget)
     ap.add_argument("--no-arm", action="store_true", help="kinematic pusher (fallback only)")
+    ap.add_argument("--no-push-segments", action="store_true", help="one continuous belief history")
     ap.add_argument("--fixed-model", default=d.model_name("fixed"))
     ap.add_argument("--mixed-model", default=d.model_name("mixed"))
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -713,6 +720,7 @@ def main(argv: list[str] | None = None) -> None:
         planners=_tuple(args.planners), explore_scenes=args.explore_scenes,
         explore_pushes=args.explore_pushes, explore_families=_tuple(args.explore_families),
         explore_budget=args.explore_budget, arm=not args.no_arm,
+        push_segments=not args.no_push_segments,
         models=(("fixed", args.fixed_model), ("mixed", args.mixed_model)),
     )  # fmt: skip
     records, meta = run(cfg, args.out, fresh=args.fresh)

@@ -84,7 +84,7 @@ def closed_loop(
             steps.append(Step(res, empty, np.zeros((0, 2)), np.nan, False, model.belief(state)))
             break
         rec = world.execute_push(res.push.path_xy, res.push.speed, approach=approach)
-        state = model.observe(state, rec.pos, rec.hand)
+        state = model.observe(state, rec.pos, rec.hand, new_push=True)  # a belief segment
         n = min(len(rec.pos), len(res.pred_mean)) - 1
         err = float(np.linalg.norm(res.pred_mean[n] - rec.pos[n], axis=-1).mean())
         met = goal_met_now(rec.pos[-1], req.goal)
