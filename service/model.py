@@ -89,9 +89,13 @@ class Backend:
             allowed=scene.allowed(self.joint_classes),
         )
 
-    def observe(self, state: Any, pos: np.ndarray, hand: np.ndarray) -> Any:
-        """Shapes: pos (T, N, 2), hand (T, 2) on the frame grid -> new state (pure)."""
-        return self.model.observe(state, pos, hand)
+    def observe(self, state: Any, pos: np.ndarray, hand: np.ndarray, new_push: bool = False) -> Any:
+        """Fold grid frames into ``state`` (pure); ``new_push``: they begin a new push
+        (see `brdpn.api.BRDPN.observe`).
+
+        Shapes: pos (T, N, 2), hand (T, 2) on the frame grid -> new state.
+        """
+        return self.model.observe(state, pos, hand, new_push=new_push)
 
     def belief(self, state: Any) -> np.ndarray:
         """Shapes: -> (N, N, C) probabilities."""

@@ -9,7 +9,9 @@ their own timestamps, at any rate and any jitter. Here:
   the previous call bridges call boundaries). A grid point is emitted once a frame at or
   after it has arrived, so frames arriving in small calls give exactly the same grid
   frames as one big call. Gaps are interpolated too (a robot pausing between pushes
-  keeps streaming; a stream that stops simply emits nothing until it resumes).
+  keeps streaming; a stream that stops simply emits nothing until it resumes), except
+  where a call begins a new push (``restart``): the grid then restarts at that call's
+  first frame, which is emitted as is, and nothing is interpolated across the gap.
 * Pusher paths for predict: a straight push moves from ``start`` to ``end`` at constant
   ``speed`` (the last frame lands on ``end``); a timed path is interpolated on
   ``t[0] + k * frame_dt`` up to the first grid point at or after ``t[-1]`` (held at the
@@ -31,8 +33,9 @@ class GridState:
     """Where a session's observation grid stands (immutable; `resample_frames` returns a new one).
 
     Attributes:
-        t0: time of grid frame 0 (the first observed frame), None before any frame.
-        next_k: index of the next grid frame to emit.
+        t0: time of grid frame 0 (the first observed frame, or the first frame of the last
+            restart), None before any frame.
+        next_k: index of the next grid frame to emit (counted from ``t0``).
         last_t: timestamp of the last received frame.
         last_pos: (N, 2) object positions of the last received frame.
         last_hand: (2,) pusher position of the last received frame.
@@ -49,11 +52,26 @@ class GridState:
         assert self.t0 is not None
         return self.t0 + k * frame_dt
 
+    def last_grid_time(self, frame_dt: float) -> float | None:
+        """Time of the last emitted grid frame (None before any)."""
+        if self.t0 is None or self.next_k == 0:
+            return None
+        return self.grid_time(self.next_k - 1, frame_dt)
+
 
 def resample_frames(
-    state: GridState, t: np.ndarray, pos: np.ndarray, hand: np.ndarray, frame_dt: float
+    state: GridState,
+    t: np.ndarray,
+    pos: np.ndarray,
+    hand: np.ndarray,
+    frame_dt: float,
+    restart: bool = False,
 ) -> tuple[GridState, np.ndarray, np.ndarray, np.ndarray]:
     """Append received frames and emit the grid frames they complete.
+
+    ``restart``: these frames begin a new push; the grid restarts at ``t[0]`` (grid frame
+    0 of the new grid is exactly frame 0 of ``t``) and the last frame before them bridges
+    nothing. Before any frame it changes nothing.
 
     Shapes:
         t (T,) strictly increasing, after ``state.last_t``; pos (T, N, 2); hand (T, 2)
@@ -66,7 +84,7 @@ def resample_frames(
         return state, np.zeros(0), pos[:0], hand[:0]
     if state.last_t is not None and not t[0] > state.last_t:
         raise ValueError(f"t[0] = {t[0]} is not after the last frame's t = {state.last_t}")
-    if state.t0 is None:
+    if state.t0 is None or restart:
         t0, next_k = float(t[0]), 0
         ts, ps, hs = t, pos, hand
     else:

@@ -412,7 +412,7 @@ class Service:
     def _op_observe(self, sess: Session, obj: dict[str, Any]) -> wire.BeliefReply:
         self._live(sess)
         req = wire.ObserveRequest.from_wire(obj, sess.n_objects, self.limits)
-        snap = sess.observe(req.frames)
+        snap = sess.observe(req.frames, req.new_push)
         return sess.belief_reply(snap)
 
     def _put_frames(self, sess: Session, data: bytes) -> None:
@@ -421,7 +421,7 @@ class Service:
             obj = wire.unpackb(data, self.limits.max_payload_bytes)
             wire.check_schema_version(obj)
             req = wire.ObserveRequest.from_wire(obj, sess.n_objects, self.limits)
-            sess.observe(req.frames)
+            sess.observe(req.frames, req.new_push)
         except wire.WireError as e:
             self._put_failed(sess, e)
         except Exception as e:
@@ -487,7 +487,7 @@ class Service:
             )
             for k, p in enumerate(paths)
         )
-        t0 = snap.grid.grid_time(snap.n_frames - 1, dt) if snap.n_frames else None
+        t0 = snap.grid.last_grid_time(dt)
         return wire.PredictReply(
             sess.id,
             dt,

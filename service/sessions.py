@@ -79,8 +79,11 @@ class Session:
     def touch(self) -> None:
         self.last_used = time.monotonic()
 
-    def advance(self, frames: wire.Frames) -> Snapshot:
+    def advance(self, frames: wire.Frames, new_push: bool = False) -> Snapshot:
         """The snapshot after ``frames`` (pure: nothing in the session changes).
+
+        ``new_push``: the frames begin a new push (`wire.ObserveRequest`): the grid restarts
+        at ``frames.t[0]`` and the model gets the flag with this call's grid frames.
 
         Raises:
             WireError: STALE_FRAMES when ``frames.t[0]`` is not after the last frame.
@@ -94,21 +97,24 @@ class Session:
                 "frames.t[0]",
             )
         grid, gt, gp, gh = resample_frames(
-            snap.grid, frames.t, frames.positions, frames.pusher, self.backend.frame_dt
+            snap.grid, frames.t, frames.positions, frames.pusher, self.backend.frame_dt, new_push
         )
-        if len(gt) == 0:
+        if len(gt) == 0:  # never on a new push: its first frame is a grid frame
             state, pos, hand = snap.model_state, snap.last_grid_pos, snap.last_grid_hand
         else:
-            state = self.backend.observe(snap.model_state, gp, gh)
+            state = self.backend.observe(snap.model_state, gp, gh, new_push)
             pos, hand = gp[-1], gh[-1]
         return Snapshot(
             state, grid, snap.n_frames + len(gt), snap.frames_received + len(frames.t), pos, hand
         )
 
-    def observe(self, frames: wire.Frames) -> Snapshot:
+    def observe(self, frames: wire.Frames, new_push: bool = False) -> Snapshot:
         """Advance, persist (fsync) and swap in; call only from this session's lane."""
-        new = self.advance(frames)
-        self.log.append({"op": "observe", "frames": frames.to_wire()})
+        new = self.advance(frames, new_push)
+        rec: dict[str, Any] = {"op": "observe", "frames": frames.to_wire()}
+        if new_push:  # omitted otherwise: logs written before the flag replay unchanged
+            rec["new_push"] = True
+        self.log.append(rec)
         self.snapshot = new
         self.touch()
         return new
@@ -147,4 +153,7 @@ class Session:
             if rec.get("op") != "observe":
                 raise ValueError(f"record {k}: unknown op {rec.get('op')!r}")
             frames = wire.Frames.from_wire(rec["frames"], self.n_objects, limits)
-            self.snapshot = self.advance(frames)
+            new_push = rec.get("new_push", False)
+            if not isinstance(new_push, bool):
+                raise ValueError(f"record {k}: new_push must be a bool, got {new_push!r}")
+            self.snapshot = self.advance(frames, new_push)

@@ -6,8 +6,9 @@ Layout under the state directory::
 
 A log is a sequence of records ``[u32 length][u32 crc32][msgpack body]`` (little-endian).
 Record 0 is ``{"op": "create", ...}`` (the scene and creation time), every later one
-``{"op": "observe", "frames": ...}``: exactly the validated request, so replaying the
-log through the same code rebuilds the same belief. Each append is flushed and fsync'd
+``{"op": "observe", "frames": ...}`` (with ``"new_push": true`` when the call began a
+new push; absent otherwise): exactly the validated request, so replaying the log through
+the same code rebuilds the same belief. Each append is flushed and fsync'd
 before the caller is answered. A session directory is first written under a temporary
 name and renamed into place (then the parent is fsync'd), so a session exists whole or
 not at all. On open, a torn or corrupt tail record (a kill -9 in the middle of an append,

@@ -641,17 +641,29 @@ class Frames:
 
 @dataclass(frozen=True)
 class ObserveRequest:
-    """``<prefix>/session/<id>/observe`` (query) or ``.../frames`` (put): append frames."""
+    """``<prefix>/session/<id>/observe`` (query) or ``.../frames`` (put): append frames.
+
+    ``new_push`` (optional, default False): these frames begin a new push; the pusher was
+    out of contact since the previous frame. The frame grid restarts at ``frames.t[0]``
+    (nothing is interpolated across the gap) and the model closes the previous push
+    segment, keeping its evidence (`brdpn.api.BRDPN.observe`). Sent only when True, so
+    a request without it reads as before.
+    """
 
     frames: Frames
+    new_push: bool = False
 
     def to_wire(self) -> dict[str, Any]:
-        return {"schema_version": SCHEMA_VERSION, "frames": self.frames.to_wire()}
+        d: dict[str, Any] = {"schema_version": SCHEMA_VERSION, "frames": self.frames.to_wire()}
+        if self.new_push:
+            d["new_push"] = True
+        return d
 
     @classmethod
     def from_wire(cls, obj: object, n_objects: int, limits: Limits) -> ObserveRequest:
-        f = Fields(obj, "", ("frames",))
-        return cls(Frames.from_wire(f.raw("frames"), n_objects, limits))
+        f = Fields(obj, "", ("frames", "new_push"))
+        frames = Frames.from_wire(f.raw("frames"), n_objects, limits)
+        return cls(frames, f.bool("new_push", False))
 
 
 @dataclass(frozen=True)

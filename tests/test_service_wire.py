@@ -66,6 +66,10 @@ def test_every_request_round_trips() -> None:
     fr = wire.Frames(np.array([0.0, 0.04]), np.zeros((2, 3, 2)), np.ones((2, 2)))
     back = wire.ObserveRequest.from_wire(_rt(wire.ObserveRequest(fr)), 3, L).frames
     np.testing.assert_array_equal(back.pusher, fr.pusher)
+    for flag in (False, True):
+        obs = wire.ObserveRequest.from_wire(_rt(wire.ObserveRequest(fr, flag)), 3, L)
+        assert obs.new_push is flag
+        np.testing.assert_array_equal(obs.frames.t, fr.t)
     cands = (
         wire.StraightPush((0.0, 0.0), (0.3, 0.1), 0.2),
         wire.TimedPath(np.array([0.0, 1.0]), np.array([[0.0, 0.0], [0.1, 0.0]])),
@@ -74,6 +78,17 @@ def test_every_request_round_trips() -> None:
     assert p.n_hypotheses == 5 and p.seed == 7 and p.candidates[0] == cands[0]
     np.testing.assert_array_equal(p.candidates[1].xy, cands[1].xy)
     assert wire.EmptyRequest.from_wire(_rt(wire.EmptyRequest())) == wire.EmptyRequest()
+
+
+def test_observe_new_push_is_optional_and_must_be_a_bool() -> None:
+    fr = wire.Frames(np.array([0.0]), np.zeros((1, 3, 2)), np.ones((1, 2)))
+    body = _rt(wire.ObserveRequest(fr))
+    assert "new_push" not in body  # absent unless set: old readers see the same request
+    assert wire.ObserveRequest.from_wire({**body, "new_push": None}, 3, L).new_push is False
+    for bad in ("yes", 1, 0.0, [True]):
+        with pytest.raises(wire.WireError) as e:
+            wire.ObserveRequest.from_wire({**body, "new_push": bad}, 3, L)
+        assert e.value.code is wire.ErrorCode.INVALID_FIELD and e.value.field == "new_push"
 
 
 def test_every_reply_round_trips() -> None:
@@ -149,6 +164,23 @@ def test_resampling_is_independent_of_how_frames_are_split() -> None:
     np.testing.assert_allclose(gp2[1, 0], [0.5, 1.0])
     with pytest.raises(ValueError, match="not after"):
         resample_frames(g, t[:1], pos[:1], hand[:1], 0.05)
+
+
+def test_resampling_restarts_the_grid_on_a_new_push() -> None:
+    pos = np.arange(8, dtype=float).reshape(4, 1, 2)
+    hand = np.arange(8, dtype=float).reshape(4, 2)
+    g, gt, _, _ = resample_frames(GridState(), np.array([0.0, 0.05, 0.1]), pos[:3], hand[:3], 0.05)
+    assert len(gt) == 3 and g.last_grid_time(0.05) == pytest.approx(0.1)
+    t1 = np.array([0.37])  # off the old grid: interpolating would emit 0.15 .. 0.35 first
+    g2, gt2, gp2, gh2 = resample_frames(g, t1, pos[3:], hand[3:], 0.05, restart=True)
+    assert gt2.tolist() == [0.37] and np.array_equal(gp2, pos[3:]) and np.array_equal(gh2, hand[3:])
+    assert (g2.t0, g2.next_k, g2.last_grid_time(0.05)) == (0.37, 1, 0.37)
+    _, gt3, _, _ = resample_frames(g, t1, pos[3:], hand[3:], 0.05)
+    np.testing.assert_allclose(gt3, [0.15, 0.2, 0.25, 0.3, 0.35])  # without it: bridged
+    with pytest.raises(ValueError, match="not after"):  # still strictly after the last frame
+        resample_frames(g, np.array([0.1]), pos[3:], hand[3:], 0.05, restart=True)
+    first, gtf, _, _ = resample_frames(GridState(), t1, pos[3:], hand[3:], 0.05, restart=True)
+    assert gtf.tolist() == [0.37] and first.t0 == 0.37  # before any frame: no difference
 
 
 def test_pusher_paths_on_the_frame_grid() -> None:
