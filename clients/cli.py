@@ -4,7 +4,7 @@
     brdpn-client health                       # exit 3 when no instance answers
     brdpn-client instances
     brdpn-client create --scene scene.json    # {"object_ids", "diameters", "positions", ...}
-    brdpn-client observe SID --frames frames.json   # {"t", "positions", "pusher"}
+    brdpn-client observe SID --frames frames.json [--new-push]   # {"t", "positions", "pusher"}
     brdpn-client belief SID
     brdpn-client predict SID --straight 0,0,0.3,0,0.15 [--straight ...] [--path path.json]
                          [--n-hypotheses 8] [--seed 0] [--plot out/pred.png]
@@ -100,6 +100,11 @@ def _parser() -> argparse.ArgumentParser:
         s.add_argument("session_id")
         if name == "observe":
             s.add_argument("--frames", required=True, help="frames JSON file or -")
+            s.add_argument(
+                "--new-push",
+                action="store_true",
+                help="these frames begin a new push (pusher out of contact since the last frame)",
+            )
         if name == "plan":
             s.add_argument("--mode", choices=("task", "explore", "auto"), default="auto")
             s.add_argument("--goal", help="goal JSON file (object ids, metres) or -")
@@ -146,6 +151,7 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
                 np.asarray(f["positions"], float),
                 np.asarray(f["pusher"], float),
             ),
+            new_push=args.new_push,
         )
     if args.cmd == "belief":
         return c.belief(args.session_id)

@@ -180,19 +180,25 @@ class BrdpnClient:
             self._one(self._global("create", instance), "create", wire.CreateRequest(scene))
         )
 
-    def observe(self, session_id: str, frames: wire.Frames) -> wire.BeliefReply:
-        """Append frames (timestamps, object and pusher positions); returns the new belief."""
+    def observe(
+        self, session_id: str, frames: wire.Frames, new_push: bool = False
+    ) -> wire.BeliefReply:
+        """Append frames (timestamps, object and pusher positions); returns the new belief.
+
+        ``new_push``: these frames begin a new push (the pusher was out of contact since
+        the previous frame; see docs/PROTOCOL.md).
+        """
+        req = wire.ObserveRequest(frames, new_push)
         return wire.BeliefReply.from_wire(
-            self._one(
-                self.keys.session(session_id, "observe"), "observe", wire.ObserveRequest(frames)
-            )
+            self._one(self.keys.session(session_id, "observe"), "observe", req)
         )
 
-    def put_frames(self, session_id: str, frames: wire.Frames) -> None:
-        """Stream frames without waiting (errors are counted in the session's info)."""
+    def put_frames(self, session_id: str, frames: wire.Frames, new_push: bool = False) -> None:
+        """Stream frames without waiting (errors are counted in the session's info);
+        ``new_push`` as in `observe`."""
         self.z.put(
             self.keys.session(session_id, "frames"),
-            wire.packb(wire.ObserveRequest(frames).to_wire()),
+            wire.packb(wire.ObserveRequest(frames, new_push).to_wire()),
             encoding=zenoh.Encoding(wire.ENCODING),
         )
 

@@ -12,7 +12,9 @@ on the true joints and the predictions improving.
 
 Timestamps: the cell's clock runs on; the arm's approach between pushes is not filmed,
 so the first frame of a push follows the last frame of the previous one by one frame
-(the pusher jumps once, objects are at rest).
+(the pusher jumps once, objects are at rest). The first put of each push says
+``new_push``, so the service neither interpolates across that jump nor learns from it,
+and keeps each push's evidence (docs/PROTOCOL.md).
 
 Shapes: N objects, T frames.
 """
@@ -163,7 +165,8 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
             last_pred = (pred, rec.pos)
             for i in range(0, len(t), cfg.chunk):  # the camera streams
                 sl = slice(i, i + cfg.chunk)
-                client.put_frames(sid, wire.Frames(t[sl], rec.pos[sl], rec.hand[sl]))
+                frames = wire.Frames(t[sl], rec.pos[sl], rec.hand[sl])
+                client.put_frames(sid, frames, new_push=i == 0)
             sent += len(t)
             b = _wait_frames(client, sid, sent)
             rows.append(

@@ -56,6 +56,11 @@ def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.Captur
     (tmp_path / "frames.json").write_text(json.dumps(frames))
     rc, out = cli(port, "observe", sid, "--frames", str(tmp_path / "frames.json"), capsys=capsys)
     assert rc == 0 and out["n_frames"] == 8 and out["pairs"][0]["probabilities"][3] == 0.0
+    later = {**frames, "t": (t + 1.0).tolist()}  # a second push after a 1 s unfilmed gap
+    (tmp_path / "later.json").write_text(json.dumps(later))
+    rc, out = cli(port, "observe", sid, "--frames", str(tmp_path / "later.json"), "--new-push",
+                  capsys=capsys)  # fmt: skip
+    assert rc == 0 and out["n_frames"] == 16  # the grid restarted: nothing bridges the gap
     rc, out = cli(port, "belief", sid, capsys=capsys)
     assert len(out["probabilities"]) == 2 and out["pairs"][0]["a"] == "box"
     png = tmp_path / "pred.png"

@@ -29,6 +29,8 @@ def test_cell_streams_every_frame_and_reports_each_push(tmp_path: Path) -> None:
         assert sess.snapshot.frames_received == n_sent and sess.put_errors == 0
         # 20 Hz recordings land one to one on the model's frame grid
         assert sess.snapshot.n_frames == n_sent
+        # each push's first put said new_push: the model closed one segment per push
+        assert sess.snapshot.model_state.n_segments == 2
     assert [r.push for r in report.rows] == [0, 1, 2]
     assert [r.chosen_by for r in report.rows] == ["", "random", "random"]
     for r in report.rows[1:]:

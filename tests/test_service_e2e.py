@@ -84,15 +84,37 @@ def push_frames(t: np.ndarray, speed: float = 0.1, y: float = 0.0) -> wire.Frame
     return wire.Frames(t, pos, hand)
 
 
-def local_belief(backend: Backend, calls: list[wire.Frames]) -> tuple[np.ndarray, object]:
-    """The belief computed here with the same model and the documented resampling."""
+def local_belief(
+    backend: Backend,
+    calls: list[wire.Frames],
+    new_push: tuple[bool, ...] = (),
+    model_flag: bool = True,
+) -> tuple[np.ndarray, object]:
+    """The belief computed here with the same model and the documented resampling.
+
+    ``new_push[k]``: call k begins a new push (grid restart; the model gets the flag too
+    unless ``model_flag`` is False).
+    """
     sc = scene()
     state, grid = backend.new_state(sc), GridState()
-    for f in calls:
-        grid, gt, gp, gh = resample_frames(grid, f.t, f.positions, f.pusher, backend.frame_dt)
+    for k, f in enumerate(calls):
+        flag = k < len(new_push) and new_push[k]
+        grid, gt, gp, gh = resample_frames(
+            grid, f.t, f.positions, f.pusher, backend.frame_dt, restart=flag
+        )
         if len(gt):
-            state = backend.observe(state, gp, gh)
+            state = backend.observe(state, gp, gh, new_push=flag and model_flag)
     return backend.belief(state), state
+
+
+def second_push(t: np.ndarray, start: np.ndarray) -> wire.Frames:
+    """A new push from below: the pusher starts under a (from ``start``, (N, 2)) and
+    pushes a and b along +y from 0.3 s after ``t[0]``; c stays put."""
+    y = np.maximum(0.0, t - t[0] - 0.3) * 0.1
+    pos = np.repeat(start[None], len(t), 0).copy()
+    pos[:, :2, 1] += y[:, None]
+    hand = np.stack([np.full(len(t), start[0, 0]), start[0, 1] - 0.10 + y], 1)
+    return wire.Frames(t, pos, hand)
 
 
 def test_info_and_health(client: BrdpnClient, svc) -> None:
@@ -157,6 +179,41 @@ def test_every_operation_end_to_end(client: BrdpnClient, backend: Backend) -> No
         client.belief(sid)
     assert e.value.code == "not_found"
     assert sid not in {s.session_id for s in client.list_sessions()}
+
+
+def test_new_push_restarts_the_grid_and_keeps_the_evidence(
+    client: BrdpnClient, backend: Backend
+) -> None:
+    first = push_frames(np.arange(0, 1.5, 1 / 30))  # 45 frames at 30 Hz, t 0 .. 1.467
+    second = second_push(3.0 + np.arange(30) / 30, first.positions[-1])  # after an unfilmed gap
+    calls = [first, second]
+    flagged = client.create(scene()).session.session_id
+    plain = client.create(scene()).session.session_id
+    streamed = client.create(scene()).session.session_id
+    client.observe(flagged, first)
+    b = client.observe(flagged, second, new_push=True)
+    for f in calls:
+        bp = client.observe(plain, f)
+    for f, flag in zip(calls, (False, True), strict=True):
+        client.put_frames(streamed, f, new_push=flag)
+    # 30 grid frames of the first push, then the grid restarts at t = 3.0: 20 more
+    assert (b.n_frames, bp.n_frames) == (30 + 20, 80)
+    assert b.frames_received == 75 and b.last_t == pytest.approx(second.t[-1])
+    want, _ = local_belief(backend, calls, new_push=(False, True))
+    np.testing.assert_allclose(b.probabilities, want, atol=1e-9)
+    # the flag reaches the model: the same restarted grid without it gives another belief
+    same_grid, _ = local_belief(backend, calls, new_push=(False, True), model_flag=False)
+    assert not np.allclose(b.probabilities, same_grid, atol=1e-6)
+    assert not np.allclose(b.probabilities, bp.probabilities, atol=1e-6)
+    # frame 0 of a prediction is the last grid frame of the restarted grid
+    pred = client.predict(flagged, [wire.StraightPush((0.0, -0.2), (0.0, -0.15), 0.1)], 1)
+    assert pred.t0 == pytest.approx(3.0 + 19 * 0.05)
+    # frames put on the frames key carry the flag the same way
+    deadline = time.monotonic() + 30
+    while client.belief(streamed).frames_received < 75:
+        assert time.monotonic() < deadline, "streamed frames never all arrived"
+        time.sleep(0.05)
+    np.testing.assert_allclose(client.belief(streamed).probabilities, want, atol=1e-9)
 
 
 def test_predict_before_any_frame_starts_from_the_scene(client: BrdpnClient) -> None:
@@ -263,6 +320,8 @@ BAD = [
     ("observe", wire.packb(_obs(pusher=[[1e4, 0]] * 10)), "out_of_range", "frames.pusher[0][0]"),
     ("observe", wire.packb(_str_pusher()), "invalid_field", "frames.pusher[0][0]"),
     ("observe", wire.packb(_obs(t=True)), "invalid_field", "frames.t"),
+    ("observe", wire.packb({**_obs(), "new_push": "yes"}), "invalid_field", "new_push"),
+    ("observe", wire.packb({**_obs(), "new_push": 1}), "invalid_field", "new_push"),
     (
         "observe",
         wire.packb(_obs(t={"__ndarray__": True, "dtype": "|O", "shape": [10], "data": b"x" * 80})),

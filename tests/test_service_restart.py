@@ -1,4 +1,5 @@
-"""Durability: a service process killed with SIGKILL comes back with every session's belief."""
+"""Durability: a service process killed with SIGKILL comes back with every session's belief
+(``new_push`` calls included: the flag is in the log and replayed)."""
 
 from __future__ import annotations
 
@@ -34,13 +35,22 @@ def _frames(t: np.ndarray) -> wire.Frames:
     return wire.Frames(t, pos, hand)
 
 
-def _local(calls: list[wire.Frames]) -> np.ndarray:
+def _later(f: wire.Frames, dt: float) -> wire.Frames:
+    """The same frames ``dt`` seconds later (after an unfilmed gap)."""
+    return wire.Frames(f.t + dt, f.positions, f.pusher)
+
+
+def _local(calls: list[wire.Frames], new_push: tuple[int, ...] = ()) -> np.ndarray:
+    """The belief computed here; calls whose index is in ``new_push`` begin a new push."""
     be = load_backend("untrained")  # the same seeded weights as the service process
     state, grid = be.new_state(_scene()), GridState()
-    for f in calls:
-        grid, gt, gp, gh = resample_frames(grid, f.t, f.positions, f.pusher, be.frame_dt)
+    for k, f in enumerate(calls):
+        flag = k in new_push
+        grid, gt, gp, gh = resample_frames(
+            grid, f.t, f.positions, f.pusher, be.frame_dt, restart=flag
+        )
         if len(gt):
-            state = be.observe(state, gp, gh)
+            state = be.observe(state, gp, gh, new_push=flag)
     return be.belief(state)
 
 
@@ -51,15 +61,16 @@ def test_kill9_and_restart_give_the_same_belief(tmp_path: Path) -> None:
         wait_health(port, proc=proc)
         t = np.arange(0, 2.0, 1 / 30)
         calls = [_frames(t[i : i + 10]) for i in range(0, 40, 10)]
-        inflight = _frames(t[40:])
+        calls[2:] = [_later(f, 1.0) for f in calls[2:]]  # call 2 begins a second push
+        inflight = _later(_frames(t[40:]), 1.0)
         events: list[tuple[str, bool]] = []
         with BrdpnClient(connect=[endpoint(port)], timeout=20) as c:
             iid = c.health().instance_id
             sub = c.watch_instances(lambda i, alive: events.append((i, alive)))
             sid = c.create(_scene()).session.session_id
             other = c.create(_scene()).session.session_id  # a second, untouched session
-            for f in calls:
-                c.observe(sid, f)
+            for k, f in enumerate(calls):
+                c.observe(sid, f, new_push=k == 2)
             before = c.belief(sid)
             outcome: list[object] = []
 
@@ -88,16 +99,18 @@ def test_kill9_and_restart_give_the_same_belief(tmp_path: Path) -> None:
             assert {s.session_id for s in c.list_sessions()} == {sid, other}
             after = c.belief(sid)
             if acked or after.n_frames != before.n_frames:  # the in-flight call was made durable
-                want = _local([*calls, inflight])
+                applied = [*calls, inflight]
                 assert after.frames_received == len(t)
             else:  # it was lost whole, and its caller saw it fail
-                want = _local(calls)
+                applied = calls
                 assert (after.n_frames, after.frames_received) == (
                     before.n_frames,
                     before.frames_received,
                 )
                 np.testing.assert_array_equal(after.probabilities, before.probabilities)
-            np.testing.assert_allclose(after.probabilities, want, atol=1e-9)
+            np.testing.assert_allclose(after.probabilities, _local(applied, (2,)), atol=1e-9)
+            # the replayed log kept the flag: without it the belief would be another one
+            assert not np.allclose(after.probabilities, _local(applied), atol=1e-6)
             assert c.belief(other).n_frames == 0
             # the recovered session keeps working
             more = c.observe(sid, _frames(np.array([5.0, 5.05])))
