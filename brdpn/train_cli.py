@@ -8,6 +8,7 @@ Examples::
     brdpn-train physics ... --set rollout_steps=3 --override layernorm=false   # ablation
     brdpn-train package --physics runs/physics-mixed/best --belief runs/belief-mixed/best \\
         --out brdpn/models/default-mixed
+    brdpn-train recipe --data data --out runs/recipe --cpu-min 88 --seed 0   # all four, resumable
 """
 
 from __future__ import annotations
@@ -235,6 +236,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("average", help="average the parameters of checkpoints of one net")
     s.add_argument("checkpoint", nargs="+", help="training checkpoint stems")
     s.add_argument("--out", required=True, help="checkpoint stem to write")
+    s = sub.add_parser("recipe", help="the default CPU recipe: all four nets, then both models")
+    s.add_argument("--data", default="data", help="root with train/ and val/ sparse-*-9 sets")
+    s.add_argument("--out", required=True, help="recipe directory")
+    s.add_argument("--cpu-min", type=float, default=88.0, help="process-minutes, all four runs")
+    s.add_argument("--parallel", type=int, default=2, help="runs at a time (1 thread each)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--toy", type=int, default=0, help="toy trajectories instead of --data")
     s = sub.add_parser("package", help="combine a physics and a belief checkpoint into a model")
     s.add_argument("--physics", required=True)
     s.add_argument("--belief", required=True)
@@ -254,6 +262,18 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.command == "package":
         return _package(args)
+    if args.command == "recipe":
+        from brdpn.recipe import run_recipe
+
+        try:
+            state = run_recipe(
+                Path(args.data), Path(args.out), args.cpu_min, args.parallel, args.seed, args.toy
+            )
+        except (ValueError, RuntimeError) as e:
+            print(f"brdpn-train recipe: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(state, indent=1))
+        return 0
     if args.command == "average":
         from brdpn.train import average_checkpoints
 

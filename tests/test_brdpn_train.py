@@ -331,3 +331,26 @@ def test_augment_field_round_trips_and_old_configs_load_as_none(toy: tuple, tmp_
     bad = ["physics", "--joints", "fixed", "--toy", "4", "--out", str(tmp_path / "x"),
            "--set", "augment=rotate"]  # fmt: skip
     assert train_main(bad) == 2
+
+
+def test_recipe_trains_all_four_packages_both_and_resumes(tmp_path: Path) -> None:
+    """`brdpn-train recipe` on toy data: four runs (two at a time), two loadable models,
+    the time used booked per run; a second call skips finished runs; another seed on the
+    same directory is refused."""
+    from brdpn.recipe import JOBS, run_recipe
+
+    out = tmp_path / "recipe"
+    assert train_main(["recipe", "--toy", "8", "--out", str(out), "--cpu-min", "0.2"]) == 0
+    state = json.loads((out / "recipe.json").read_text())
+    assert set(state["runs"]) == {j.name for j in JOBS}
+    for name, run in state["runs"].items():
+        assert run["done"] and run["minutes"] > 0, name
+        assert (out / name / "best.safetensors").is_file()
+    for joints in ("fixed", "mixed"):
+        m = BRDPN.load(out / f"model-{joints}")
+        assert m.joints == joints and m.version == f"recipe-{joints}-s0"
+    before = {n: r["minutes"] for n, r in state["runs"].items()}
+    again = run_recipe(Path("data"), out, cpu_min=0.2, toy=8, package=False)
+    assert {n: r["minutes"] for n, r in again["runs"].items()} == before  # nothing re-ran
+    with pytest.raises(ValueError, match="another budget or seed"):
+        run_recipe(Path("data"), out, cpu_min=0.2, seed=1, toy=8)
