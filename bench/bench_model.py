@@ -21,6 +21,14 @@ rollout's variants on the same scene and pushes for B = 1, 2, 9, 64, 128, 576 ro
 
     python bench/bench_model.py --compare-paths --threads 1
 
+``--floor`` computes the compute floor of bench_service.py's ``predict 64 x 50`` (8
+hypotheses, its scene and pushes): the matmul FLOPs the inference rollout performs for
+that call (active edges counted on the predicted rollouts) against the matmul rate of the
+net's own layer shapes on 1 and on 2 threads (one GEMM stream per thread, as the parallel
+rollout runs), i.e. the time the call cannot go below on this machine (docs/SERVICE.md):
+
+    python bench/bench_model.py --floor
+
 Training rates use ``--data`` (a simulator data set, partial allowed) or toy pushes.
 Rollouts use 9-object scenes (random sparse layouts, seeded) and 50-frame straight pushes.
 """
@@ -166,6 +174,62 @@ def bench_reference_comparison(model: BRDPN, repeat: int) -> list[dict]:
     return out
 
 
+def _gemm_rate(rows: int, width: int, threads: int, seconds: float = 3.0) -> float:
+    """GFLOP/s of ``threads`` concurrent streams of (rows, width) @ (width, width) addmm
+    (one torch thread each), the shape of the relation MLPs' hidden layers."""
+    import threading
+
+    a, w, b = torch.randn(rows, width), torch.randn(width, width), torch.randn(width)
+    torch.addmm(b, a, w)
+    counts = [0] * threads
+    stop = time.perf_counter() + seconds
+
+    def work(i: int) -> None:
+        while time.perf_counter() < stop:
+            for _ in range(20):
+                torch.addmm(b, a, w)
+            counts[i] += 20
+
+    t0 = time.perf_counter()
+    ths = [threading.Thread(target=work, args=(i,)) for i in range(threads)]
+    for th in ths:
+        th.start()
+    for th in ths:
+        th.join()
+    return 2 * rows * width * width * sum(counts) / (time.perf_counter() - t0) / 1e9
+
+
+def bench_floor(model_name: str) -> dict:
+    """The compute floor of bench_service.py's predict 64 x 50 with 8 hypotheses."""
+    from bench_service import _cands, _scene
+
+    from service.model import load_backend
+    from service.resample import straight_path
+
+    be = load_backend(model_name)
+    scene, pos, hand = _scene()
+    st = be.observe(be.new_state(scene), pos, hand)
+    m = be.model
+    paths = np.stack([straight_path(c.start, c.end, c.speed, 0.05) for c in _cands(64, 50)])
+    p = m.predict(st, paths, 8, np.random.default_rng(0))  # the service's seed-0 draw
+    distinct = len(np.unique(np.concatenate([p.most_likely_joints[None], p.hypotheses]), axis=0))
+    K, H, T, N, _ = p.samples.shape
+    cut = m.physics.config.cutoff
+    per_h = [_active_edges(p.samples[:, h], st.last_pos, paths, cut) for h in range(H)]
+    edges = float(np.mean(per_h))
+    flop = 2 * rollout_macs(m.physics.fast(), edges, N + 1) * distinct * K * T
+    width = m.physics.config.relation_encoder[-1]
+    rates = {t: _gemm_rate(64 * int(edges), width, t) for t in (1, 2)}
+    return {
+        "model": m.version, "distinct_hypotheses": distinct, "candidates": K, "frames": T,
+        "active_ordered_pairs_per_scene_frame": round(edges, 1),
+        "gflop_per_call": round(flop / 1e9, 1),
+        "gemm_gflops": {f"{t}_threads": round(r, 1) for t, r in rates.items()},
+        "floor_s": {f"{t}_threads": round(flop / 1e9 / r, 2) for t, r in rates.items()},
+        "loadavg": os.getloadavg(),
+    }  # fmt: skip
+
+
 def _bench_paths(K: int, T: int = 50) -> np.ndarray:
     """bench_service.py's candidate pushes: 1 cm/frame from (-0.35, -0.2), fanned over
     +-0.3 rad. Shapes: -> (K, T + 1, 2)"""
@@ -288,8 +352,12 @@ def main() -> None:
         help="only: eager vs TorchScript vs TorchScript on --workers threads (B = 1 .. 576)",
     )
     ap.add_argument("--workers", type=int, default=0, help="rollout threads (0: the cores)")
+    ap.add_argument("--floor", action="store_true", help="compute floor of predict 64 x 50")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.floor:
+        print(json.dumps(bench_floor(a.model), indent=1))
+        return
     rng = np.random.default_rng(a.seed)
     model = BRDPN.untrained("mixed", a.seed) if a.model == "untrained" else BRDPN.load(a.model)
     if a.compare_reference:
