@@ -54,6 +54,9 @@ EVIDENCE_FLOOR: float = 1e-6
 """Probabilities are floored here before a segment's log-evidence is taken (so one push
 shifts a class's log-odds by at most log(1e6))."""
 
+EVIDENCE_WEIGHT: float = 1.0
+"""Default `BRDPN.evidence_weight`."""
+
 REST_FRAMES: int = 2
 """Frames at rest (objects still, pusher out of range) a new push segment starts with."""
 
@@ -185,6 +188,10 @@ class BRDPN:
         prior4[: self.model_classes] = prior
         self.class_prior: np.ndarray = prior4 / prior4.sum()
         self.rollout_workers = rollout_workers
+        self.evidence_weight: float = float(self.meta.get("evidence_weight", EVIDENCE_WEIGHT))
+        """Weight of the closed push segments' evidence in ``belief`` (1: the plain product
+        of per-push likelihood ratios; below 1 tempers it, since pushes are not independent
+        looks at the joints); a model's ``meta["evidence_weight"]`` overrides the default."""
 
     @property
     def rollout_workers(self) -> int:
@@ -324,7 +331,7 @@ class BRDPN:
         objects at rest where they were last seen, the pusher out of range, so its
         recurrent state never sees the jump between pushes nor an ever longer history;
         ``belief`` multiplies the current segment's belief by the kept evidence (a product
-        of per-push likelihood ratios, each push an independent look at the joints). On
+        of per-push likelihood ratios, raised to `evidence_weight`). On
         the first frames of a state the flag changes nothing. Without it a state is one
         segment and its belief is the net's output over the whole history.
 
@@ -450,7 +457,7 @@ class BRDPN:
         N = state.n_objects
         raw = state.raw if state.raw is not None else np.broadcast_to(self.class_prior, (N, N, 4))
         if state.evidence is not None:  # closed push segments (see ``observe``'s new_push)
-            lp = np.log(np.maximum(raw, 1e-300)) + state.evidence
+            lp = np.log(np.maximum(raw, 1e-300)) + self.evidence_weight * state.evidence
             fused = np.exp(lp - lp.max(-1, keepdims=True)) * (raw > 0)
             total = fused.sum(-1, keepdims=True)  # 0 on the diagonal (no belief there)
             raw = np.where(total > 0, fused / np.where(total > 0, total, 1.0), raw)

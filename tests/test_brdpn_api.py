@@ -201,3 +201,18 @@ def test_new_push_segments_are_incremental_and_pure(model: BRDPN) -> None:
     b = model.belief(abc)
     np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
     np.testing.assert_allclose(b, b.transpose(1, 0, 2), atol=1e-9)
+
+
+def test_evidence_weight_tempers_the_kept_evidence(model: BRDPN) -> None:
+    d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
+    ab = model.observe(model.observe(model.new_belief(d), pos_a, hand_a), pos_b, hand_b, True)
+    C, off = model.model_classes, ~np.eye(N, dtype=bool)
+    try:
+        model.evidence_weight = 0.0  # the current segment alone
+        np.testing.assert_allclose(model.belief(ab)[off][:, :C], ab.raw[off][:, :C], atol=1e-9)
+        model.evidence_weight = 0.5
+        want = ab.raw[off][:, :C] * np.exp(0.5 * ab.evidence[off][:, :C])
+        want /= want.sum(-1, keepdims=True)
+        np.testing.assert_allclose(model.belief(ab)[off][:, :C], want, atol=1e-9)
+    finally:
+        model.evidence_weight = 1.0
