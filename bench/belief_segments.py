@@ -1,0 +1,141 @@
+"""Multi-push belief: one continuous history against push segments, on the same pushes.
+
+Runs the exploration suite's episodes (`planner.evaluate`: mixed-joint scenes, 10 pushes
+chosen by the information-driven explorer or at random, the simulated UR10), recording
+each push's observed frames, with the explorer choosing under the push-segment belief
+(``BRDPN.observe(..., new_push=True)``). Then replays the recorded frames through the
+belief (a) as one continuous history, (b) as push segments with each of ``--weights`` as
+`BRDPN.evidence_weight`, and prints per family and explorer the mean pair accuracy after
+each push, the push at which the mean curve first reaches 95 %, and the mean negative log
+likelihood of the true class (over unordered object pairs and pushes 1-10).
+
+Seed 1 is the held-out check used to choose the default weight (docs/MODEL.md); the
+planner evaluation itself uses seed 0:
+
+    python bench/belief_segments.py --seed 1 --out bench/out/segments-s1.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from brdpn.api import BRDPN
+from planner.api import PlanMode, PlanRequest, explore
+from planner.evaluate import EXPLORERS, EvalConfig, _execute, _seed, explore_scene, random_push
+from planner.loop import observe_at_rest
+from planner.ur10 import PUSHER_DIAMETER, REST_Q
+from sim.world import World, WorldConfig
+
+
+def record(model: BRDPN, family: str, number: int, explorer: str, cfg: EvalConfig) -> dict:
+    """One exploration episode; returns the scene, the truth and each push's frames."""
+    scene, seed = explore_scene(family, number, cfg)
+    speed = PlanRequest(q_start=tuple(REST_Q)).speed
+    rng = np.random.default_rng(_seed(seed, 13))
+    state = observe_at_rest(
+        model, model.new_belief(scene.diameters, PUSHER_DIAMETER), scene.positions
+    )
+    pushes: list[tuple[np.ndarray, np.ndarray] | None] = []
+    with World(WorldConfig(arm=cfg.arm)) as world:
+        world.reset(scene)
+        for k in range(cfg.explore_pushes):
+            q = world.arm.joint_positions() if world.arm is not None else np.array(REST_Q)
+            if explorer == "explore":
+                req = PlanRequest(
+                    q_start=tuple(map(float, q)), mode=PlanMode.EXPLORE, time_budget_s=None,
+                    sample_budget=cfg.explore_budget, n_hypotheses=cfg.n_hypotheses,
+                    n_alternatives=0, speed=speed, seed=_seed(seed, 17, k),
+                )  # fmt: skip
+                res = explore(model, state, req)
+                path = res.push.path_xy if res.ok else None
+            else:
+                path = random_push(rng, np.asarray(state.last_pos), scene.diameters, q, speed).path
+            rec = None
+            if path is not None:
+                try:
+                    rec = _execute(world, path, speed, cfg.arm)
+                except ValueError:
+                    rec = None
+            if rec is not None:
+                state = model.observe(state, rec.pos, rec.hand, new_push=True)
+                pushes.append((np.asarray(rec.pos), np.asarray(rec.hand)))
+            else:
+                pushes.append(None)
+    truth = scene.relation_arrays()[0].astype(int)
+    return {"diameters": scene.diameters, "pos0": scene.positions, "truth": truth,
+            "pushes": pushes}  # fmt: skip
+
+
+def _stats(b: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(accuracy, mean NLL of the true class) over unordered object pairs."""
+    iu = np.triu_indices(len(truth), 1)
+    p, t = b[iu], truth[iu]
+    nll = -np.log(np.clip(p[np.arange(len(t)), t], 1e-6, 1.0)).mean()
+    return float((p.argmax(-1) == t).mean()), float(nll)
+
+
+def replay(model: BRDPN, ep: dict, weights: list[float]) -> dict[str, list[tuple[float, float]]]:
+    """Accuracy and NLL after each push: continuous history, and segments per weight."""
+    start = observe_at_rest(model, model.new_belief(ep["diameters"], PUSHER_DIAMETER), ep["pos0"])
+    cont, seg = start, start
+    out: dict[str, list[tuple[float, float]]] = {"continuous": []}
+    out |= {f"segments w={w:g}": [] for w in weights}
+    for push in ep["pushes"]:
+        if push is not None:
+            cont = model.observe(cont, *push)
+            seg = model.observe(seg, *push, new_push=True)
+        out["continuous"].append(_stats(model.belief(cont), ep["truth"]))
+        for w in weights:
+            model.evidence_weight = w
+            out[f"segments w={w:g}"].append(_stats(model.belief(seg), ep["truth"]))
+    model.evidence_weight = 1.0
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--scenes", type=int, default=30)
+    ap.add_argument("--families", default="sparse,dense")
+    ap.add_argument("--weights", default="0.5,0.75,1")
+    ap.add_argument("--model", default="default-mixed")
+    ap.add_argument("--out", type=Path, default=None, help="write the summary as JSON")
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    model = BRDPN.load(a.model)
+    weights = [float(w) for w in a.weights.split(",")]
+    cfg = EvalConfig(seed=a.seed, explore_scenes=a.scenes)
+    summary: dict = {"seed": a.seed, "scenes": a.scenes, "model": model.version, "rows": {}}
+    for family in a.families.split(","):
+        for explorer in EXPLORERS:
+            curves: dict[str, list] = {}
+            for number in range(a.scenes):
+                ep = record(model, family, number, explorer, cfg)
+                for name, c in replay(model, ep, weights).items():
+                    curves.setdefault(name, []).append(c)
+            for name, c in curves.items():
+                arr = np.array(c)  # (scenes, pushes, 2)
+                acc = arr[..., 0].mean(0)
+                hit = np.flatnonzero(acc >= 0.95 - 1e-9)
+                row = {
+                    "accuracy_after_push": [round(float(x), 3) for x in acc],
+                    "first_push_at_95": int(hit[0]) + 1 if hit.size else None,
+                    "mean_accuracy": round(float(arr[..., 0].mean()), 4),
+                    "mean_nll": round(float(arr[..., 1].mean()), 4),
+                }
+                summary["rows"][f"{family}/{explorer}/{name}"] = row
+                print(f"{family:6s} {explorer:7s} {name:18s} acc {row['mean_accuracy']:.4f} "
+                      f"nll {row['mean_nll']:.4f} 95% after {row['first_push_at_95']}  "
+                      + " ".join(f"{x:.3f}" for x in acc), flush=True)  # fmt: skip
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()
