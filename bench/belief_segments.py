@@ -25,47 +25,21 @@ import numpy as np
 import torch
 
 from brdpn.api import BRDPN
-from planner.api import PlanMode, PlanRequest, explore
-from planner.evaluate import EXPLORERS, EvalConfig, _execute, _seed, explore_scene, random_push
+from planner.evaluate import EXPLORERS, EvalConfig, explore_episode, explore_scene
 from planner.loop import observe_at_rest
-from planner.ur10 import PUSHER_DIAMETER, REST_Q
-from sim.world import World, WorldConfig
+from planner.ur10 import PUSHER_DIAMETER
 
 
 def record(model: BRDPN, family: str, number: int, explorer: str, cfg: EvalConfig) -> dict:
-    """One exploration episode; returns the scene, the truth and each push's frames."""
+    """One exploration episode (`planner.evaluate.explore_episode`, push segments on);
+    returns the scene, the truth and each push's observed frames (None: not executed)."""
     scene, seed = explore_scene(family, number, cfg)
-    speed = PlanRequest(q_start=tuple(REST_Q)).speed
-    rng = np.random.default_rng(_seed(seed, 13))
-    state = observe_at_rest(
-        model, model.new_belief(scene.diameters, PUSHER_DIAMETER), scene.positions
-    )
-    pushes: list[tuple[np.ndarray, np.ndarray] | None] = []
-    with World(WorldConfig(arm=cfg.arm)) as world:
-        world.reset(scene)
-        for k in range(cfg.explore_pushes):
-            q = world.arm.joint_positions() if world.arm is not None else np.array(REST_Q)
-            if explorer == "explore":
-                req = PlanRequest(
-                    q_start=tuple(map(float, q)), mode=PlanMode.EXPLORE, time_budget_s=None,
-                    sample_budget=cfg.explore_budget, n_hypotheses=cfg.n_hypotheses,
-                    n_alternatives=0, speed=speed, seed=_seed(seed, 17, k),
-                )  # fmt: skip
-                res = explore(model, state, req)
-                path = res.push.path_xy if res.ok else None
-            else:
-                path = random_push(rng, np.asarray(state.last_pos), scene.diameters, q, speed).path
-            rec = None
-            if path is not None:
-                try:
-                    rec = _execute(world, path, speed, cfg.arm)
-                except ValueError:
-                    rec = None
-            if rec is not None:
-                state = model.observe(state, rec.pos, rec.hand, new_push=True)
-                pushes.append((np.asarray(rec.pos), np.asarray(rec.hand)))
-            else:
-                pushes.append(None)
+    pushes: list[tuple[np.ndarray, np.ndarray] | None] = [None] * cfg.explore_pushes
+
+    def keep(k: int, pos: np.ndarray, hand: np.ndarray) -> None:
+        pushes[k] = (pos, hand)
+
+    explore_episode(scene, seed, explorer, model, cfg, family, number, on_push=keep)
     truth = scene.relation_arrays()[0].astype(int)
     return {"diameters": scene.diameters, "pos0": scene.positions, "truth": truth,
             "pushes": pushes}  # fmt: skip

@@ -42,7 +42,7 @@ import shlex
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -497,10 +497,14 @@ def _belief_stats(belief: np.ndarray, truth: np.ndarray) -> dict[str, float]:
 
 def explore_episode(
     scene: SimScene, seed: int, explorer: str, model: BRDPN, cfg: EvalConfig, family: str = "",
-    number: int = 0,
+    number: int = 0, on_push: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
 ) -> dict:  # fmt: skip
     """Push ``cfg.explore_pushes`` times (chosen by `planner.api.explore` or at random) and
-    track the belief after each push against the true joints; returns the record."""
+    track the belief after each push against the true joints; returns the record.
+
+    ``on_push(k, pos (T, N, 2), hand (T, 2))`` is called with the observed frames of every
+    executed push k (e.g. to replay them through other beliefs: bench/belief_segments.py).
+    """
     if explorer not in EXPLORERS:
         raise ValueError(f"explorer: expected one of {EXPLORERS}, got {explorer!r}")
     speed = PlanRequest(q_start=tuple(REST_Q)).speed
@@ -537,6 +541,8 @@ def explore_episode(
                     row["status"] = f"not_executed: {err}"
                 else:
                     state = model.observe(state, rec.pos, rec.hand, new_push=cfg.push_segments)
+                    if on_push is not None:
+                        on_push(k, np.asarray(rec.pos), np.asarray(rec.hand))
             rounds.append(row)
             curve.append(_belief_stats(model.belief(state), truth))
     return {
