@@ -188,10 +188,21 @@ class BRDPN:
         prior4[: self.model_classes] = prior
         self.class_prior: np.ndarray = prior4 / prior4.sum()
         self.rollout_workers = rollout_workers
-        self.evidence_weight: float = float(self.meta.get("evidence_weight", EVIDENCE_WEIGHT))
+        self.evidence_weight = float(self.meta.get("evidence_weight", EVIDENCE_WEIGHT))
+
+    @property
+    def evidence_weight(self) -> float:
         """Weight of the closed push segments' evidence in ``belief`` (1: the plain product
-        of per-push likelihood ratios; below 1 tempers it, since pushes are not independent
-        looks at the joints); a model's ``meta["evidence_weight"]`` overrides the default."""
+        of per-push likelihood ratios; below 1 tempers it, since pushes are not truly
+        independent looks at the joints); a model's ``meta["evidence_weight"]`` overrides
+        the default `EVIDENCE_WEIGHT`. Finite and >= 0."""
+        return self._evidence_weight
+
+    @evidence_weight.setter
+    def evidence_weight(self, w: float) -> None:
+        if not (np.isfinite(w) and w >= 0):
+            raise ValueError(f"evidence_weight must be finite and >= 0, got {w!r}")
+        self._evidence_weight = float(w)
 
     @property
     def rollout_workers(self) -> int:
@@ -270,6 +281,8 @@ class BRDPN:
             "belief_config": self.belief_net.config.to_dict(),
             "class_prior": self.class_prior[: self.model_classes].tolist(),
         }
+        if self.evidence_weight != EVIDENCE_WEIGHT:
+            meta["evidence_weight"] = self.evidence_weight
         return checkpoint.save(stem, tensors, meta)
 
     # ----------------------------------------------------------------- belief
@@ -328,8 +341,9 @@ class BRDPN:
         log belief_at_rest`` (the net's belief at the segment's end against its belief
         for the same objects at rest where the segment began) is added to
         ``state.evidence``. The belief net then restarts from `REST_FRAMES` frames of the
-        objects at rest where they were last seen, the pusher out of range, so its
-        recurrent state never sees the jump between pushes nor an ever longer history;
+        objects at rest where the new push's first frame shows them, the pusher out of
+        range, so its recurrent state never sees the jump between pushes nor an ever
+        longer history (the rescoring history and ``last_disp`` restart there too);
         ``belief`` multiplies the current segment's belief by the kept evidence (a product
         of per-push likelihood ratios, raised to `evidence_weight`). On
         the first frames of a state the flag changes nothing. Without it a state is one
@@ -343,7 +357,8 @@ class BRDPN:
         h = _as_float_array("hand", hand, (p.shape[0], 2))
         if p.shape[0] == 0:
             return state
-        if state.recent_pos is not None:
+        segment = new_push and state.last_pos is not None
+        if state.recent_pos is not None and not segment:  # a new push starts a new history
             recent_pos = np.concatenate([state.recent_pos, p])[-HISTORY_FRAMES:]
             recent_hand = np.concatenate([state.recent_hand, h])[-HISTORY_FRAMES:]
         else:
@@ -353,13 +368,13 @@ class BRDPN:
         new_frames = p
         if state.last_pos is None:
             seg_start, moved, n_seg = p[0], np.zeros(N, dtype=bool), 1
-        elif new_push:
+        elif segment:  # the objects rest where the push begins, the pusher out of range
             evidence = self._closed_evidence(state)
-            rest_hand = self._rest_hand(state.last_pos, state.diameters)
-            p = np.concatenate([np.repeat(state.last_pos[None], REST_FRAMES, 0), p])
+            rest_hand = self._rest_hand(p[0], state.diameters)
+            p = np.concatenate([np.repeat(p[:1], REST_FRAMES, 0), p])
             h = np.concatenate([np.tile(rest_hand, (REST_FRAMES, 1)), h])
             raw, lstm = None, None
-            seg_start, moved, n_seg = state.last_pos, np.zeros(N, dtype=bool), n_seg + 1
+            seg_start, moved, n_seg = p[0], np.zeros(N, dtype=bool), n_seg + 1
         else:
             p = np.concatenate([state.last_pos[None], p])
             h = np.concatenate([state.last_hand[None], h])
@@ -367,7 +382,7 @@ class BRDPN:
             raw4, lstm = self._run_belief(p, h, state.diameters, state.hand_diameter, lstm)
             raw = _readonly(raw4)
         moved = moved | (np.linalg.norm(new_frames - seg_start, axis=-1) > SEGMENT_MOVE_M).any(0)
-        disp = p[-1] - p[-2] if p.shape[0] >= 2 else state.last_disp
+        disp = p[-1] - p[-2] if p.shape[0] >= 2 else state.last_disp  # 0 at a push's 1st frame
         return BeliefState(
             diameters=state.diameters,
             hand_diameter=state.hand_diameter,

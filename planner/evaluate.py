@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from brdpn.api import BRDPN, EVIDENCE_WEIGHT
+from brdpn.api import BRDPN
 from brdpn.eval import contact_fixed_relations, no_joint_relations, pair_accuracy, true_relations
 from planner import candidates as cand
 from planner.api import Goal, ObjectTarget, PlanMode, PlanRequest, explore
@@ -105,8 +105,8 @@ class EvalConfig:
         push_segments: observe each executed push as a new belief segment
             (``BRDPN.observe(..., new_push=True)``); False: one continuous history, as
             before 2026-12-14.
-        evidence_weight: `BRDPN.evidence_weight` of the loaded models (how much the closed
-            push segments' evidence counts).
+        evidence_weight: `BRDPN.evidence_weight` for the loaded models (how much the
+            closed push segments' evidence counts); None: each model's own.
         models: BRDPN model per joint variant (name or path stem).
     """
 
@@ -128,14 +128,17 @@ class EvalConfig:
     explore_budget: int = 48
     arm: bool = True
     push_segments: bool = True
-    evidence_weight: float = EVIDENCE_WEIGHT
+    evidence_weight: float | None = None
     models: tuple[tuple[str, str], ...] = (("fixed", "default-fixed"), ("mixed", "default-mixed"))
 
     def __post_init__(self) -> None:
         for name in ("scenes", "max_pushes", "sample_budget", "n_hypotheses", "n_objects"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("explore_scenes", "explore_pushes", "explore_budget", "evidence_weight"):
+        w = self.evidence_weight
+        if w is not None and not (np.isfinite(w) and w >= 0):
+            raise ValueError(f"evidence_weight: must be finite and >= 0, got {w}")
+        for name in ("explore_scenes", "explore_pushes", "explore_budget"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not (self.target_distance > 0 and self.tolerance > 0):
@@ -162,6 +165,10 @@ class EvalConfig:
         own = asdict(self)
         for name in _SELECTORS:
             own.pop(name)
+        if own["evidence_weight"] is None:  # absent before 2026-12-14, like push_segments:
+            own.pop("evidence_weight")  # so configurations of that behaviour keep their hash
+        if not own["push_segments"]:
+            own.pop("push_segments")
         both = {"eval": own, "planner": asdict(DEFAULT_CONFIG)}
         return hashlib.sha1(json.dumps(both, sort_keys=True).encode()).hexdigest()[:10]
 
@@ -629,8 +636,9 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
     if fresh and path.exists():
         path.unlink()
     models = {v: BRDPN.load(cfg.model_name(v)) for v in sorted({*cfg.variants, "mixed"})}
-    for m in models.values():
-        m.evidence_weight = cfg.evidence_weight
+    if cfg.evidence_weight is not None:
+        for m in models.values():
+            m.evidence_weight = cfg.evidence_weight
     versions = {v: m.version for v, m in models.items()}
     hashes = {v: weights_hash(m) for v, m in models.items()}
 
@@ -711,7 +719,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--explore-budget", type=int, default=d.explore_budget)
     ap.add_argument("--no-arm", action="store_true", help="kinematic pusher (fallback only)")
     ap.add_argument("--no-push-segments", action="store_true", help="one continuous belief history")
-    ap.add_argument("--evidence-weight", type=float, default=d.evidence_weight)
+    ap.add_argument("--evidence-weight", type=float, default=None, help="default: the model's")
     ap.add_argument("--fixed-model", default=d.model_name("fixed"))
     ap.add_argument("--mixed-model", default=d.model_name("mixed"))
     ap.add_argument("--threads", type=int, default=1, help="torch threads")

@@ -62,8 +62,12 @@ def closed_loop(
     max_pushes: int,
     cfg: PlannerConfig = DEFAULT_CONFIG,
     approach: str = "lift",
+    push_segments: bool = True,
 ) -> tuple[tuple[Step, ...], object]:
     """Plan and execute up to ``max_pushes`` pushes, re-planning after each one.
+
+    ``push_segments``: observe each executed push as a new belief segment
+    (``BRDPN.observe(..., new_push=True)``; False: one continuous history).
 
     Stops early when a plan fails (its result is the last step's, with empty recordings)
     or the observed state meets the goal. Each round's seed is ``req.seed + round``, its
@@ -84,7 +88,7 @@ def closed_loop(
             steps.append(Step(res, empty, np.zeros((0, 2)), np.nan, False, model.belief(state)))
             break
         rec = world.execute_push(res.push.path_xy, res.push.speed, approach=approach)
-        state = model.observe(state, rec.pos, rec.hand, new_push=True)  # a belief segment
+        state = model.observe(state, rec.pos, rec.hand, new_push=push_segments)
         n = min(len(rec.pos), len(res.pred_mean)) - 1
         err = float(np.linalg.norm(res.pred_mean[n] - rec.pos[n], axis=-1).mean())
         met = goal_met_now(rec.pos[-1], req.goal)

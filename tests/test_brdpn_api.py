@@ -166,8 +166,8 @@ def test_new_push_keeps_each_segments_evidence(model: BRDPN) -> None:
     np.testing.assert_array_equal(ab.segment_moved, [False, False, False, True])
     far_a = model._rest_hand(pos_a[0], d)
     ref_a = model.observe(s0, np.repeat(pos_a[:1], 2, 0), np.tile(far_a, (2, 1))).raw
-    far_b = model._rest_hand(pos_a[-1], d)
-    rest_b = model.observe(s0, np.repeat(pos_a[-1:], 2, 0), np.tile(far_b, (2, 1)))
+    far_b = model._rest_hand(pos_b[0], d)  # B's segment rests where B's first frame is
+    rest_b = model.observe(s0, np.repeat(pos_b[:1], 2, 0), np.tile(far_b, (2, 1)))
     raw_b = model.observe(rest_b, pos_b, hand_b).raw  # B seen alone, from rest
     np.testing.assert_allclose(ab.raw, raw_b, atol=1e-6)
     C = model.model_classes
@@ -216,3 +216,23 @@ def test_evidence_weight_tempers_the_kept_evidence(model: BRDPN) -> None:
         np.testing.assert_allclose(model.belief(ab)[off][:, :C], want, atol=1e-9)
     finally:
         model.evidence_weight = 1.0
+
+
+def test_a_new_push_restarts_the_history_velocity_and_rescoring_window(model: BRDPN) -> None:
+    d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
+    a = model.observe(model.new_belief(d), pos_a, hand_a)
+    gap = np.array([0.0, 0.2])  # the objects moved while the pusher was away
+    one = model.observe(a, pos_b[:1] + gap, hand_b[:1], new_push=True)
+    np.testing.assert_array_equal(one.last_disp, np.zeros((N, 2)))  # at rest, not the jump
+    np.testing.assert_array_equal(one.recent_pos, pos_b[:1] + gap)
+    np.testing.assert_array_equal(one.segment_start, pos_b[0] + gap)
+    for arr in (one.segment_start, one.segment_moved, one.recent_pos):
+        assert not arr.flags.writeable
+    two = model.observe(one, pos_b[1:3] + gap, hand_b[1:3])
+    assert len(two.recent_pos) == 3 and two.evidence is not None
+    assert not two.evidence.flags.writeable
+    with pytest.raises(ValueError, match="evidence_weight"):
+        model.evidence_weight = float("nan")
+    with pytest.raises(ValueError, match="evidence_weight"):
+        model.evidence_weight = -0.5
+    assert model.evidence_weight == 1.0
