@@ -59,15 +59,18 @@ def replay(model: BRDPN, ep: dict, weights: list[float]) -> dict[str, list[tuple
     cont, seg = start, start
     out: dict[str, list[tuple[float, float]]] = {"continuous": []}
     out |= {f"segments w={w:g}": [] for w in weights}
-    for push in ep["pushes"]:
-        if push is not None:
-            cont = model.observe(cont, *push)
-            seg = model.observe(seg, *push, new_push=True)
-        out["continuous"].append(_stats(model.belief(cont), ep["truth"]))
-        for w in weights:
-            model.evidence_weight = w
-            out[f"segments w={w:g}"].append(_stats(model.belief(seg), ep["truth"]))
-    model.evidence_weight = 1.0
+    own = model.evidence_weight
+    try:
+        for push in ep["pushes"]:
+            if push is not None:
+                cont = model.observe(cont, *push)
+                seg = model.observe(seg, *push, new_push=True)
+            out["continuous"].append(_stats(model.belief(cont), ep["truth"]))
+            for w in weights:
+                model.evidence_weight = w
+                out[f"segments w={w:g}"].append(_stats(model.belief(seg), ep["truth"]))
+    finally:
+        model.evidence_weight = own
     return out
 
 

@@ -201,6 +201,7 @@ def _gemm_rate(rows: int, width: int, threads: int, seconds: float = 3.0) -> flo
 
 def bench_floor(model_name: str) -> dict:
     """The compute floor of bench_service.py's predict 64 x 50 with 8 hypotheses."""
+    torch.set_num_threads(1)  # one GEMM stream per thread, as the parallel rollout runs
     from bench_service import _cands, _scene
 
     from service.model import load_backend

@@ -3,9 +3,10 @@
 Four training runs (``physics-fixed``, ``physics-mixed``, ``belief-fixed``,
 ``belief-mixed``), each a ``brdpn-train physics|belief`` subprocess with one torch thread,
 ``parallel`` of them at a time; each gets ``cpu_min / 4`` minutes of wall clock, so the
-recipe uses about ``cpu_min`` process-minutes of CPU and ``cpu_min / parallel`` minutes of
-wall clock. Then the two models are packaged (``brdpn-train package``, validation figures
-embedded) as ``OUT/model-fixed`` and ``OUT/model-mixed``.
+recipe uses about ``cpu_min`` process-minutes of CPU and ``cpu_min / 4 * ceil(4 /
+parallel)`` minutes of wall clock (``cpu_min / 2`` with the default 2). Then the two
+models are packaged (``brdpn-train package``, validation figures embedded) as
+``OUT/model-fixed`` and ``OUT/model-mixed``.
 
 Resumable: the time each run has used is written to ``OUT/recipe.json`` every few seconds
 (and when it ends); running the same command again resumes every unfinished run from its
@@ -84,6 +85,7 @@ def run_recipe(
     seed: int = 0,
     toy: int = 0,
     package: bool = True,
+    poll_s: float = POLL_S,
 ) -> dict:
     """Run (or resume) the recipe; returns its state (per run: minutes used, done).
 
@@ -95,20 +97,24 @@ def run_recipe(
         seed: training seed of every run.
         toy: train on this many toy trajectories instead of ``data`` (tests).
         package: package ``OUT/model-{fixed,mixed}`` at the end.
+        poll_s: how often the time used is booked (seconds).
 
     Raises:
         ValueError: on a non-positive budget or parallelism.
         RuntimeError: when a run or the packaging fails (its output is in OUT/NAME.log).
     """
-    if cpu_min <= 0 or parallel < 1:
-        raise ValueError(f"cpu_min must be > 0 and parallel >= 1, got {cpu_min}, {parallel}")
+    per_run = cpu_min / len(JOBS)
+    if per_run < MIN_LEFT_MIN or parallel < 1:
+        raise ValueError(
+            f"cpu_min must be >= {4 * MIN_LEFT_MIN:g} and parallel >= 1, got {cpu_min}, {parallel}"
+        )
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "recipe.json"
-    per_run = cpu_min / len(JOBS)
     state = json.loads(state_path.read_text()) if state_path.is_file() else {}
-    if state.get("cpu_min", cpu_min) != cpu_min or state.get("seed", seed) != seed:
-        raise ValueError(f"{state_path}: made with another budget or seed; use another --out")
-    state.update({"cpu_min": cpu_min, "seed": seed, "parallel": parallel, "toy": toy})
+    same = {"cpu_min": cpu_min, "seed": seed, "toy": toy, "data": str(data)}
+    if any(state.get(k, v) != v for k, v in same.items()):
+        raise ValueError(f"{state_path}: made with another budget, seed or data; use another --out")
+    state.update({**same, "parallel": parallel})
     runs = state.setdefault("runs", {})
     for job in JOBS:
         runs.setdefault(job.name, {"minutes": 0.0, "done": False})
@@ -128,7 +134,7 @@ def run_recipe(
                 with open(out / f"{job.name}.log", "a") as logf:
                     proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT)
                 running[job.name] = (proc, time.monotonic(), runs[job.name]["minutes"])
-            time.sleep(POLL_S if not toy else 0.2)
+            time.sleep(poll_s)
             for name, (proc, t0, before) in list(running.items()):
                 runs[name]["minutes"] = round(before + (time.monotonic() - t0) / 60.0, 3)
                 rc = proc.poll()
@@ -142,9 +148,16 @@ def run_recipe(
                 log.info("recipe: %s done after %.1f min", name, runs[name]["minutes"])
             _write_state(state_path, state)
     finally:
-        for proc, _, _ in running.values():
+        for proc, _, _ in running.values():  # on an error or an interrupt: stop the rest
             proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
     if package:
+        for name in (j.name for j in JOBS):
+            if not (out / name / "best.json").is_file():
+                raise RuntimeError(f"recipe: {name} has no checkpoint; see {out}/{name}.log")
         for joints in ("fixed", "mixed"):
             cmd = [sys.executable, "-m", "brdpn.train_cli", "package",
                    "--physics", str(out / f"physics-{joints}" / "best"),

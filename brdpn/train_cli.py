@@ -263,12 +263,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "package":
         return _package(args)
     if args.command == "recipe":
-        from brdpn.recipe import run_recipe
+        from brdpn.recipe import POLL_S, run_recipe
 
         try:
             state = run_recipe(
-                Path(args.data), Path(args.out), args.cpu_min, args.parallel, args.seed, args.toy
-            )
+                Path(args.data), Path(args.out), cpu_min=args.cpu_min, parallel=args.parallel,
+                seed=args.seed, toy=args.toy, poll_s=0.2 if args.toy else POLL_S,
+            )  # fmt: skip
         except (ValueError, RuntimeError) as e:
             print(f"brdpn-train recipe: {e}", file=sys.stderr)
             return 2

@@ -352,5 +352,17 @@ def test_recipe_trains_all_four_packages_both_and_resumes(tmp_path: Path) -> Non
     before = {n: r["minutes"] for n, r in state["runs"].items()}
     again = run_recipe(Path("data"), out, cpu_min=0.2, toy=8, package=False)
     assert {n: r["minutes"] for n, r in again["runs"].items()} == before  # nothing re-ran
-    with pytest.raises(ValueError, match="another budget or seed"):
+    # an interrupted run: resumed from its last checkpoint with the rest of its budget
+    state["runs"]["belief-mixed"] = {"minutes": 0.2 / 4 - 0.06, "done": False}
+    (out / "recipe.json").write_text(json.dumps(state))
+    evals = len((out / "belief-mixed" / "metrics.jsonl").read_text().splitlines())
+    resumed = run_recipe(Path("data"), out, cpu_min=0.2, toy=8, package=False, poll_s=0.2)
+    assert resumed["runs"]["belief-mixed"]["done"]
+    assert resumed["runs"]["belief-mixed"]["minutes"] > 0.2 / 4 - 0.06
+    assert len((out / "belief-mixed" / "metrics.jsonl").read_text().splitlines()) > evals
+    others = {n: r["minutes"] for n, r in resumed["runs"].items() if n != "belief-mixed"}
+    assert others == {n: m for n, m in before.items() if n != "belief-mixed"}
+    with pytest.raises(ValueError, match="another budget, seed or data"):
         run_recipe(Path("data"), out, cpu_min=0.2, seed=1, toy=8)
+    with pytest.raises(ValueError, match="another budget, seed or data"):
+        run_recipe(Path("elsewhere"), out, cpu_min=0.2, toy=8)
