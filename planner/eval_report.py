@@ -190,8 +190,8 @@ def _task_table(rows: dict[str, dict[str, float]], oracle: float | None) -> list
     for p, s in rows.items():
         share = s["success_rate"] / oracle if oracle else float("nan")
         lines.append(
-            f"| {LABELS.get(p, p)} | {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}) "
-            f"| {_fmt(share, '.0%')} | {s['final_m_mean']:.3f}, {s['final_m_median']:.3f} "
+            f"| {LABELS.get(p, p)} | {s['successes']}/{s['episodes']} ({s['success_rate']:.1%}) "
+            f"| {_fmt(share, '.1%')} | {s['final_m_mean']:.3f}, {s['final_m_median']:.3f} "
             f"| {s['pushes_mean']:.1f}, {_fmt(s['pushes_success_mean'], '.1f')} "
             f"| {_fmt(s['planning_s_median'])} | {s['failed_rounds']}/{s['rounds']} |"
         )
@@ -291,7 +291,7 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
                   f"per scene (median) | scenes at {ACCURACY_TARGET:.0%} after {ks[-1]} |",
                   "|---|" + "---|" * (2 * len(ks) + 4)]  # fmt: skip
             for e, r in rows.items():
-                acc = " | ".join(f"{r['accuracy'][k]:.2f}" for k in ks)
+                acc = " | ".join(f"{r['accuracy'][k]:.3f}" for k in ks)  # 0.947 is not 0.95
                 jacc = " | ".join(_fmt(r["jointed_accuracy"][k]) for k in ks)
                 ent = f"{r['entropy'][0]:.1f} -> {r['entropy'][ks[-1]]:.1f}"
                 m = r["median_first_at_target"]
