@@ -69,7 +69,8 @@ def task_summary(records: list[dict]) -> dict[str, dict[str, dict[str, float]]]:
     order = {f"{f}-{v}": k for k, (f, v) in enumerate(
         (f, v) for f in ("sparse", "dense", "shifted") for v in ("fixed", "mixed"))}  # fmt: skip
     cells = sorted(dict.fromkeys(_cell(r) for r in task), key=lambda c: order.get(c, 99))
-    planners = list(dict.fromkeys(r["planner"] for r in task))
+    rank = {p: k for k, p in enumerate(LABELS)}  # the table's fixed order, not the file's
+    planners = sorted(dict.fromkeys(r["planner"] for r in task), key=lambda p: rank.get(p, 99))
     out: dict[str, dict[str, dict[str, float]]] = {}
     for cell in [*cells, ALL]:
         rows = {}
@@ -88,7 +89,8 @@ def jointed_goal_summary(records: list[dict]) -> dict[str, dict[str, dict[str, f
     out: dict[str, dict[str, dict[str, float]]] = {}
     for name, want in (("jointed", True), ("free", False)):
         rows = {}
-        for p in dict.fromkeys(r["planner"] for r in task):
+        rank = {p: k for k, p in enumerate(LABELS)}
+        for p in sorted(dict.fromkeys(r["planner"] for r in task), key=lambda p: rank.get(p, 99)):
             recs = [r for r in task if r["planner"] == p and (r["goal_group"] > 1) == want]
             if recs:
                 rows[p] = _task_stats(recs)
