@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from brdpn.api import BRDPN
+from brdpn.eval import pair_accuracy
 from planner.evaluate import EXPLORERS, EvalConfig, explore_episode, explore_scene
 from planner.loop import observe_at_rest
 from planner.ur10 import PUSHER_DIAMETER
@@ -47,10 +48,11 @@ def record(model: BRDPN, family: str, number: int, explorer: str, cfg: EvalConfi
 
 def _stats(b: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """(accuracy, mean NLL of the true class) over unordered object pairs."""
+    correct, n = pair_accuracy(b, truth)  # the evaluation's own accuracy
     iu = np.triu_indices(len(truth), 1)
     p, t = b[iu], truth[iu]
     nll = -np.log(np.clip(p[np.arange(len(t)), t], 1e-6, 1.0)).mean()
-    return float((p.argmax(-1) == t).mean()), float(nll)
+    return correct / n, float(nll)
 
 
 def replay(model: BRDPN, ep: dict, weights: list[float]) -> dict[str, list[tuple[float, float]]]:
