@@ -625,20 +625,89 @@ def git_commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
-def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict], dict]:
-    """Run (or resume) both suites; returns the records of this configuration and the run's
-    metadata. Episodes go to ``out_dir/episodes-<fingerprint>.jsonl`` as they end (see
-    `EvalConfig.fingerprint`: a larger run reuses the episodes of a smaller one). Only
-    episodes of the models loaded now count: when a default model is replaced, the episodes
-    it plays a part in run again (the old ones stay in the file)."""
-    t0 = time.perf_counter()
-    path = out_dir / f"episodes-{cfg.fingerprint()}.jsonl"
-    if fresh and path.exists():
-        path.unlink()
+def _jobs(cfg: EvalConfig) -> list[tuple]:
+    """Every episode of ``cfg`` as ``(suite, family, variant, number, planner)``, in the
+    serial run's order (tasks family-major, then exploration)."""
+    out: list[tuple] = []
+    for task in tasks(cfg):
+        out += [("task", task.family, task.variant, task.number, p) for p in cfg.planners]
+    for family in cfg.explore_families:
+        for k in range(cfg.explore_scenes):
+            out += [("explore", family, "mixed", k, e) for e in EXPLORERS]
+    return out
+
+
+def _load_models(cfg: EvalConfig) -> dict[str, BRDPN]:
+    """The models of ``cfg`` per joint variant (mixed always: the exploration suite's)."""
     models = {v: BRDPN.load(cfg.model_name(v)) for v in sorted({*cfg.variants, "mixed"})}
     if cfg.evidence_weight is not None:
         for m in models.values():
             m.evidence_weight = cfg.evidence_weight
+    return models
+
+
+def _episode(job: tuple, cfg: EvalConfig, models: dict[str, BRDPN]) -> dict:
+    """Run one job of `_jobs`; returns its record."""
+    suite, family, variant, number, who = job
+    if suite == "task":
+        return task_episode(make_task(family, variant, number, cfg), who, models[variant], cfg)
+    scene, seed = explore_scene(family, number, cfg)
+    return explore_episode(scene, seed, who, models["mixed"], cfg, family, number)
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(cfg: EvalConfig, threads: int) -> None:
+    torch.set_num_threads(threads)
+    _WORKER["cfg"], _WORKER["models"] = cfg, _load_models(cfg)
+
+
+def _worker_episode(job: tuple) -> dict:
+    return _episode(job, _WORKER["cfg"], _WORKER["models"])
+
+
+def _run_parallel(
+    jobs: list[tuple], cfg: EvalConfig, workers: int, threads: int,
+    finished: Callable[[tuple, dict], None],
+) -> None:  # fmt: skip
+    """`_episode` of every job in ``workers`` spawned processes; ``finished(job, record)``
+    runs here, in this process, as each one ends."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = mp.get_context("spawn")  # no fork of a process holding torch threads and PyBullet
+    with ProcessPoolExecutor(workers, ctx, _worker_init, (cfg, threads)) as pool:
+        futures = {pool.submit(_worker_episode, job): job for job in jobs}
+        try:
+            for fut in as_completed(futures):
+                finished(futures[fut], fut.result())
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def run(
+    cfg: EvalConfig, out_dir: Path, fresh: bool = False, workers: int = 1
+) -> tuple[list[dict], dict]:
+    """Run (or resume) both suites; returns the records of this configuration and the run's
+    metadata. Episodes go to ``out_dir/episodes-<fingerprint>.jsonl`` as they end (see
+    `EvalConfig.fingerprint`: a larger run reuses the episodes of a smaller one). Only
+    episodes of the models loaded now count: when a default model is replaced, the episodes
+    it plays a part in run again (the old ones stay in the file).
+
+    ``workers`` > 1 runs the missing episodes in that many processes (spawned, each with
+    the models loaded and torch's thread count of this one); this process alone writes
+    the episode file, in the order episodes end. Every episode is seeded by its task, so
+    the records are the same as a serial run's (planning and wall times aside: the
+    processes share the machine's cores).
+    """
+    t0 = time.perf_counter()
+    path = out_dir / f"episodes-{cfg.fingerprint()}.jsonl"
+    if fresh and path.exists():
+        path.unlink()
+    models = _load_models(cfg)
     versions = {v: m.version for v, m in models.items()}
     hashes = {v: weights_hash(m) for v, m in models.items()}
 
@@ -651,28 +720,25 @@ def run(cfg: EvalConfig, out_dir: Path, fresh: bool = False) -> tuple[list[dict]
     if done:
         log.info("resuming: %d episodes of models %s already in %s", len(done), versions, path)
     commit = git_commit()
-    for task in tasks(cfg):
-        model = models[task.variant]
-        for planner in cfg.planners:
-            key = ("task", task.family, task.variant, task.number, planner)
-            if key in done:
-                continue
-            rec = task_episode(task, planner, model, cfg)
-            elog.add({**rec, "commit": commit, "model_hash": hashes[task.variant]})
+    jobs = [job for job in _jobs(cfg) if job[:5] not in done]
+
+    def finished(job: tuple, rec: dict) -> None:
+        variant = job[2] if job[0] == "task" else "mixed"
+        elog.add({**rec, "commit": commit, "model_hash": hashes[variant]})
+        if job[0] == "task":
             log.info("task %s-%s #%d %-10s success %s in %d pushes, %.3f m (%.1f s)",
-                     task.family, task.variant, task.number, planner, rec["success"],
-                     rec["pushes"], rec["final_m"], rec["wall_s"])  # fmt: skip
-    for family in cfg.explore_families:
-        for k in range(cfg.explore_scenes):
-            scene, seed = explore_scene(family, k, cfg)
-            for explorer in EXPLORERS:
-                if ("explore", family, "mixed", k, explorer) in done:
-                    continue
-                rec = explore_episode(scene, seed, explorer, models["mixed"], cfg, family, k)
-                elog.add({**rec, "commit": commit, "model_hash": hashes["mixed"]})
-                acc = [c["accuracy"] for c in rec["curve"]]
-                log.info("explore %s #%d %-8s accuracy %.2f -> %.2f (%.1f s)", family, k,
-                         explorer, acc[0], acc[-1], rec["wall_s"])  # fmt: skip
+                     job[1], job[2], job[3], job[4], rec["success"], rec["pushes"],
+                     rec["final_m"], rec["wall_s"])  # fmt: skip
+        else:
+            acc = [c["accuracy"] for c in rec["curve"]]
+            log.info("explore %s #%d %-8s accuracy %.2f -> %.2f (%.1f s)", job[1], job[3],
+                     job[4], acc[0], acc[-1], rec["wall_s"])  # fmt: skip
+
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            finished(job, _episode(job, cfg, models))
+    else:
+        _run_parallel(jobs, cfg, workers, torch.get_num_threads(), finished)
     records = [r for r in elog.records if cfg.selects(r) and current(r)]
     for rec in records:  # episodes written before records had it
         if rec["suite"] == "task" and "goal_group" not in rec:
@@ -722,7 +788,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--evidence-weight", type=float, default=None, help="default: the model's")
     ap.add_argument("--fixed-model", default=d.model_name("fixed"))
     ap.add_argument("--mixed-model", default=d.model_name("mixed"))
-    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (per worker)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="episodes run in this many processes (same records as 1)")  # fmt: skip
     ap.add_argument("--out", type=Path, default=Path("out/planner-eval"),
                     help="episodes (JSON lines) and results.json go here")  # fmt: skip
     ap.add_argument("--results", type=Path, default=Path("docs/RESULTS.md"),
@@ -743,7 +811,7 @@ def main(argv: list[str] | None = None) -> None:
         push_segments=not args.no_push_segments, evidence_weight=args.evidence_weight,
         models=(("fixed", args.fixed_model), ("mixed", args.mixed_model)),
     )  # fmt: skip
-    records, meta = run(cfg, args.out, fresh=args.fresh)
+    records, meta = run(cfg, args.out, fresh=args.fresh, workers=args.workers)
     meta["command"] = "python -m planner.evaluate " + " ".join(map(shlex.quote, sys.argv[1:]))
     results = args.results if str(args.results) not in ("", ".") else None
     write_report(records, meta, args.out / "results.json", results, args.figures)

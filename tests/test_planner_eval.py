@@ -211,3 +211,29 @@ def test_a_replaced_model_runs_its_episodes_again(tmp_path) -> None:
     assert len(lines) == 2  # the old episode is kept in the file, not reported
     third, _ = run(cfg, tmp_path / "out")
     assert json.dumps(third) == json.dumps(second)  # nothing new to run
+
+
+def test_parallel_workers_give_the_serial_records(tmp_path) -> None:
+    cfg = EvalConfig(
+        scenes=2, families=("sparse",), variants=("fixed",), n_objects=4, max_pushes=2,
+        sample_budget=6, n_hypotheses=2, planners=("brdpn", "random"), explore_scenes=1,
+        explore_pushes=1, explore_families=("sparse",), explore_budget=6,
+    )  # fmt: skip
+    serial, _ = run(cfg, tmp_path / "serial")
+    parallel, _ = run(cfg, tmp_path / "parallel", workers=2)
+
+    def outcome(r: dict) -> str:  # everything but the times
+        keep = {k: v for k, v in r.items() if k not in ("wall_s", "rounds", "curve")}
+        rounds = [{k: v for k, v in x.items() if k != "planning_s"} for x in r["rounds"]]
+        return json.dumps([keep, rounds, r.get("curve")], sort_keys=True)
+
+    def key(r: dict) -> tuple:
+        return r["suite"], r["scene"], r["planner"]
+
+    assert len(serial) == len(parallel) == 6
+    assert sorted(map(outcome, serial)) == sorted(map(outcome, parallel))
+    assert sorted(map(key, parallel)) == sorted(map(key, serial))
+    lines = next((tmp_path / "parallel").glob("episodes-*.jsonl")).read_text().splitlines()
+    assert len(lines) == 6  # one writer: every episode once, no torn lines
+    again, _ = run(cfg, tmp_path / "parallel", workers=2)  # nothing left to run
+    assert sorted(map(outcome, again)) == sorted(map(outcome, parallel))
