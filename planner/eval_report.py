@@ -228,12 +228,13 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         f"{', '.join(f'`{c}`' for c in meta.get('episode_commits', [meta['commit']]))}); wall time "
         f"{meta['wall_s_episodes'] / 60:.1f} min summed over episodes "
         f"({meta['wall_s_this_call'] / 60:.1f} min in the last call, which resumes from "
-        f"`{meta['episodes']}`){dirty}; torch 1 thread, one process on the shared 2-core machine. "
+        f"`{meta['episodes']}`){dirty}; the last call ran {meta.get('workers', 1)} process(es) "
+        f"of {meta.get('threads', 1)} torch thread(s) on the shared 2-core machine. "
         f"Models (`BRDPN.version`) of the episodes: {ep_models} (loaded as {models}). "
         f"Raw per-episode results: `{meta['results_json']}` "
         "(git-ignored).",
         "",
-        f"**A small run**: {cfg['scenes']} scenes per family and joint variant "
+        f"**The suite**: {cfg['scenes']} scenes per family and joint variant "
         f"(sparse: {cfg['n_objects']} objects, {cfg['n_objects'] - 3} joints; dense: "
         f"{cfg['grid']} grid, 3 joints), one goal each: a random object to a target "
         f"{cfg['target_distance'] * 100:.0f} cm away (tolerance {cfg['tolerance'] * 100:.0f} "

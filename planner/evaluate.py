@@ -812,6 +812,7 @@ def main(argv: list[str] | None = None) -> None:
         models=(("fixed", args.fixed_model), ("mixed", args.mixed_model)),
     )  # fmt: skip
     records, meta = run(cfg, args.out, fresh=args.fresh, workers=args.workers)
+    meta["threads"], meta["workers"] = args.threads, args.workers
     meta["command"] = "python -m planner.evaluate " + " ".join(map(shlex.quote, sys.argv[1:]))
     results = args.results if str(args.results) not in ("", ".") else None
     write_report(records, meta, args.out / "results.json", results, args.figures)
