@@ -720,7 +720,7 @@ def run(
     if done:
         log.info("resuming: %d episodes of models %s already in %s", len(done), versions, path)
     commit = git_commit()
-    jobs = [job for job in _jobs(cfg) if job[:5] not in done]
+    jobs = [job for job in _jobs(cfg) if job not in done]
 
     def finished(job: tuple, rec: dict) -> None:
         variant = job[2] if job[0] == "task" else "mixed"
@@ -751,6 +751,7 @@ def run(
         "episode_commits": sorted({r.get("commit", "?") for r in records}),
         "episode_models": sorted({r["model"] for r in records}),
         "wall_s_this_call": time.perf_counter() - t0,
+        "workers": max(1, workers), "threads": torch.get_num_threads(),
         "wall_s_episodes": float(sum(r["wall_s"] for r in records)),
     }  # fmt: skip
     return records, meta
@@ -812,7 +813,6 @@ def main(argv: list[str] | None = None) -> None:
         models=(("fixed", args.fixed_model), ("mixed", args.mixed_model)),
     )  # fmt: skip
     records, meta = run(cfg, args.out, fresh=args.fresh, workers=args.workers)
-    meta["threads"], meta["workers"] = args.threads, args.workers
     meta["command"] = "python -m planner.evaluate " + " ".join(map(shlex.quote, sys.argv[1:]))
     results = args.results if str(args.results) not in ("", ".") else None
     write_report(records, meta, args.out / "results.json", results, args.figures)

@@ -220,7 +220,8 @@ def test_parallel_workers_give_the_serial_records(tmp_path) -> None:
         explore_pushes=1, explore_families=("sparse",), explore_budget=6,
     )  # fmt: skip
     serial, _ = run(cfg, tmp_path / "serial")
-    parallel, _ = run(cfg, tmp_path / "parallel", workers=2)
+    parallel, meta = run(cfg, tmp_path / "parallel", workers=2)
+    assert meta["workers"] == 2  # what the report says the call ran
 
     def outcome(r: dict) -> str:  # everything but the times
         keep = {k: v for k, v in r.items() if k not in ("wall_s", "rounds", "curve")}
