@@ -677,15 +677,23 @@ def _run_parallel(
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     ctx = mp.get_context("spawn")  # no fork of a process holding torch threads and PyBullet
+    errors: list[Exception] = []
     with ProcessPoolExecutor(workers, ctx, _worker_init, (cfg, threads)) as pool:
         futures = {pool.submit(_worker_episode, job): job for job in jobs}
         try:
             for fut in as_completed(futures):
-                finished(futures[fut], fut.result())
-        except BaseException:
+                try:
+                    rec = fut.result()
+                except Exception as e:  # keep the others' episodes, as a serial run would
+                    errors.append(e)
+                    continue
+                finished(futures[fut], rec)
+        except BaseException:  # interrupted: drop what has not started
             for fut in futures:
                 fut.cancel()
             raise
+    if errors:
+        raise errors[0]
 
 
 def run(
@@ -701,7 +709,10 @@ def run(
     the models loaded and torch's thread count of this one); this process alone writes
     the episode file, in the order episodes end. Every episode is seeded by its task, so
     the records are the same as a serial run's (planning and wall times aside: the
-    processes share the machine's cores).
+    processes share the machine's cores), and they are returned in the serial order. An
+    episode that raises does not lose the others: they are written, then its error is
+    raised. ``meta["workers"]`` is how many processes ran (1 when nothing or one episode
+    was left).
     """
     t0 = time.perf_counter()
     path = out_dir / f"episodes-{cfg.fingerprint()}.jsonl"
@@ -734,12 +745,17 @@ def run(
             log.info("explore %s #%d %-8s accuracy %.2f -> %.2f (%.1f s)", job[1], job[3],
                      job[4], acc[0], acc[-1], rec["wall_s"])  # fmt: skip
 
-    if workers <= 1 or len(jobs) <= 1:
+    ran = min(workers, len(jobs)) if workers > 1 and len(jobs) > 1 else 1
+    if ran == 1:
         for job in jobs:
             finished(job, _episode(job, cfg, models))
     else:
-        _run_parallel(jobs, cfg, workers, torch.get_num_threads(), finished)
-    records = [r for r in elog.records if cfg.selects(r) and current(r)]
+        _run_parallel(jobs, cfg, ran, torch.get_num_threads(), finished)
+    order = {job: i for i, job in enumerate(_jobs(cfg))}  # the serial order, whatever ran
+    records = sorted(
+        (r for r in elog.records if cfg.selects(r) and current(r)),
+        key=lambda r: order.get(elog.key(r), len(order)),
+    )
     for rec in records:  # episodes written before records had it
         if rec["suite"] == "task" and "goal_group" not in rec:
             t = make_task(rec["family"], rec["variant"], rec["scene"], cfg)
@@ -751,7 +767,7 @@ def run(
         "episode_commits": sorted({r.get("commit", "?") for r in records}),
         "episode_models": sorted({r["model"] for r in records}),
         "wall_s_this_call": time.perf_counter() - t0,
-        "workers": max(1, workers), "threads": torch.get_num_threads(),
+        "workers": ran, "threads": torch.get_num_threads(),
         "wall_s_episodes": float(sum(r["wall_s"] for r in records)),
     }  # fmt: skip
     return records, meta

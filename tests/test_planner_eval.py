@@ -213,15 +213,28 @@ def test_a_replaced_model_runs_its_episodes_again(tmp_path) -> None:
     assert json.dumps(third) == json.dumps(second)  # nothing new to run
 
 
-def test_parallel_workers_give_the_serial_records(tmp_path) -> None:
+def test_parallel_workers_give_the_serial_records(tmp_path, monkeypatch) -> None:
+    import planner.evaluate as ev
+
     cfg = EvalConfig(
         scenes=2, families=("sparse",), variants=("fixed",), n_objects=4, max_pushes=2,
         sample_budget=6, n_hypotheses=2, planners=("brdpn", "random"), explore_scenes=1,
         explore_pushes=1, explore_families=("sparse",), explore_budget=6,
     )  # fmt: skip
-    serial, _ = run(cfg, tmp_path / "serial")
-    parallel, meta = run(cfg, tmp_path / "parallel", workers=2)
-    assert meta["workers"] == 2  # what the report says the call ran
+    serial, meta = run(cfg, tmp_path / "serial")
+    assert meta["workers"] == 1
+    pools: list[int] = []
+    real = ev._run_parallel
+
+    def counting(jobs, *args, **kw):  # runs in this process: count what went to the pool
+        pools.append(len(jobs))
+        return real(jobs, *args, **kw)
+
+    monkeypatch.setattr(ev, "_run_parallel", counting)
+    first, _ = run(replace(cfg, scenes=1), tmp_path / "parallel", workers=2)
+    assert pools == [4] and len(first) == 4  # scene 0's two tasks and two explorations
+    parallel, meta = run(cfg, tmp_path / "parallel", workers=2)  # resumes: scene 1 only
+    assert pools == [4, 2] and meta["workers"] == 2
 
     def outcome(r: dict) -> str:  # everything but the times
         keep = {k: v for k, v in r.items() if k not in ("wall_s", "rounds", "curve")}
@@ -232,9 +245,10 @@ def test_parallel_workers_give_the_serial_records(tmp_path) -> None:
         return r["suite"], r["scene"], r["planner"]
 
     assert len(serial) == len(parallel) == 6
-    assert sorted(map(outcome, serial)) == sorted(map(outcome, parallel))
-    assert sorted(map(key, parallel)) == sorted(map(key, serial))
+    assert [outcome(r) for r in parallel] == [outcome(r) for r in serial]  # serial order
+    assert [key(r) for r in parallel] == [key(r) for r in serial]
     lines = next((tmp_path / "parallel").glob("episodes-*.jsonl")).read_text().splitlines()
-    assert len(lines) == 6  # one writer: every episode once, no torn lines
-    again, _ = run(cfg, tmp_path / "parallel", workers=2)  # nothing left to run
-    assert sorted(map(outcome, again)) == sorted(map(outcome, parallel))
+    assert len(lines) == 6  # every episode once: nothing ran twice on resume
+    again, meta = run(cfg, tmp_path / "parallel", workers=2)  # nothing left to run
+    assert pools == [4, 2] and meta["workers"] == 1
+    assert [outcome(r) for r in again] == [outcome(r) for r in parallel]
