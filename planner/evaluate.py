@@ -658,9 +658,12 @@ def _episode(job: tuple, cfg: EvalConfig, models: dict[str, BRDPN]) -> dict:
 _WORKER: dict = {}
 
 
-def _worker_init(cfg: EvalConfig, threads: int) -> None:
+def _worker_init(cfg: EvalConfig, threads: int, hashes: dict[str, str]) -> None:
     torch.set_num_threads(threads)
-    _WORKER["cfg"], _WORKER["models"] = cfg, _load_models(cfg)
+    models = _load_models(cfg)
+    if {v: weights_hash(m) for v, m in models.items()} != hashes:  # records carry hashes
+        raise RuntimeError("a model file changed after the evaluation started")
+    _WORKER["cfg"], _WORKER["models"] = cfg, models
 
 
 def _worker_episode(job: tuple) -> dict:
@@ -669,16 +672,17 @@ def _worker_episode(job: tuple) -> dict:
 
 def _run_parallel(
     jobs: list[tuple], cfg: EvalConfig, workers: int, threads: int,
-    finished: Callable[[tuple, dict], None],
+    hashes: dict[str, str], finished: Callable[[tuple, dict], None],
 ) -> None:  # fmt: skip
     """`_episode` of every job in ``workers`` spawned processes; ``finished(job, record)``
-    runs here, in this process, as each one ends."""
+    runs here, in this process, as each one ends. Each process checks that the models it
+    loads have ``hashes`` (the weights this process stamps on the records)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     ctx = mp.get_context("spawn")  # no fork of a process holding torch threads and PyBullet
     errors: list[Exception] = []
-    with ProcessPoolExecutor(workers, ctx, _worker_init, (cfg, threads)) as pool:
+    with ProcessPoolExecutor(workers, ctx, _worker_init, (cfg, threads, hashes)) as pool:
         futures = {pool.submit(_worker_episode, job): job for job in jobs}
         try:
             for fut in as_completed(futures):
@@ -750,7 +754,7 @@ def run(
         for job in jobs:
             finished(job, _episode(job, cfg, models))
     else:
-        _run_parallel(jobs, cfg, ran, torch.get_num_threads(), finished)
+        _run_parallel(jobs, cfg, ran, torch.get_num_threads(), hashes, finished)
     order = {job: i for i, job in enumerate(_jobs(cfg))}  # the serial order, whatever ran
     records = sorted(
         (r for r in elog.records if cfg.selects(r) and current(r)),
