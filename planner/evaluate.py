@@ -735,7 +735,8 @@ def run(
     if done:
         log.info("resuming: %d episodes of models %s already in %s", len(done), versions, path)
     commit = git_commit()
-    jobs = [job for job in _jobs(cfg) if job not in done]
+    every = _jobs(cfg)  # the serial order
+    jobs = [job for job in every if job not in done]
 
     def finished(job: tuple, rec: dict) -> None:
         variant = job[2] if job[0] == "task" else "mixed"
@@ -755,7 +756,7 @@ def run(
             finished(job, _episode(job, cfg, models))
     else:
         _run_parallel(jobs, cfg, ran, torch.get_num_threads(), hashes, finished)
-    order = {job: i for i, job in enumerate(_jobs(cfg))}  # the serial order, whatever ran
+    order = {job: i for i, job in enumerate(every)}  # returned in it, whatever ran
     records = sorted(
         (r for r in elog.records if cfg.selects(r) and current(r)),
         key=lambda r: order.get(elog.key(r), len(order)),
