@@ -79,6 +79,10 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 PLANNERS: tuple[str, ...] = ("random", "brdpn", "propnet_n", "propnet_f", "propnet_gt", "oracle")
+MODEL_FREE_PLANNERS: tuple[str, ...] = ("random", "oracle")
+"""Task planners whose episodes never read a model's weights (random pushes; the oracle
+plans with PyBullet and the true joints): their episodes are reused when a default model
+is replaced, and keep the model name and hash of the run that made them."""
 OPTIONAL_PLANNERS: tuple[str, ...] = ("brdpn_auto",)
 """Not in the default run: ``brdpn_auto`` is ``brdpn`` in mode "auto" (told the pushes left;
 explores instead of the task push when the value-of-information rule says it pays)."""
@@ -707,7 +711,8 @@ def run(
     metadata. Episodes go to ``out_dir/episodes-<fingerprint>.jsonl`` as they end (see
     `EvalConfig.fingerprint`: a larger run reuses the episodes of a smaller one). Only
     episodes of the models loaded now count: when a default model is replaced, the episodes
-    it plays a part in run again (the old ones stay in the file).
+    it plays a part in run again (the old ones stay in the file); those of
+    `MODEL_FREE_PLANNERS` are kept (the newest of each, if several).
 
     ``workers`` > 1 runs the missing episodes in that many processes (spawned, each with
     the models loaded and torch's thread count of this one); this process alone writes
@@ -727,6 +732,8 @@ def run(
     hashes = {v: weights_hash(m) for v, m in models.items()}
 
     def current(rec: dict) -> bool:
+        if rec["suite"] == "task" and rec["planner"] in MODEL_FREE_PLANNERS:
+            return True  # never read the weights: kept when a model is replaced
         variant = rec["variant"] if rec["suite"] == "task" else "mixed"
         return rec["model"] == versions.get(variant) and rec.get("model_hash") == hashes[variant]
 
@@ -757,10 +764,8 @@ def run(
     else:
         _run_parallel(jobs, cfg, ran, torch.get_num_threads(), hashes, finished)
     order = {job: i for i, job in enumerate(every)}  # returned in it, whatever ran
-    records = sorted(
-        (r for r in elog.records if cfg.selects(r) and current(r)),
-        key=lambda r: order.get(elog.key(r), len(order)),
-    )
+    latest = {elog.key(r): r for r in elog.records if cfg.selects(r) and current(r)}
+    records = sorted(latest.values(), key=lambda r: order.get(elog.key(r), len(order)))
     for rec in records:  # episodes written before records had it
         if rec["suite"] == "task" and "goal_group" not in rec:
             t = make_task(rec["family"], rec["variant"], rec["scene"], cfg)

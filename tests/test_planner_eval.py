@@ -196,19 +196,22 @@ def test_a_replaced_model_runs_its_episodes_again(tmp_path) -> None:
     BRDPN.untrained("fixed", seed=0).save(stem)
     cfg = EvalConfig(
         scenes=1, families=("sparse",), variants=("fixed",), n_objects=3, max_pushes=1,
-        sample_budget=4, n_hypotheses=1, planners=("propnet_n",), explore_scenes=0,
+        sample_budget=4, n_hypotheses=1, planners=("propnet_n", "random"), explore_scenes=0,
         models=(("fixed", str(stem)), ("mixed", "default-mixed")),
     )  # fmt: skip
     first, _ = run(cfg, tmp_path / "out")
-    assert [r["model"] for r in first] == ["untrained-fixed-seed0"]
+    assert [r["planner"] for r in first] == ["propnet_n", "random"]
+    assert [r["model"] for r in first] == ["untrained-fixed-seed0"] * 2
     other = BRDPN.untrained("fixed", seed=1)  # the same name and version, other weights
     other.meta["version"] = "untrained-fixed-seed0"
     other.save(stem)
     second, meta = run(cfg, tmp_path / "out")
-    assert [r["model"] for r in second] == ["untrained-fixed-seed0"]
+    assert [r["model"] for r in second] == ["untrained-fixed-seed0"] * 2
     assert second[0]["model_hash"] == meta["model_hashes"]["fixed"] != first[0]["model_hash"]
+    # random pushes never read the weights: that episode is the first run's, not rerun
+    assert json.dumps(second[1]) == json.dumps(first[1])
     lines = next((tmp_path / "out").glob("episodes-*.jsonl")).read_text().splitlines()
-    assert len(lines) == 2  # the old episode is kept in the file, not reported
+    assert len(lines) == 3  # the old propnet_n episode is kept in the file, not reported
     third, _ = run(cfg, tmp_path / "out")
     assert json.dumps(third) == json.dumps(second)  # nothing new to run
 
