@@ -66,6 +66,7 @@ from sim.scenes import dense_scene, sparse_scene
 from sim.world import FRAME_DT, World, WorldConfig
 
 __all__ = [
+    "MODEL_FREE_PLANNERS",
     "PLANNERS",
     "EvalConfig",
     "Outcome",
@@ -712,7 +713,8 @@ def run(
     `EvalConfig.fingerprint`: a larger run reuses the episodes of a smaller one). Only
     episodes of the models loaded now count: when a default model is replaced, the episodes
     it plays a part in run again (the old ones stay in the file); those of
-    `MODEL_FREE_PLANNERS` are kept (the newest of each, if several).
+    `MODEL_FREE_PLANNERS` are kept (the newest of each, if several), so after a change to
+    the planner or the simulator only ``fresh`` (or another fingerprint) reruns them.
 
     ``workers`` > 1 runs the missing episodes in that many processes (spawned, each with
     the models loaded and torch's thread count of this one); this process alone writes
