@@ -657,7 +657,7 @@ def _episode(job: tuple, cfg: EvalConfig, models: dict[str, BRDPN]) -> dict:
     if suite == "task":
         return task_episode(make_task(family, variant, number, cfg), who, models[variant], cfg)
     scene, seed = explore_scene(family, number, cfg)
-    return explore_episode(scene, seed, who, models["mixed"], cfg, family, number)
+    return explore_episode(scene, seed, who, models[variant], cfg, family, number)
 
 
 _WORKER: dict = {}
@@ -736,7 +736,7 @@ def run(
     def current(rec: dict) -> bool:
         if rec["suite"] == "task" and rec["planner"] in MODEL_FREE_PLANNERS:
             return True  # never read the weights: kept when a model is replaced
-        variant = rec["variant"] if rec["suite"] == "task" else "mixed"
+        variant = rec["variant"]  # "mixed" for exploration episodes (`_jobs`)
         return rec["model"] == versions.get(variant) and rec.get("model_hash") == hashes[variant]
 
     elog = EpisodeLog(path)
@@ -748,7 +748,7 @@ def run(
     jobs = [job for job in every if job not in done]
 
     def finished(job: tuple, rec: dict) -> None:
-        variant = job[2] if job[0] == "task" else "mixed"
+        variant = job[2]
         elog.add({**rec, "commit": commit, "model_hash": hashes[variant]})
         if job[0] == "task":
             log.info("task %s-%s #%d %-10s success %s in %d pushes, %.3f m (%.1f s)",
