@@ -301,6 +301,27 @@ def augment_physics(b: PhysicsBatch, mode: str, rng: np.random.Generator) -> Phy
     )
 
 
+def noisy_belief(b: BeliefBatch, max_std_m: float, rng: np.random.Generator) -> BeliefBatch:
+    """The windows as a noisy sensor would report them: each window draws a standard
+    deviation sigma ~ U(0, max_std_m) and every observed object centre and hand position
+    of every frame gets independent N(0, sigma) per coordinate (padding slots stay as they
+    are). Clean windows (sigma near 0) stay in the mix; labels are unchanged.
+
+    Shapes:
+        as ``BeliefBatch``
+    """
+    if max_std_m <= 0.0:
+        return b
+    s = len(b.counts)
+    sigma = rng.uniform(0.0, max_std_m, s)
+    n = b.pos.shape[2]
+    real = (np.arange(n)[None, :] < b.counts[:, None]).astype(b.pos.dtype)  # (S, N)
+    eps = rng.normal(0.0, 1.0, b.pos.shape) * sigma[:, None, None, None] * real[:, None, :, None]
+    eps_hand = rng.normal(0.0, 1.0, b.hand.shape) * sigma[:, None, None]
+    pos = (b.pos + eps).astype(b.pos.dtype)
+    return replace(b, pos=pos, hand=(b.hand + eps_hand).astype(b.hand.dtype))
+
+
 def augment_belief(b: BeliefBatch, mode: str, rng: np.random.Generator) -> BeliefBatch:
     """The windows under one random rotation/mirror per window (see ``augment_physics``);
     joint labels are unchanged.

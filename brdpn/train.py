@@ -51,6 +51,7 @@ from brdpn.data import (
     augment_belief,
     augment_physics,
     belief_batch,
+    noisy_belief,
     physics_batch,
 )
 from brdpn.features import EDGE_EXTRA_FIELDS, EDGE_FIELDS, OBJECT_FIELDS, Scaler
@@ -112,6 +113,10 @@ class TrainConfig:
         window, loss_from: belief windows of ``window`` steps, loss on steps >= loss_from.
         start0_prob: probability that a belief window starts at frame 0.
         class_weighting: weight the belief loss by inverse class frequency (sqrt).
+        belief_noise_m: observation noise of the belief windows (metres): each window's
+            object centres and hand positions get N(0, sigma), sigma ~ U(0, belief_noise_m)
+            per window (``brdpn.data.noisy_belief``), after augmentation; 0 (the default,
+            and what runs saved before this field did) leaves them clean.
         init: start from existing weights: "" (random), a training checkpoint stem of the
             same net kind, or "release:DIR" (the released Keras weights in DIR, with the
             release architecture and scaler; ``arch`` must be "release").
@@ -147,6 +152,7 @@ class TrainConfig:
     loss_from: int = 6
     start0_prob: float = 0.25
     class_weighting: bool = True
+    belief_noise_m: float = 0.0
     init: str = ""
 
     def __post_init__(self) -> None:
@@ -177,6 +183,11 @@ class TrainConfig:
             raise ValueError("TrainConfig.init: release weights need arch='release'")
         if self.budget_min <= 0:
             raise ValueError("TrainConfig.budget_min must be positive")
+        if not (np.isfinite(self.belief_noise_m) and 0.0 <= self.belief_noise_m < 0.05):
+            raise ValueError(
+                "TrainConfig.belief_noise_m must be in [0, 0.05) metres, "
+                f"got {self.belief_noise_m!r}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -701,6 +712,7 @@ def train(
         else:
             bb = belief_batch(train_set, rng, tc.batch_size, tc.window, tc.start0_prob)
             bb = augment_belief(bb, tc.augment, rng)
+            bb = noisy_belief(bb, tc.belief_noise_m, rng)
             loss = belief_loss(net, bb, tc, class_weights)
         opt.zero_grad(set_to_none=True)
         loss.backward()

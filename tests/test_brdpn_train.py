@@ -264,6 +264,41 @@ def test_augment_none_leaves_batches_and_the_rng_untouched(toy: tuple) -> None:
     assert rng.bit_generator.state == state  # runs without augmentation draw what they drew
 
 
+def test_belief_observation_noise_is_per_window_and_spares_padding(toy: tuple) -> None:
+    from dataclasses import replace
+
+    from brdpn.data import belief_batch, noisy_belief
+
+    tr, _ = toy
+    bb = belief_batch(tr, np.random.default_rng(4), 400, 12)
+    n = bb.pos.shape[2]
+    assert n >= 2
+    counts = np.where(np.arange(400) % 2 == 0, 1, bb.counts)  # half the windows: 1 real object
+    bb = replace(bb, counts=counts)
+    rng = np.random.default_rng(9)
+    state = rng.bit_generator.state
+    assert noisy_belief(bb, 0.0, rng) is bb and rng.bit_generator.state == state
+    nb = noisy_belief(bb, 0.004, np.random.default_rng(10))
+    d = nb.pos - bb.pos  # (S, W+1, N, 2)
+    one = counts == 1
+    assert np.all(d[one][:, :, 1:] == 0.0)  # padding slots are never perturbed
+    assert np.all(np.abs(d[~one]).max(axis=(1, 2, 3)) > 0)
+    # one sigma per window, the same for objects and hand, spread over (0, 4 mm)
+    sig_obj = d[~one].reshape(int((~one).sum()), -1).std(1)
+    sig_hand = (nb.hand - bb.hand)[~one].reshape(int((~one).sum()), -1).std(1)
+    assert np.corrcoef(sig_obj, sig_hand)[0, 1] > 0.8
+    assert sig_obj.max() < 0.006 and sig_obj.min() < 0.001 and sig_obj.max() > 0.003
+    assert 0.0015 < sig_obj.mean() < 0.0025  # E[U(0, 4 mm)] = 2 mm
+    for name in ("joint_type", "counts", "diameters", "hand_diameter"):
+        assert np.array_equal(getattr(nb, name), getattr(bb, name)), name
+    assert TrainConfig(net="belief", belief_noise_m=0.003).belief_noise_m == 0.003
+    old = {k: v for k, v in TrainConfig(net="belief").to_dict().items() if k != "belief_noise_m"}
+    assert TrainConfig.from_dict(old).belief_noise_m == 0.0  # older runs trained clean
+    for bad in (-0.001, 0.5, float("nan")):
+        with pytest.raises(ValueError, match="belief_noise_m"):
+            TrainConfig(net="belief", belief_noise_m=bad)
+
+
 def test_losses_on_augmented_batches_are_the_losses_of_rotated_inputs(toy: tuple) -> None:
     from dataclasses import replace
 
