@@ -159,6 +159,37 @@ def pair_accuracy(belief: np.ndarray, joint_type: np.ndarray) -> tuple[int, int]
     return int((pred == np.asarray(joint_type)[iu, ju]).sum()), len(iu)
 
 
+def rigid_closure(labels: np.ndarray) -> np.ndarray:
+    """Joint labels with every unjointed pair inside a rigid cluster relabelled fixed.
+
+    Objects linked by a chain of fixed joints move as one rigid body, so a "none" pair
+    of the same cluster (A-B and B-C fixed, A-C "none") has exactly the motion of a fixed
+    pair: no observation can tell the two labellings apart. Comparing closures counts
+    only what motion can reveal: which objects form rigid clusters, and every other
+    pair's own class. Pairs with a prismatic or revolute label keep it.
+
+    Shapes:
+        labels (N, N) int, symmetric -> (N, N) int, symmetric
+    """
+    lab = np.asarray(labels)
+    n = lab.shape[0]
+    if lab.shape != (n, n):
+        raise ValueError(f"labels must be (N, N), got {lab.shape}")
+    root = np.arange(n)
+
+    def find(x: int) -> int:
+        while root[x] != x:
+            root[x] = root[root[x]]
+            x = int(root[x])
+        return x
+
+    for i, j in zip(*np.nonzero(np.triu(lab == int(JointType.FIXED), 1)), strict=True):
+        root[find(int(i))] = find(int(j))
+    comp = np.array([find(i) for i in range(n)])
+    same = (comp[:, None] == comp[None, :]) & ~np.eye(n, dtype=bool)
+    return np.where(same & (lab == int(JointType.NONE)), int(JointType.FIXED), lab)
+
+
 @dataclass(frozen=True)
 class Reliability:
     """A reliability diagram: per confidence bin, mean confidence, accuracy and count.
@@ -379,6 +410,10 @@ class BeliefResult:
         paper_style: (first contact, last frame) accuracy counted as the paper does, over
             ordered pairs with the hand included; the hand's pairs (never jointed, not
             predicted by this API) are counted as right.
+        final_rigid: accuracy at the last frame with predicted and true labels both taken
+            up to rigid clusters (``rigid_closure`` of the argmax and of the truth).
+        rigid_ambiguous: unordered pairs labelled "none" that lie inside a true rigid
+            cluster (their motion is that of a fixed pair), summed over trajectories.
     """
 
     offsets: np.ndarray
@@ -391,6 +426,8 @@ class BeliefResult:
     reliability: Reliability
     n_trajectories: int
     paper_style: tuple[float, float] = (float("nan"), float("nan"))
+    final_rigid: float = float("nan")
+    rigid_ambiguous: int = 0
 
 
 def belief_metrics(
@@ -416,6 +453,7 @@ def belief_metrics(
     ok_t, n_t = np.zeros(T), np.zeros(T)
     confs, hits = [], []
     final_ok = final_n = 0
+    rigid_ok = ambiguous = 0
     hand_ok = np.zeros(2)  # (first contact, last frame), ordered pairs incl. the hand's
     hand_n = 0
     for m, b in enumerate(beliefs):
@@ -439,6 +477,11 @@ def belief_metrics(
         hits.append(correct[after].reshape(-1))
         final_ok += int(correct[-1].sum())
         final_n += len(iu)
+        truth_full = data.joint_type[m, :n, :n]
+        truth_rigid = rigid_closure(truth_full)
+        pred_rigid = rigid_closure(b[-1].argmax(-1))
+        rigid_ok += int((pred_rigid[iu, ju] == truth_rigid[iu, ju]).sum())
+        ambiguous += int((truth_rigid[iu, ju] != truth_full[iu, ju]).sum())
         at_c = np.nonzero(read & (np.arange(L) >= min(int(contact[m]), L - 1)))[0][0]
         hand_ok += 2 * correct[[at_c, -1]].sum(1) + 2 * n
         hand_n += 2 * len(iu) + 2 * n
@@ -465,6 +508,8 @@ def belief_metrics(
             if hand_n
             else (float("nan"), float("nan"))
         ),
+        final_rigid=rigid_ok / final_n if final_n else float("nan"),
+        rigid_ambiguous=ambiguous,
     )
 
 

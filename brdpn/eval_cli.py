@@ -351,6 +351,10 @@ def _targets(run: Run) -> list[tuple[str, str, str, str, str]]:
             v, lim = r9.belief.final, TARGET_BELIEF[j]
             rows.append(("belief accuracy after interaction (last frame), sparse 9", model,
                          _f(v, 3), f">= {lim}", _met(v >= lim)))  # fmt: skip
+            v = r9.belief.final_rigid
+            rows.append(("belief accuracy after interaction, rigid-equivalent (last frame; "
+                         f"{r9.belief.rigid_ambiguous} of {r9.belief.pairs} pairs ambiguous), "
+                         "sparse 9", model, _f(v, 3), f">= {lim}", _met(v >= lim)))  # fmt: skip
             v = r9.rescored[3]
             if math.isfinite(v):
                 rows.append(("belief accuracy after interaction, rescored, sparse 9 "
@@ -489,6 +493,11 @@ def render_report(run: Run) -> str:
         "the hand's pairs, which are always unjointed, so its numbers are higher for the "
         "same predictions). Time is aligned on the first contact (the hand's surface within "
         "5 mm of an object's). *After interaction* = at each trajectory's last frame. "
+        "*Rigid-equivalent* = the same last-frame accuracy with the predicted and the true "
+        "labels both closed over rigid clusters (`brdpn.eval.rigid_closure`: an unjointed "
+        "pair whose objects are linked by a chain of fixed joints moves exactly like a fixed "
+        "pair, so no observation can tell the two apart; such a pair counts as fixed on "
+        "both sides); *ambiguous* = how many true 'none' pairs lie inside a rigid cluster. "
         "Calibration: top-label ECE over 10 equal-width confidence bins, over all pairs and "
         "all frames from first contact on.\n"
         "- **Relation choices** (Figs. 6-7) at query frames t0, predicting the rest of the "
@@ -558,15 +567,16 @@ def render_report(run: Run) -> str:
         "counted as right, at first contact and at the last frame (what the paper's Fig. 4, "
         "'t = 0 -> 240' from first contact, counts).\n"
     )
-    add("| set | model | at first contact | +50 frames | last frame | ECE | pairs "
-        "| paper-style contact -> last |")  # fmt: skip
-    add("|---|---|---|---|---|---|---|---|")
+    add("| set | model | at first contact | +50 frames | last frame | rigid-equivalent "
+        "(ambiguous pairs) | ECE | pairs | paper-style contact -> last |")  # fmt: skip
+    add("|---|---|---|---|---|---|---|---|---|")
     for s, m, r in _each(run):
         b = r.belief
         k50 = np.nonzero(b.offsets == 50)[0]
         a50 = float(b.accuracy_vs_contact[k50[0]]) if k50.size else float("nan")
         add(
             f"| {s.name} | {m} | {_f(b.at_contact, 3)} | {_f(a50, 3)} | {_f(b.final, 3)} "
+            f"| {_f(b.final_rigid, 3)} ({b.rigid_ambiguous}) "
             f"| {_f(b.reliability.ece, 3)} | {b.pairs} "
             f"| {_f(b.paper_style[0], 3)} -> {_f(b.paper_style[1], 3)} |"
         )
@@ -1036,6 +1046,8 @@ def summary(run: Run) -> dict[str, Any]:
             "physics_gt_normalised": r.physics_gt.normalised,
             "belief_at_contact": r.belief.at_contact,
             "belief_final": r.belief.final,
+            "belief_final_rigid": r.belief.final_rigid,
+            "belief_rigid_ambiguous": r.belief.rigid_ambiguous,
             "belief_ece": r.belief.reliability.ece,
             "belief_rescored_50": r.rescored[1],
             "belief_rescored_final": r.rescored[3],

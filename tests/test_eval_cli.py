@@ -86,7 +86,9 @@ def test_report_structure_and_finite_numbers(test_sets: Path, tmp_path: Path) ->
     assert rows[[r[0] for r in rows].index("dense-mixed-2x3")][6] == "3.8"  # paper column
     # belief table: accuracies in [0, 1]
     for r in _table_rows(md, "| set | model | at first contact"):
-        assert 0.0 <= float(r[4]) <= 1.0 and 0.0 <= float(r[5]) <= 1.0
+        assert 0.0 <= float(r[4]) <= 1.0 and 0.0 <= float(r[6]) <= 1.0  # last frame, ECE
+        rigid, ambiguous = re.fullmatch(r"([0-9.]+) \((\d+)\)", r[5]).groups()
+        assert 0.0 <= float(rigid) <= 1.0 and 0 <= int(ambiguous) <= int(r[7])
     # every figure the report links exists, and they stay small
     for link in re.findall(r"\(figures/([^)]+)\)", md):
         assert (tmp_path / "figures" / link).is_file(), link

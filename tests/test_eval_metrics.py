@@ -119,6 +119,46 @@ def test_belief_metrics_on_literal_beliefs() -> None:
     assert r.reliability.ece == pytest.approx((1 / 3) * 1.0 + (2 / 3) * 0.1)
 
 
+def test_rigid_closure_and_the_rigid_equivalent_accuracy() -> None:
+    F, P, R = int(JointType.FIXED), int(JointType.PRISMATIC), int(JointType.REVOLUTE)
+
+    def sym(n: int, pairs: dict[tuple[int, int], int]) -> np.ndarray:
+        lab = np.zeros((n, n), dtype=np.int64)
+        for (i, j), c in pairs.items():
+            lab[i, j] = lab[j, i] = c
+        return lab
+
+    # 0-1-2 a fixed chain (0-2 ambiguous), 3-4 revolute, 2-3 prismatic: only fixed links close
+    truth = sym(5, {(0, 1): F, (1, 2): F, (3, 4): R, (2, 3): P})
+    closed = ev.rigid_closure(truth)
+    assert closed[0, 2] == closed[2, 0] == F
+    assert closed[2, 3] == P and closed[3, 4] == R and closed[1, 3] == 0 and closed[0, 4] == 0
+    np.testing.assert_array_equal(closed, closed.T)
+    np.testing.assert_array_equal(ev.rigid_closure(closed), closed)  # idempotent
+    np.testing.assert_array_equal(ev.rigid_closure(np.zeros((3, 3), int)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="labels"):
+        ev.rigid_closure(np.zeros((2, 3), int))
+
+    # beliefs: the net says 0-2 fixed (ambiguous, right up to rigidity), misses nothing else
+    rec = Record(np.full(5, 0.1), np.zeros((3, 5, 2)), np.zeros((3, 2)), truth)
+    data = TrajectorySet.from_trajectories([rec])
+
+    def belief(labels: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(np.eye(4)[labels], (3, 5, 5, 4)).copy()
+
+    said = truth.copy()
+    said[0, 2] = said[2, 0] = F
+    r = ev.belief_metrics([belief(said)], data, contact=np.array([0]), pre_contact=0)
+    assert r.final == pytest.approx(9 / 10) and r.final_rigid == 1.0 and r.rigid_ambiguous == 1
+    said[3, 4] = said[4, 3] = F  # revolute in truth: wrong in both; 2-3 keeps clusters apart
+    r = ev.belief_metrics([belief(said)], data, contact=np.array([0]), pre_contact=0)
+    assert r.final == pytest.approx(8 / 10) and r.final_rigid == pytest.approx(9 / 10)
+    said[2, 3] = said[3, 2] = F  # now every object is one predicted rigid cluster
+    r = ev.belief_metrics([belief(said)], data, contact=np.array([0]), pre_contact=0)
+    # closed prediction: all 10 pairs fixed; closed truth has 3 fixed (0-1, 1-2, 0-2)
+    assert r.final_rigid == pytest.approx(3 / 10)
+
+
 def test_pool_stats_equals_pooled_entries() -> None:
     a = ev.ErrorStats(2.0, 3.0, 10.0, 1, n_entries=4, n_motion=2)
     b = ev.ErrorStats(5.0, 5.0, 20.0, 1, n_entries=1, n_motion=2)
