@@ -12,7 +12,7 @@ and reads the belief at the last frame (per-pair argmax, unordered object pairs)
   cluster) and pairs predicted rigid that are not (a false link merges two clusters).
 
     python bench/belief_errors.py --models default-fixed --data data/val/sparse-fixed-9
-    python bench/belief_errors.py --models default-mixed --data data/val/dense-mixed-3x3 --json o.json
+    python bench/belief_errors.py --models default-mixed --data data/val/dense-mixed-3x3
 """
 
 from __future__ import annotations
