@@ -164,9 +164,11 @@ def rigid_closure(labels: np.ndarray) -> np.ndarray:
 
     Objects linked by a chain of fixed joints move as one rigid body, so a "none" pair
     of the same cluster (A-B and B-C fixed, A-C "none") has exactly the motion of a fixed
-    pair: no observation can tell the two labellings apart. Comparing closures counts
-    only what motion can reveal: which objects form rigid clusters, and every other
-    pair's own class. Pairs with a prismatic or revolute label keep it.
+    pair: no observation can tell the two labellings apart. Only chains of *fixed*
+    joints are closed: a "none" pair linked through a prismatic or revolute joint (A-B
+    fixed, B-C revolute) moves like a jointed pair too but keeps its label, so for mixed
+    joints the closure removes only part of the ambiguity. Pairs with a prismatic or
+    revolute label keep it.
 
     Shapes:
         labels (N, N) int, symmetric -> (N, N) int, symmetric

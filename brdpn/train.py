@@ -115,8 +115,8 @@ class TrainConfig:
         class_weighting: weight the belief loss by inverse class frequency (sqrt).
         belief_noise_m: observation noise of the belief windows (metres): each window's
             object centres and hand positions get N(0, sigma), sigma ~ U(0, belief_noise_m)
-            per window (``brdpn.data.noisy_belief``), after augmentation; 0 (the default,
-            and what runs saved before this field did) leaves them clean.
+            per window (``brdpn.data.noisy_belief``), after augmentation; in [0, 0.05);
+            0 (the default, and what runs saved before this field did) leaves them clean.
         init: start from existing weights: "" (random), a training checkpoint stem of the
             same net kind, or "release:DIR" (the released Keras weights in DIR, with the
             release architecture and scaler; ``arch`` must be "release").
