@@ -463,7 +463,8 @@ def belief_metrics(
         iu, ju = np.triu_indices(n, 1)
         if len(iu) == 0:
             continue
-        truth = data.joint_type[m, :n, :n][iu, ju]  # (U,)
+        truth_full = data.joint_type[m, :n, :n]  # (n, n)
+        truth = truth_full[iu, ju]  # (U,)
         pu = b[:, iu, ju]  # (L, U, C)
         read = np.isfinite(pu[:, 0, 0])  # (L,) frames whose belief was read
         correct = np.nan_to_num(pu, nan=-1.0).argmax(-1) == truth[None]  # (L, U)
@@ -479,7 +480,6 @@ def belief_metrics(
         hits.append(correct[after].reshape(-1))
         final_ok += int(correct[-1].sum())
         final_n += len(iu)
-        truth_full = data.joint_type[m, :n, :n]
         truth_rigid = rigid_closure(truth_full)
         pred_rigid = rigid_closure(b[-1].argmax(-1))
         rigid_ok += int((pred_rigid[iu, ju] == truth_rigid[iu, ju]).sum())
