@@ -26,7 +26,7 @@ def _generate(a: argparse.Namespace) -> int:
         family=a.family, joints=a.joints, objects=a.objects, grid=a.grid, scenes=a.scenes,
         seed=a.seed, trajectories=a.trajectories, frames=a.frames,
         joints_per_scene=a.joints_per_scene, solver_iterations=a.solver_iterations,
-        speed=a.speed,
+        speed=a.speed, chain=a.chain,
     )  # fmt: skip
     bar = tqdm(total=cfg.scenes, unit="scene", desc=Path(a.out).name, disable=a.quiet)
 
@@ -87,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--joints-per-scene", type=int, default=-1, help="-1 = N - 3")
     g.add_argument("--solver-iterations", type=int, default=10)
     g.add_argument("--speed", type=float, default=0.2, help="pusher speed [m/s]")
+    g.add_argument("--chain", action="store_true",
+                   help="no reset between a scene's pushes: later pushes start from where "
+                        "the last left the objects")  # fmt: skip
     g.add_argument("--quiet", action="store_true")
     g.set_defaults(func=_generate)
     i = sub.add_parser("info", help="print a data set's manifest")

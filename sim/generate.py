@@ -3,7 +3,8 @@
 Every scene is a pure function of (base seed, scene index): its generator is
 `np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(scene_id,)))` and the
 world is rebuilt before each trajectory, so the output does not depend on the number of
-workers or on interruptions. A run writes the manifest ("in_progress") first, then one
+workers or on interruptions (with `GenConfig.chain` the world is reset once per scene and
+its pushes follow each other). A run writes the manifest ("in_progress") first, then one
 shard per scene atomically; re-running the same command skips the shards present
 (never duplicates them) and marks the manifest "complete" after re-reading every shard.
 
@@ -41,7 +42,13 @@ DEFAULTS = {  # family -> (trajectories per scene, frames per trajectory)
 class GenConfig:
     """What to generate. `objects` is the object count (sparse; shifted: 0 = 2-5 at
     random), `grid` the dense layout ("2x3", "2x4", "3x3"); `joints_per_scene` -1 means
-    N - 3 (shifted: 1-3). `trajectories` and `frames` 0 mean the family's default."""
+    N - 3 (shifted: 1-3). `trajectories` and `frames` 0 mean the family's default.
+
+    `chain`: a scene's trajectories are one session of pushes without a reset. The first
+    is the family's push from the generated layout; each later one is a straight
+    object-aimed push (`pushes.straight_push`, 10-30 cm, the planner's lengths) from where
+    the previous push left the objects, so later trajectories start from broken-up
+    layouts at rest, as a robot's second, third... pushes do."""
 
     family: str = "sparse"
     joints: str = "mixed"
@@ -54,6 +61,7 @@ class GenConfig:
     joints_per_scene: int = -1
     solver_iterations: int = 10
     speed: float = 0.2
+    chain: bool = False
 
     def __post_init__(self) -> None:
         if self.family not in scenes.FAMILIES:
@@ -119,18 +127,39 @@ def make_paths(cfg: GenConfig, scene: scenes.Scene, rng: np.random.Generator) ->
     return out
 
 
+CHAIN_LENGTHS: tuple[float, float] = (0.10, 0.30)
+"""Push lengths (m) of a chained scene's later pushes, drawn uniformly."""
+
+
+def _chained_push(scene: scenes.Scene, world: World, rng: np.random.Generator) -> tuple:
+    """(bearing, path) of a chained scene's next push, aimed at the objects where they are.
+
+    Shapes: path (2, 2).
+    """
+    now = dataclasses.replace(scene, positions=world.object_states()[0][:, :2])
+    path = pushes.straight_push(now, rng, float(rng.uniform(*CHAIN_LENGTHS)))
+    d = path[0] - path[-1]
+    return float(np.arctan2(d[1], d[0])), path
+
+
 def generate_scene(
     cfg: GenConfig, scene_id: int, world: World
 ) -> tuple[dict[str, Any], dict[str, np.ndarray], list[dict[str, Any]]]:
     """Simulate one scene: shard attrs, scene arrays, trajectory dicts (see sim.dataset)."""
     rng = scene_rng(cfg.seed, scene_id)
     scene = make_scene(cfg, rng)
-    paths = make_paths(cfg, scene, rng)
+    paths = make_paths(dataclasses.replace(cfg, trajectories=1) if cfg.chain else cfg, scene, rng)
     noise_rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(scene_id, 1)))
     sigma = scene.physics.position_noise
     trajs = []
-    for approach, path in paths:
+    if cfg.chain:
         world.reset(scene)
+    for k in range(cfg.n_trajectories):
+        if not cfg.chain:
+            world.reset(scene)
+        elif k > 0:
+            world.settle()  # the last push may have been cut at n_frames with objects moving
+        approach, path = paths[k] if k < len(paths) else _chained_push(scene, world, rng)
         rec = world.execute_push(path, cfg.speed, frames=cfg.n_frames or None)
         pos_obs, hand_obs = rec.pos, rec.hand
         if sigma > 0:
@@ -191,7 +220,9 @@ def _check_manifest(out: Path, cfg: GenConfig) -> dict[str, Any] | None:
         return None
     m = ds.read_manifest(out)
     old = m.get("config", {})
-    diff = [k for k, v in cfg.to_json().items() if old.get(k) != v]
+    fields = {f.name: f.default for f in dataclasses.fields(GenConfig)}
+    # a key the set's manifest lacks was added later: the set was made with its default
+    diff = [k for k, v in cfg.to_json().items() if old.get(k, fields[k]) != v]
     if diff:
         k = diff[0]
         raise ds.DatasetError(

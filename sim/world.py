@@ -365,6 +365,28 @@ class World:
             self._run_joint_moves(timing.chain_segments(W, ur10.LIMITS, 1.0 / PHYSICS_HZ))
         return self._run_arm(tp, frames)
 
+    def settle(self, max_s: float = 2.0, speed_tol: float = 0.002) -> float:
+        """Step the world, the pusher held where it is, until every object is slower than
+        `speed_tol` m/s (checked once per frame) or `max_s` seconds pass; returns the
+        simulated time spent. Chained data-set pushes start from objects at rest with it.
+        """
+        if self.scene is None:
+            raise ValueError("scene: call reset(scene) first")
+        q = self.arm.joint_positions() if self.arm is not None else None
+        zero = np.zeros(ur10.NUM_JOINTS)
+        last = self.object_states()[0]
+        frames = max(1, round(max_s / FRAME_DT))
+        for f in range(1, frames + 1):
+            for _ in range(STEPS_PER_FRAME):
+                if q is not None:
+                    self.arm.command(q, zero)
+                p.stepSimulation(physicsClientId=self.client)
+            now = self.object_states()[0]
+            if np.max(np.linalg.norm(now - last, axis=1)) < speed_tol * FRAME_DT:
+                return f * FRAME_DT
+            last = now
+        return frames * FRAME_DT
+
     def _run_joint_moves(self, jt: timing.JointTrajectory) -> None:
         """Execute a joint trajectory without recording (approach moves)."""
         for k in range(len(jt.t)):

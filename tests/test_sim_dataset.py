@@ -3,6 +3,7 @@ determinism across worker counts."""
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -152,3 +153,36 @@ def test_output_does_not_depend_on_worker_count(tmp_path: Path, tiny_set: Path) 
         np.testing.assert_array_equal(ta.joint_type, tb.joint_type)
     man = json.loads((tmp_path / "w2" / ds.MANIFEST).read_text())
     assert man["config"] == TINY.to_json() and len(man["shards"]) == 2
+
+
+def test_chained_pushes_continue_from_the_last_layout(tmp_path: Path) -> None:
+    cfg = GenConfig(family="dense", grid="2x3", joints="mixed", scenes=1, seed=3,
+                    trajectories=3, frames=40, chain=True)  # fmt: skip
+    generate(cfg, tmp_path / "chain", workers=1)
+    trajs = sorted(ds.load(tmp_path / "chain"), key=lambda t: t.traj_index)
+    assert [t.traj_index for t in trajs] == [0, 1, 2]
+    moved = [float(np.abs(t.pos[-1] - t.pos[0]).max()) for t in trajs]
+    assert max(moved) > 0.02  # the pushes move objects
+    for prev, nxt in itertools.pairwise(trajs):
+        # no reset: a push starts where the objects came to rest after the last one
+        # (settling may move them a little beyond the last recorded frame)
+        assert np.abs(nxt.pos[0] - prev.pos[-1]).max() < 0.01
+        assert np.abs(nxt.pos[1] - nxt.pos[0]).max() < 1e-3  # at rest at the start
+    # without chain every trajectory starts from the generated layout
+    flat = GenConfig(**{**cfg.to_json(), "chain": False})
+    generate(flat, tmp_path / "flat", workers=1)
+    starts = [t.pos[0] for t in ds.load(tmp_path / "flat")]
+    assert all(np.allclose(s, starts[0], atol=1e-4) for s in starts)
+    assert not np.allclose(trajs[1].pos[0], trajs[0].pos[0], atol=1e-3)
+
+
+def test_sets_made_before_a_config_key_existed_still_resume(tmp_path: Path) -> None:
+    out = tmp_path / "old"
+    generate(TINY, out, workers=1, max_scenes=1)
+    m = json.loads((out / ds.MANIFEST).read_text())
+    m["config"].pop("chain")  # as written by a generator without the chain option
+    ds.write_json_atomic(out / ds.MANIFEST, m)
+    with pytest.raises(ds.DatasetError, match="chain"):
+        generate(GenConfig(**{**TINY.to_json(), "chain": True}), out, workers=1)
+    m = generate(TINY, out, workers=1)  # the missing key is read as its default
+    assert m["status"] == "complete" and m["last_run"]["new_scenes"] == 1
