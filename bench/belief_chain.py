@@ -9,9 +9,11 @@ it reports, over unordered object pairs (per-pair argmax against the true class)
 
 - *fused*: the belief the robot holds after pushes 0..k (all pairs, and the truly jointed
   pairs only);
-- *push alone*: a fresh belief that saw push k only, over the pairs with an object that
-  moved more than `brdpn.api.SEGMENT_MOVE_M` in it (the pairs that push could tell about;
-  the fused belief takes evidence from exactly these).
+- *push alone*: a fresh belief at rest that then saw push k only, as a new segment (so
+  for push 0 it is the fused belief), over the pairs with an object that moved more than
+  `brdpn.api.SEGMENT_MOVE_M` in it: the pairs that push could tell about. A closed
+  segment adds evidence to exactly these; the current segment's belief counts for every
+  pair.
 
     python bench/belief_chain.py --models default-mixed --data data/val/chain-mixed-2x3 \
         data/val/chain-mixed-2x4 data/val/chain-mixed-3x3
@@ -60,7 +62,7 @@ def chain_curve(model: BRDPN, paths: list[str]) -> list[dict[str, float | int]]:
             fused = fresh(trajs[0])
             for t in trajs:
                 fused = model.observe(fused, t.pos, t.hand, new_push=True)
-                alone = model.observe(fresh(t), t.pos, t.hand)
+                alone = model.observe(fresh(t), t.pos, t.hand, new_push=True)
                 moved = np.linalg.norm(t.pos - t.pos[:1], axis=-1).max(0) > SEGMENT_MOVE_M
                 touched = moved[iu[0]] | moved[iu[1]]
                 f = _acc(model.belief(fused)[iu].argmax(-1), truth[iu], everyone)

@@ -46,9 +46,11 @@ class GenConfig:
 
     `chain`: a scene's trajectories are one session of pushes without a reset. The first
     is the family's push from the generated layout; each later one is a straight
-    object-aimed push (`pushes.straight_push`, 10-30 cm, the planner's lengths) from where
-    the previous push left the objects, so later trajectories start from broken-up
-    layouts at rest, as a robot's second, third... pushes do."""
+    object-aimed push (`pushes.straight_push`, `CHAIN_LENGTHS`) from where the previous
+    push left the objects, after they came to rest (`World.settle`), so later trajectories
+    start from broken-up layouts at rest, as a robot's second, third... pushes do. Push 0
+    is drawn from a one-trajectory configuration, so it is not the unchained set's
+    push 0 for the same seed (dense: the same bearing, another lateral offset)."""
 
     family: str = "sparse"
     joints: str = "mixed"
@@ -128,16 +130,29 @@ def make_paths(cfg: GenConfig, scene: scenes.Scene, rng: np.random.Generator) ->
 
 
 CHAIN_LENGTHS: tuple[float, float] = (0.10, 0.30)
-"""Push lengths (m) of a chained scene's later pushes, drawn uniformly."""
+"""Push lengths (m) of a chained scene's later pushes, drawn uniformly (a part of the
+planner's 4-30 cm range; a push that would leave the workspace is shortened)."""
+SETTLE_MAX_S: float = 2.0
+"""At most this long (simulated s) to wait for objects to come to rest between pushes."""
 
 
-def _chained_push(scene: scenes.Scene, world: World, rng: np.random.Generator) -> tuple:
+def _chained_push(
+    cfg: GenConfig, scene: scenes.Scene, world: World, rng: np.random.Generator
+) -> tuple[float, np.ndarray]:
     """(bearing, path) of a chained scene's next push, aimed at the objects where they are.
+
+    If no object can be pushed from inside the workspace any more, the world is reset to
+    the generated layout and the family's push is drawn again (the chain starts over).
 
     Shapes: path (2, 2).
     """
     now = dataclasses.replace(scene, positions=world.object_states()[0][:, :2])
-    path = pushes.straight_push(now, rng, float(rng.uniform(*CHAIN_LENGTHS)))
+    try:
+        path = pushes.straight_push(now, rng, float(rng.uniform(*CHAIN_LENGTHS)))
+    except ValueError:
+        log.info("no pushable object left in the workspace: the chain starts over")
+        world.reset(scene)
+        return make_paths(dataclasses.replace(cfg, trajectories=1), scene, rng)[0]
     d = path[0] - path[-1]
     return float(np.arctan2(d[1], d[0])), path
 
@@ -157,9 +172,11 @@ def generate_scene(
     for k in range(cfg.n_trajectories):
         if not cfg.chain:
             world.reset(scene)
-        elif k > 0:
-            world.settle()  # the last push may have been cut at n_frames with objects moving
-        approach, path = paths[k] if k < len(paths) else _chained_push(scene, world, rng)
+        elif k > 0 and world.settle(SETTLE_MAX_S) >= SETTLE_MAX_S:
+            # the last push may have been cut at n_frames with objects moving
+            log.warning("scene %d push %d: objects still moving after %.1f s", scene_id, k,
+                        SETTLE_MAX_S)  # fmt: skip
+        approach, path = paths[k] if k < len(paths) else _chained_push(cfg, scene, world, rng)
         rec = world.execute_push(path, cfg.speed, frames=cfg.n_frames or None)
         pos_obs, hand_obs = rec.pos, rec.hand
         if sigma > 0:
@@ -225,8 +242,9 @@ def _check_manifest(out: Path, cfg: GenConfig) -> dict[str, Any] | None:
     diff = [k for k, v in cfg.to_json().items() if old.get(k, fields[k]) != v]
     if diff:
         k = diff[0]
+        was = old.get(k, fields[k])
         raise ds.DatasetError(
-            f"{out}: {k}: the existing set was made with {k}={old.get(k)!r}, this run asks for "
+            f"{out}: {k}: the existing set was made with {k}={was!r}, this run asks for "
             f"{getattr(cfg, k)!r}; use another --out (nothing was changed)"
         )
     return m

@@ -368,7 +368,9 @@ class World:
     def settle(self, max_s: float = 2.0, speed_tol: float = 0.002) -> float:
         """Step the world, the pusher held where it is, until every object is slower than
         `speed_tol` m/s (checked once per frame) or `max_s` seconds pass; returns the
-        simulated time spent. Chained data-set pushes start from objects at rest with it.
+        simulated time spent (``max_s`` or more: not at rest yet). The arm is commanded to
+        its measured joint positions at zero velocity, so an arm still moving stops within
+        a few steps. Chained data-set pushes start from objects at rest with it.
         """
         if self.scene is None:
             raise ValueError("scene: call reset(scene) first")

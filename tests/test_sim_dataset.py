@@ -176,13 +176,28 @@ def test_chained_pushes_continue_from_the_last_layout(tmp_path: Path) -> None:
     assert not np.allclose(trajs[1].pos[0], trajs[0].pos[0], atol=1e-3)
 
 
+def test_chained_sets_do_not_depend_on_worker_count(tmp_path: Path) -> None:
+    cfg = GenConfig(family="dense", grid="2x3", joints="fixed", scenes=2, seed=4,
+                    trajectories=2, frames=20, chain=True)  # fmt: skip
+    for w in (1, 2):
+        generate(cfg, tmp_path / f"w{w}", workers=w)
+    a, b = ds.load(tmp_path / "w1"), ds.load(tmp_path / "w2")
+    assert len(a) == len(b) == 4
+    for ta, tb in zip(sorted(a, key=_key), sorted(b, key=_key), strict=True):
+        np.testing.assert_array_equal(ta.pos, tb.pos)
+
+
+def _key(t: ds.Trajectory) -> tuple[int, int]:
+    return t.scene_id, t.traj_index
+
+
 def test_sets_made_before_a_config_key_existed_still_resume(tmp_path: Path) -> None:
     out = tmp_path / "old"
     generate(TINY, out, workers=1, max_scenes=1)
     m = json.loads((out / ds.MANIFEST).read_text())
     m["config"].pop("chain")  # as written by a generator without the chain option
     ds.write_json_atomic(out / ds.MANIFEST, m)
-    with pytest.raises(ds.DatasetError, match="chain"):
+    with pytest.raises(ds.DatasetError, match="made with chain=False"):
         generate(GenConfig(**{**TINY.to_json(), "chain": True}), out, workers=1)
     m = generate(TINY, out, workers=1)  # the missing key is read as its default
     assert m["status"] == "complete" and m["last_run"]["new_scenes"] == 1

@@ -162,3 +162,18 @@ def test_kinematic_pusher_pushes() -> None:
         rec = w.execute_push(np.array([[-0.2, 0.0], [0.0, 0.0]]))
     assert rec.arm_q.shape == (0, 6)
     assert rec.pos[-1, 0, 0] - rec.pos[0, 0, 0] > 0.05
+
+
+def test_settle_waits_until_the_objects_rest(world: World) -> None:
+    sc = scenes.sparse_scene(np.random.default_rng(5), 5, "mixed")
+    world.reset(sc)
+    assert world.settle(1.0) <= 2 * FRAME_DT  # a fresh layout is already at rest
+    path = pushes.straight_push(sc, np.random.default_rng(1), 0.25)
+    world.execute_push(path, frames=20)  # cut mid-push: pushed objects still move
+    moving = world.object_states()[0]
+    waited = world.settle(2.0)
+    assert FRAME_DT < waited < 2.0
+    rest = world.object_states()[0]
+    assert np.abs(rest - moving).max() > 1e-3  # they moved on while settling
+    world.settle(0.5)  # and are at rest now: nothing moves in another half second
+    assert np.abs(world.object_states()[0] - rest).max() < 2e-3
