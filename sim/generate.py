@@ -136,6 +136,12 @@ SETTLE_MAX_S: float = 2.0
 """At most this long (simulated s) to wait for objects to come to rest between pushes."""
 
 
+def _first_push(cfg: GenConfig, scene: scenes.Scene, rng: np.random.Generator) -> tuple:
+    """(bearing, path) of a chained scene's first push: the family's push, drawn as for a
+    one-trajectory configuration."""
+    return make_paths(dataclasses.replace(cfg, trajectories=1), scene, rng)[0]
+
+
 def _chained_push(
     cfg: GenConfig, scene: scenes.Scene, world: World, rng: np.random.Generator
 ) -> tuple[float, np.ndarray]:
@@ -152,7 +158,7 @@ def _chained_push(
     except ValueError:
         log.info("no pushable object left in the workspace: the chain starts over")
         world.reset(scene)
-        return make_paths(dataclasses.replace(cfg, trajectories=1), scene, rng)[0]
+        return _first_push(cfg, scene, rng)
     d = path[0] - path[-1]
     return float(np.arctan2(d[1], d[0])), path
 
@@ -163,7 +169,7 @@ def generate_scene(
     """Simulate one scene: shard attrs, scene arrays, trajectory dicts (see sim.dataset)."""
     rng = scene_rng(cfg.seed, scene_id)
     scene = make_scene(cfg, rng)
-    paths = make_paths(dataclasses.replace(cfg, trajectories=1) if cfg.chain else cfg, scene, rng)
+    paths = [_first_push(cfg, scene, rng)] if cfg.chain else make_paths(cfg, scene, rng)
     noise_rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(scene_id, 1)))
     sigma = scene.physics.position_noise
     trajs = []
