@@ -28,7 +28,7 @@ import torch
 from brdpn import checkpoint
 from brdpn.belief_net import BeliefConfig, BeliefNet
 from brdpn.configs import n_model_classes, session_belief_config, session_physics_config
-from brdpn.joints import JOINT_NAMES, NUM_JOINT_CLASSES
+from brdpn.joints import JOINT_NAMES, NUM_JOINT_CLASSES, JointType
 from brdpn.physics import PhysicsConfig, PhysicsNet
 from brdpn.rescore import MAX_WINDOW, RescoreConfig, hypothesis_weights, pair_posterior
 from brdpn.system import auto_workers, belief_logits, pair_matrix, rollout
@@ -60,6 +60,15 @@ EVIDENCE_WEIGHT: float = 1.0
 REST_FRAMES: int = 2
 """Frames at rest (objects still, pusher out of range) a new push segment starts with."""
 
+FIXED_VETO_M: float = 0.025
+"""Default `BRDPN.fixed_veto_m`: a pair whose smoothed centre distance has spanned more
+than this (m) over the observed frames cannot be fixed."""
+
+DISTANCE_SMOOTHING: float = 0.1
+"""Weight of each new frame in the exponential average of the pair distances that
+`FIXED_VETO_M` is checked on (time constant about 5 frames; it damps observation noise:
+4 mm of noise per coordinate gives a distance noise of 5.7 mm, averaged to about 2 mm)."""
+
 
 @dataclass(frozen=True, eq=False)
 class BeliefState:
@@ -90,6 +99,11 @@ class BeliefState:
         segment_moved: (N,) bool, objects that moved more than `SEGMENT_MOVE_M` from
             ``segment_start`` during the current segment.
         n_segments: push segments so far (1 from the first observed frame on).
+        distance: (N, N) exponential average (`DISTANCE_SMOOTHING`) of the observed
+            centre distances of every pair (None before any frame).
+        distance_span: (N, N) max minus min of ``distance`` over all observed frames
+            (push segments included): a fixed joint keeps it at 0 up to noise, see
+            `BRDPN.fixed_veto_m`.
     """
 
     diameters: np.ndarray
@@ -107,6 +121,16 @@ class BeliefState:
     segment_start: np.ndarray | None = field(default=None, repr=False)
     segment_moved: np.ndarray | None = field(default=None, repr=False)
     n_segments: int = 0
+    distance: np.ndarray | None = field(default=None, repr=False)
+    distance_lo: np.ndarray | None = field(default=None, repr=False)
+    distance_hi: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def distance_span(self) -> np.ndarray | None:
+        """(N, N) max minus min of the smoothed pair distances so far (None before any frame)."""
+        if self.distance_hi is None or self.distance_lo is None:
+            return None
+        return self.distance_hi - self.distance_lo
 
     @property
     def n_objects(self) -> int:
@@ -140,6 +164,25 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.array(a, copy=True)
     a.setflags(write=False)
     return a
+
+
+def _distance_track(
+    state: BeliefState, frames: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``state``'s smoothed pair distances and their running min / max after ``frames``.
+
+    Shapes: frames (T, N, 2), T >= 1 -> distance, lo, hi (N, N) each, read-only
+    """
+    dist = np.linalg.norm(frames[:, :, None] - frames[:, None], axis=-1)  # (T, N, N)
+    ema, lo, hi = state.distance, state.distance_lo, state.distance_hi
+    start = 0
+    if ema is None or lo is None or hi is None:
+        ema, lo, hi, start = dist[0], dist[0], dist[0], 1
+    a = DISTANCE_SMOOTHING
+    for d in dist[start:]:
+        ema = ema + a * (d - ema)
+        lo, hi = np.minimum(lo, ema), np.maximum(hi, ema)
+    return _readonly(ema), _readonly(lo), _readonly(hi)
 
 
 def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -189,6 +232,25 @@ class BRDPN:
         self.class_prior: np.ndarray = prior4 / prior4.sum()
         self.rollout_workers = rollout_workers
         self.evidence_weight = float(self.meta.get("evidence_weight", EVIDENCE_WEIGHT))
+        self.fixed_veto_m = float(self.meta.get("fixed_veto_m", FIXED_VETO_M))
+
+    @property
+    def fixed_veto_m(self) -> float:
+        """A pair whose smoothed centre distance has spanned more than this (m) over the
+        observed frames is not fixed: ``belief`` gives it p(fixed) = 0 and renormalises
+        (unless the prior allows it no other class). Rigid bodies joined by a fixed joint
+        keep their centres at one distance, so this is a law of the motion, not a learnt
+        rule; the belief net alone called some such pairs fixed (two clusters pushed
+        together, then apart). The default `FIXED_VETO_M` is 10 times the largest span of
+        a truly fixed pair in the simulated validation sets; ``inf`` turns it off; a
+        model's ``meta["fixed_veto_m"]`` overrides the default. Positive."""
+        return self._fixed_veto_m
+
+    @fixed_veto_m.setter
+    def fixed_veto_m(self, m: float) -> None:
+        if not (m > 0):  # inf allowed (off); nan refused
+            raise ValueError(f"fixed_veto_m must be > 0 (inf: off), got {m!r}")
+        self._fixed_veto_m = float(m)
 
     @property
     def evidence_weight(self) -> float:
@@ -283,6 +345,8 @@ class BRDPN:
         }
         if self.evidence_weight != EVIDENCE_WEIGHT:
             meta["evidence_weight"] = self.evidence_weight
+        if self.fixed_veto_m != FIXED_VETO_M:
+            meta["fixed_veto_m"] = self.fixed_veto_m
         return checkpoint.save(stem, tensors, meta)
 
     # ----------------------------------------------------------------- belief
@@ -383,6 +447,7 @@ class BRDPN:
             raw = _readonly(raw4)
         moved = moved | (np.linalg.norm(new_frames - seg_start, axis=-1) > SEGMENT_MOVE_M).any(0)
         disp = p[-1] - p[-2] if p.shape[0] >= 2 else state.last_disp  # 0 at a push's 1st frame
+        dist, lo, hi = _distance_track(state, new_frames)
         return BeliefState(
             diameters=state.diameters,
             hand_diameter=state.hand_diameter,
@@ -399,6 +464,9 @@ class BRDPN:
             segment_start=_readonly(seg_start),
             segment_moved=_readonly(moved),
             n_segments=n_seg,
+            distance=dist,
+            distance_lo=lo,
+            distance_hi=hi,
         )
 
     def _run_belief(
@@ -476,13 +544,24 @@ class BRDPN:
             fused = np.exp(lp - lp.max(-1, keepdims=True)) * (raw > 0)
             total = fused.sum(-1, keepdims=True)  # 0 on the diagonal (no belief there)
             raw = np.where(total > 0, fused / np.where(total > 0, total, 1.0), raw)
-        b = raw * state.allowed
+        allowed = self._allowed_now(state)
+        b = raw * allowed
         total = b.sum(-1, keepdims=True)
         # a pair whose net belief lies entirely on disallowed classes falls back to the prior
-        fallback = self.class_prior * state.allowed
+        fallback = self.class_prior * allowed
         b = np.where(total > _PROB_TOL, b, fallback)
         b = b / b.sum(-1, keepdims=True)
         return b
+
+    def _allowed_now(self, state: BeliefState) -> np.ndarray:
+        """``state.allowed`` without "fixed" for the pairs `fixed_veto_m` rules out (kept
+        where the prior allows a pair nothing else). Shapes: -> (N, N, C) bool"""
+        span = state.distance_span
+        if span is None or not np.isfinite(self.fixed_veto_m):
+            return state.allowed
+        a = np.array(state.allowed)
+        a[..., JointType.FIXED] &= ~(span > self.fixed_veto_m)
+        return np.where(a.any(-1, keepdims=True), a, state.allowed)
 
     def rescored_belief(
         self, state: BeliefState, config: RescoreConfig | None = None

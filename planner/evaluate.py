@@ -596,13 +596,15 @@ class EpisodeLog:
 
 
 def weights_hash(model: BRDPN) -> str:
-    """Short hash of a model's weights (a model re-shipped under the same version string
-    gets another hash)."""
+    """Short hash of a model's weights and of the belief rule beside them,
+    ``BRDPN.fixed_veto_m`` (a model re-shipped under the same version string, or with
+    another veto, gets another hash)."""
     h = hashlib.sha1()
     for net in (model.physics, model.belief_net):
         for name, t in sorted(net.state_dict().items()):
             h.update(name.encode())
             h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    h.update(f"fixed_veto_m={model.fixed_veto_m!r}".encode())
     return h.hexdigest()[:10]
 
 

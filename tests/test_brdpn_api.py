@@ -155,9 +155,13 @@ def test_new_push_on_the_first_frames_changes_nothing(model: BRDPN) -> None:
     assert flagged.n_segments == plain.n_segments == 1 and flagged.evidence is None
 
 
-def test_new_push_keeps_each_segments_evidence(model: BRDPN) -> None:
+def test_new_push_keeps_each_segments_evidence(
+    model: BRDPN, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """belief = current segment's net belief x (end of A / A's objects at rest), on the
-    pairs an object of which moved in A; each factor recomputed here from fresh states."""
+    pairs an object of which moved in A; each factor recomputed here from fresh states
+    (the fixed veto off: these pushes pull pairs apart)."""
+    monkeypatch.setattr(model, "fixed_veto_m", float("inf"))
     d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
     s0 = model.new_belief(d)
     a = model.observe(s0, pos_a, hand_a)
@@ -203,7 +207,10 @@ def test_new_push_segments_are_incremental_and_pure(model: BRDPN) -> None:
     np.testing.assert_allclose(b, b.transpose(1, 0, 2), atol=1e-9)
 
 
-def test_evidence_weight_tempers_the_kept_evidence(model: BRDPN) -> None:
+def test_evidence_weight_tempers_the_kept_evidence(
+    model: BRDPN, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(model, "fixed_veto_m", float("inf"))  # these pushes pull pairs apart
     d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
     ab = model.observe(model.observe(model.new_belief(d), pos_a, hand_a), pos_b, hand_b, True)
     C, off = model.model_classes, ~np.eye(N, dtype=bool)
@@ -236,3 +243,66 @@ def test_a_new_push_restarts_the_history_velocity_and_rescoring_window(model: BR
     with pytest.raises(ValueError, match="evidence_weight"):
         model.evidence_weight = -0.5
     assert model.evidence_weight == 1.0
+
+
+def _apart_and_together(T: int = 30) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Objects 0 and 1 slide together (their distance constant); object 2 slides away
+    from object 3 by 10 cm; the hand follows object 0."""
+    d = np.array([0.1, 0.1, 0.1, 0.1])
+    start = np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.4], [0.1, 0.4]])
+    step = np.zeros((T, N, 2))
+    step[:, :2, 0] = np.linspace(0.0, 0.1, T)[:, None]
+    step[:, 2, 0] = -np.linspace(0.0, 0.1, T)
+    pos = start[None] + step
+    hand = pos[:, 0] - [0.1, 0.0]
+    return d, pos, hand
+
+
+def test_fixed_veto_rules_out_fixed_for_pairs_pulled_apart(model: BRDPN) -> None:
+    d, pos, hand = _apart_and_together()
+    s = model.observe(model.new_belief(d), pos, hand)
+    span = s.distance_span
+    assert span is not None and span.shape == (N, N)
+    assert span[0, 1] < 1e-9 and span[2, 3] > 0.05  # smoothed: less than the 10 cm
+    b = model.belief(s)
+    assert b[2, 3, JointType.FIXED] == 0.0 and b[3, 2, JointType.FIXED] == 0.0
+    np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
+    try:
+        model.fixed_veto_m = float("inf")  # off: the net's belief, fixed allowed
+        off = model.belief(s)
+    finally:
+        model.fixed_veto_m = 0.025
+    assert off[2, 3, JointType.FIXED] > 0.0
+    apart = span > 0.025  # object 2 moved away from every other object
+    np.testing.assert_array_equal(apart[2], [True, True, False, True])
+    assert not apart[[0, 1, 3]][:, [0, 1, 3]].any()
+    assert np.all(b[apart][:, JointType.FIXED] == 0.0)
+    np.testing.assert_allclose(b[~apart], off[~apart], atol=1e-12)  # the others unchanged
+    # a caller who knows the pair is fixed (a prior allowing nothing else) is not overruled
+    allowed = np.ones((N, N, 4), dtype=bool)
+    allowed[2, 3] = allowed[3, 2] = [False, True, False, False]
+    known = model.observe(model.new_belief(d, allowed=allowed), pos, hand)
+    assert model.belief(known)[2, 3, JointType.FIXED] == pytest.approx(1.0)
+
+
+def test_distance_span_is_incremental_across_calls_and_pushes(model: BRDPN) -> None:
+    d, pos, hand = _apart_and_together()
+    batch = model.observe(model.new_belief(d), pos, hand)
+    inc = model.new_belief(d)
+    for t in range(0, len(pos), 7):
+        inc = model.observe(inc, pos[t : t + 7], hand[t : t + 7], new_push=t == 14)
+    np.testing.assert_allclose(inc.distance_span, batch.distance_span, atol=1e-12)
+    assert not inc.distance.flags.writeable and not inc.distance_hi.flags.writeable
+
+
+def test_fixed_veto_is_validated_and_saved(model: BRDPN, tmp_path) -> None:
+    for bad in (0.0, -0.01, float("nan")):
+        with pytest.raises(ValueError, match="fixed_veto_m"):
+            model.fixed_veto_m = bad
+    try:
+        model.fixed_veto_m = 0.05
+        back = BRDPN.load(model.save(tmp_path / "m").with_suffix(""))
+    finally:
+        model.fixed_veto_m = 0.025
+    assert back.fixed_veto_m == 0.05
+    assert BRDPN.load(model.save(tmp_path / "d").with_suffix("")).fixed_veto_m == 0.025

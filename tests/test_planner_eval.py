@@ -13,7 +13,7 @@ from brdpn.joints import JointType
 from planner import candidates as cand
 from planner.config import PushSpace
 from planner.eval_report import BEGIN, END, markdown, replace_block, summarise
-from planner.evaluate import EvalConfig, Task, main, make_task, run, task_episode
+from planner.evaluate import EvalConfig, Task, main, make_task, run, task_episode, weights_hash
 from planner.oracle import PyBulletDynamics
 from sim.scenes import Scene, make_joint
 from sim.world import World, WorldConfig
@@ -255,3 +255,12 @@ def test_parallel_workers_give_the_serial_records(tmp_path, monkeypatch) -> None
     again, meta = run(cfg, tmp_path / "parallel", workers=2)  # nothing left to run
     assert pools == [4, 2] and meta["workers"] == 1
     assert [outcome(r) for r in again] == [outcome(r) for r in parallel]
+
+
+def test_episode_model_hash_follows_weights_and_the_fixed_veto() -> None:
+    a, b = BRDPN.untrained("fixed", seed=0), BRDPN.untrained("fixed", seed=1)
+    assert weights_hash(a) == weights_hash(BRDPN.untrained("fixed", seed=0))
+    assert weights_hash(a) != weights_hash(b)
+    before = weights_hash(a)
+    a.fixed_veto_m = float("inf")  # the same weights, another belief: episodes must rerun
+    assert weights_hash(a) != before
