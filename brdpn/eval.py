@@ -32,7 +32,10 @@ themselves, ``brdpn_rs`` / ``brdpn_rs_ml`` the same as ``brdpn`` / ``brdpn_ml`` 
 belief rescored by reconstruction of the observed history (``brdpn.rescore``),
 ``brdpn_1step`` thresholded belief from the previous frame only (a fresh
 belief that observed frames t-1 and t), ``propnet_gt`` true joints, ``propnet_f`` every
-pair whose surfaces are closer than 2.5 cm at the query frame fixed, ``propnet_n`` none.
+pair whose surfaces are closer than 2.5 cm at the query frame fixed, ``propnet_n`` none,
+``propnet_obs`` a reference for what the observations up to t can reveal: true joints
+for every pair of which an object has moved (more than 1 cm from where it started), the
+belief's probabilities for the others.
 
 Shapes: M trajectories, T frames, N objects (padded), C joint classes (4), Q query
 frames, R rollout rows, V relation variants, B bins.
@@ -78,6 +81,7 @@ VARIANTS: tuple[str, ...] = (
     "propnet_gt",
     "propnet_f",
     "propnet_n",
+    "propnet_obs",
 )
 VARIANT_LABELS: dict[str, str] = {
     "brdpn": "BRDPN",
@@ -89,7 +93,11 @@ VARIANT_LABELS: dict[str, str] = {
     "propnet_gt": "PropNet_gt",
     "propnet_f": "PropNet_f",
     "propnet_n": "PropNet_n",
+    "propnet_obs": "PropNet_obs (true joints of moved pairs)",
 }
+
+OBSERVED_MOVE: float = 0.01
+"""PropNet_obs: an object has been seen moving once it is this far from its start [m]."""
 
 
 # --------------------------------------------------------------------------- metrics
@@ -288,6 +296,26 @@ def contact_fixed_relations(
     surface = d - 0.5 * (diameters[:, None] + diameters[None])
     touch = (surface < gap) & ~np.eye(n, dtype=bool)
     return true_relations(np.where(touch, int(JointType.FIXED), int(JointType.NONE)))
+
+
+def observed_relations(
+    belief: np.ndarray, pos: np.ndarray, joint_type: np.ndarray, move: float = OBSERVED_MOVE
+) -> np.ndarray:
+    """PropNet_obs: the true joints of every pair of which an object has moved, the belief
+    elsewhere.
+
+    An object has moved once it has been more than ``move`` from its first position. A
+    pair none of whose objects has moved shows nothing of its joint, so no belief can
+    know more there than its prior: this is what a perfect belief could do at the query
+    frame, a reference for the full system that PropNet_gt (which knows every joint from
+    frame 0) is not.
+
+    Shapes:
+        belief (N, N, C), pos (t + 1, N, 2) frames 0..t, joint_type (N, N) -> (N, N, C)
+    """
+    moved = (np.linalg.norm(pos - pos[:1], axis=-1) > move).any(0)  # (N,)
+    seen = moved[:, None] | moved[None, :]
+    return np.where(seen[..., None], true_relations(joint_type), np.asarray(belief, dtype=float))
 
 
 def most_likely_relations(belief: np.ndarray) -> np.ndarray:
@@ -831,6 +859,10 @@ def variant_relations(
             out[v] = contact_fixed_relations(data.pos[m, t, :n], data.diameters[m, :n])
         elif v == "propnet_n":
             out[v] = no_joint_relations(n)
+        elif v == "propnet_obs":
+            out[v] = observed_relations(
+                belief, data.pos[m, : t + 1, :n], data.joint_type[m, :n, :n]
+            )
         else:
             raise ValueError(f"variants: unknown variant {v!r}; expected one of {VARIANTS}")
     return out

@@ -92,6 +92,25 @@ def test_relation_choices() -> None:
     assert np.all(ev.no_joint_relations(3).argmax(-1) == 0)
 
 
+def test_observed_relations_use_the_truth_only_where_an_object_moved() -> None:
+    # object 0 slides 2 cm over three frames, object 1 creeps 5 mm, object 2 stays put
+    pos = np.zeros((3, 3, 2))
+    pos[:, 0, 0] = [0.0, 0.01, 0.02]
+    pos[:, 1, 1] = [0.0, 0.002, 0.005]
+    pos[:, 2] = [0.3, 0.0]
+    truth = np.array([[0, 1, 0], [1, 0, 3], [0, 3, 0]])  # 0-1 fixed, 1-2 revolute
+    belief = np.full((3, 3, 4), 0.25)
+    r = ev.observed_relations(belief, pos, truth)
+    assert r.shape == (3, 3, 4)
+    np.testing.assert_array_equal(r[0, 1], np.eye(4)[1])  # seen: object 0 moved
+    np.testing.assert_array_equal(r[2, 0], np.eye(4)[0])
+    np.testing.assert_array_equal(r[1, 2], belief[1, 2])  # neither moved 1 cm: the belief
+    np.testing.assert_array_equal(r[2, 1], belief[2, 1])
+    # a looser threshold counts the 5 mm creep, and the revolute joint shows
+    loose = ev.observed_relations(belief, pos, truth, 0.004)
+    np.testing.assert_array_equal(loose[1, 2], np.eye(4)[3])
+
+
 def test_first_contact_frame() -> None:
     hand = np.stack([np.linspace(-0.5, 0.0, 11), np.zeros(11)], 1)  # 5 cm per frame
     pos = np.zeros((11, 1, 2))
