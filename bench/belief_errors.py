@@ -9,10 +9,14 @@ and reads the belief at the last frame (per-pair argmax, unordered object pairs)
   cluster (linked by a chain of fixed joints, so their motion is exactly a fixed pair's);
 - missed joints (jointed pairs called "none") and confused joint types;
 - under the rigid closure: truly rigid pairs predicted apart (a missed link splits a
-  cluster) and pairs predicted rigid that are not (a false link merges two clusters).
+  cluster) and pairs predicted rigid that are not (a false link merges two clusters);
+- the largest smoothed centre-distance span of a truly fixed pair over its trajectory
+  (``brdpn.api.distance_span``), what ``BRDPN.fixed_veto_m`` must stay above.
 
     python bench/belief_errors.py --models default-fixed --data data/val/sparse-fixed-9
     python bench/belief_errors.py --models default-mixed --data data/val/dense-mixed-3x3
+    python bench/belief_errors.py --models default-fixed --fixed-veto inf,0.025 \
+        --data data/val/sparse-fixed-9     # the belief with the fixed veto off and on
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from brdpn.api import BRDPN
+from brdpn.api import BRDPN, distance_span
 from brdpn.data import load_dataset
 from brdpn.eval import belief_trace, rigid_closure
 from brdpn.joints import JointType
@@ -42,6 +46,7 @@ def last_frame_errors(model: BRDPN, path: str, max_traj: int) -> dict[str, float
         0,
     )  # fmt: skip
     F = int(JointType.FIXED)
+    span_max = 0.0
     for m in range(min(max_traj, len(data))):
         n, L = int(data.counts[m]), int(data.lengths[m])
         pred = belief_trace(model, data, m, stride=L)[-1].argmax(-1)  # (n, n)
@@ -60,10 +65,13 @@ def last_frame_errors(model: BRDPN, path: str, max_traj: int) -> dict[str, float
         c["confused_type"] += int(((t != 0) & (p != 0) & (t != p)).sum())
         c["rigid_split"] += int(((tc == F) & (pc != F)).sum())
         c["rigid_merged"] += int(((tc != F) & (pc == F)).sum())
+        spans = distance_span(data.pos[m, :L, :n])[iu, ju][t == F]
+        span_max = max(span_max, float(spans.max(initial=0.0)))
     out: dict[str, float | int | str] = {"data": path, "trajectories": min(max_traj, len(data))}
     out.update(c)
     out["accuracy"] = c["right"] / max(c["pairs"], 1)
     out["rigid_accuracy"] = c["rigid_right"] / max(c["pairs"], 1)
+    out["fixed_span_max_m"] = span_max
     return out
 
 
@@ -74,28 +82,39 @@ def main() -> None:
     ap.add_argument("--max-trajectories", type=int, default=10**9)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
+    ap.add_argument(
+        "--fixed-veto", default=None,
+        help="comma-separated BRDPN.fixed_veto_m values in metres to run each model with "
+        "('inf': off; default: the model's own)",
+    )  # fmt: skip
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(args.threads)
     rows = []
+    vetoes = [None] if args.fixed_veto is None else [float(v) for v in args.fixed_veto.split(",")]
     for name in args.models.split(","):
         model = BRDPN.load(name)
-        for path in args.data:
+        own = model.fixed_veto_m
+        for veto, path in [(v, p) for v in vetoes for p in args.data]:
+            model.fixed_veto_m = own if veto is None else veto
             r = {
                 "model": name,
                 "version": model.version,
+                "fixed_veto_m": model.fixed_veto_m,
                 **last_frame_errors(model, path, args.max_trajectories),
             }
             rows.append(r)
             print(
-                f"{name} ({r['version']}) on {path}, {r['trajectories']} trajectories, "
+                f"{name} ({r['version']}, fixed veto {model.fixed_veto_m:g} m) on {path}, "
+                f"{r['trajectories']} trajectories, "
                 f"{r['pairs']} pairs: "
                 f"accuracy {r['accuracy']:.4f}, rigid-equivalent {r['rigid_accuracy']:.4f} "
                 f"({r['ambiguous']} 'none' pairs inside true rigid clusters); "
                 f"false joints {r['false_joint']} ({r['false_joint_in_cluster']} inside a rigid "
                 "cluster), "
                 f"missed {r['missed_joint']}, wrong type {r['confused_type']}; "
-                f"rigid closure: {r['rigid_split']} rigid pairs split, {r['rigid_merged']} merged"
+                f"rigid closure: {r['rigid_split']} rigid pairs split, {r['rigid_merged']} merged; "
+                f"largest distance span of a fixed pair {100 * r['fixed_span_max_m']:.2f} cm"
             )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

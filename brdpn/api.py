@@ -66,8 +66,9 @@ than this (m) over the observed frames cannot be fixed."""
 
 DISTANCE_SMOOTHING: float = 0.1
 """Weight of each new frame in the exponential average of the pair distances that
-`FIXED_VETO_M` is checked on (time constant about 5 frames; it damps observation noise:
-4 mm of noise per coordinate gives a distance noise of 5.7 mm, averaged to about 2 mm)."""
+`FIXED_VETO_M` is checked on (time constant about 10 frames; it damps observation noise:
+4 mm of independent noise per coordinate gives a distance noise of 5.7 mm, averaged to
+about 1.3 mm)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,15 +167,28 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _distance_track(
-    state: BeliefState, frames: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``state``'s smoothed pair distances and their running min / max after ``frames``.
+def distance_span(frames: Any) -> np.ndarray:
+    """The span (max minus min) of the smoothed centre distance of every pair over
+    ``frames``: ``BeliefState.distance_span`` after observing them from a fresh state.
 
-    Shapes: frames (T, N, 2), T >= 1 -> distance, lo, hi (N, N) each, read-only
+    Shapes: frames (T, N, 2), T >= 1 -> (N, N)
+    """
+    f = _as_float_array("frames", frames, (None, None, 2))
+    if f.shape[0] == 0:
+        raise ValueError("frames: need at least one frame")
+    _, lo, hi = _distance_track(None, None, None, f)
+    return hi - lo
+
+
+def _distance_track(
+    ema: np.ndarray | None, lo: np.ndarray | None, hi: np.ndarray | None, frames: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Smoothed pair distances and their running min / max, from the previous values
+    (None: no frame yet) after ``frames``.
+
+    Shapes: ema, lo, hi (N, N) or None, frames (T, N, 2), T >= 1 -> (N, N) x 3, read-only
     """
     dist = np.linalg.norm(frames[:, :, None] - frames[:, None], axis=-1)  # (T, N, N)
-    ema, lo, hi = state.distance, state.distance_lo, state.distance_hi
     start = 0
     if ema is None or lo is None or hi is None:
         ema, lo, hi, start = dist[0], dist[0], dist[0], 1
@@ -241,9 +255,10 @@ class BRDPN:
         (unless the prior allows it no other class). Rigid bodies joined by a fixed joint
         keep their centres at one distance, so this is a law of the motion, not a learnt
         rule; the belief net alone called some such pairs fixed (two clusters pushed
-        together, then apart). The default `FIXED_VETO_M` is 10 times the largest span of
-        a truly fixed pair in the simulated validation sets; ``inf`` turns it off; a
-        model's ``meta["fixed_veto_m"]`` overrides the default. Positive."""
+        together, then apart). The default `FIXED_VETO_M` is twice the largest span of a
+        truly fixed pair in the validation sets (1.25 cm, in the shifted set's noisy
+        observations; docs/MODEL.md, "The fixed veto"); ``inf`` turns it off; a model's
+        ``meta["fixed_veto_m"]`` overrides the default. Positive."""
         return self._fixed_veto_m
 
     @fixed_veto_m.setter
@@ -447,7 +462,9 @@ class BRDPN:
             raw = _readonly(raw4)
         moved = moved | (np.linalg.norm(new_frames - seg_start, axis=-1) > SEGMENT_MOVE_M).any(0)
         disp = p[-1] - p[-2] if p.shape[0] >= 2 else state.last_disp  # 0 at a push's 1st frame
-        dist, lo, hi = _distance_track(state, new_frames)
+        dist, lo, hi = _distance_track(
+            state.distance, state.distance_lo, state.distance_hi, new_frames
+        )
         return BeliefState(
             diameters=state.diameters,
             hand_diameter=state.hand_diameter,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from brdpn.api import BRDPN, BeliefState
+from brdpn.api import BRDPN, BeliefState, distance_span
 from brdpn.joints import JointType
 
 N = 4
@@ -292,6 +292,7 @@ def test_distance_span_is_incremental_across_calls_and_pushes(model: BRDPN) -> N
     for t in range(0, len(pos), 7):
         inc = model.observe(inc, pos[t : t + 7], hand[t : t + 7], new_push=t == 14)
     np.testing.assert_allclose(inc.distance_span, batch.distance_span, atol=1e-12)
+    np.testing.assert_allclose(distance_span(pos), batch.distance_span, atol=1e-12)
     assert not inc.distance.flags.writeable and not inc.distance_hi.flags.writeable
 
 

@@ -72,6 +72,7 @@ def test_report_structure_and_finite_numbers(test_sets: Path, tmp_path: Path) ->
     for section in sections:
         assert section in md, section
     assert "No target could be checked" in md  # untrained models are not held to targets
+    assert "| PropNet_obs (true joints of moved pairs) |" in md  # the perfect-belief reference
     assert "brdpn-eval --models untrained-fixed,untrained-mixed" in md
     # physics table: one row per (matching model, set), finite errors, RMSE >= mean
     rows = _table_rows(md, "| set | model | mean [cm]")
