@@ -1,14 +1,15 @@
-"""How much of the full system's gap to PropNet_gt a perfect belief could close.
+"""How much of the full system's gap to PropNet_gt the observations up to t could close.
 
 PropNet_gt knows every joint from frame 0. At a query frame t, pairs none of whose objects
-has moved yet have shown nothing of their joint, so no belief can know them: the
-reference ``propnet_obs`` (``brdpn.eval.observed_relations``) takes the true joints of
-every pair of which an object has moved more than 1 cm by t and the model's own belief
-for the others. For each model and data set this runs the relation comparison of
-docs/RESULTS.md (Figs. 6-7: the true state at t, the true pusher path, the rest of the
-trajectory predicted) for BRDPN (thresholded, most-likely, probabilities), PropNet_gt and
-PropNet_obs, and prints the mean error and each one's ratio to PropNet_gt per query frame,
-with the share of pairs that were seen (an object moved) at t.
+has moved yet have shown nothing of their joint. The reference ``propnet_obs``
+(``brdpn.eval.observed_relations``) is BRDPN (the thresholded belief) with the true
+joints substituted for every pair of which an object has moved more than 1 cm by t. It is
+a reference, not a bound (it is optimistic about pairs that moved only a little). For
+each model and data set this runs the relation comparison of docs/RESULTS.md (Figs. 6-7:
+the true state at t, the true pusher path, the rest of the trajectory predicted) for BRDPN
+(thresholded, most-likely, probabilities), PropNet_gt and PropNet_obs, and prints the
+mean error and each one's ratio to PropNet_gt per query frame, with the share of pairs
+that were seen (an object moved) at t.
 
     python bench/observable_bound.py --models default-fixed --data data/test/sparse-fixed-{6,9,12}
     python bench/observable_bound.py --models default-mixed --data data/test/sparse-mixed-{6,9,12}

@@ -17,6 +17,7 @@ C joint classes (4).
 from __future__ import annotations
 
 import logging
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,7 +69,13 @@ DISTANCE_SMOOTHING: float = 0.1
 """Weight of each new frame in the exponential average of the pair distances that
 `FIXED_VETO_M` is checked on (time constant about 10 frames; it damps observation noise:
 4 mm of independent noise per coordinate gives a distance noise of 5.7 mm, averaged to
-about 1.3 mm)."""
+about 1.3 mm once the average has settled, see `DISTANCE_WARMUP`)."""
+
+DISTANCE_WARMUP: int = 10
+"""Frames the distance average runs before its min and max are tracked (and the veto can
+act): the average starts at the first frame's noisy distance and needs about
+1 / `DISTANCE_SMOOTHING` frames to settle, and a span that included that start would
+carry the first frame's noise whole."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,9 +109,10 @@ class BeliefState:
         n_segments: push segments so far (1 from the first observed frame on).
         distance: (N, N) exponential average (`DISTANCE_SMOOTHING`) of the observed
             centre distances of every pair (None before any frame).
-        distance_span: (N, N) max minus min of ``distance`` over all observed frames
-            (push segments included): a fixed joint keeps it at 0 up to noise, see
-            `BRDPN.fixed_veto_m`.
+        distance_lo, distance_hi: (N, N) min and max of ``distance`` over the observed
+            frames from frame `DISTANCE_WARMUP` - 1 on, push segments included (None
+            before). ``distance_span`` is their difference: a fixed joint keeps it at 0
+            up to noise, see `BRDPN.fixed_veto_m`.
     """
 
     diameters: np.ndarray
@@ -128,7 +136,8 @@ class BeliefState:
 
     @property
     def distance_span(self) -> np.ndarray | None:
-        """(N, N) max minus min of the smoothed pair distances so far (None before any frame)."""
+        """(N, N) max minus min of the smoothed pair distances so far, a new array (None
+        before `DISTANCE_WARMUP` frames)."""
         if self.distance_hi is None or self.distance_lo is None:
             return None
         return self.distance_hi - self.distance_lo
@@ -174,29 +183,37 @@ def distance_span(frames: Any) -> np.ndarray:
     Shapes: frames (T, N, 2), T >= 1 -> (N, N)
     """
     f = _as_float_array("frames", frames, (None, None, 2))
-    if f.shape[0] == 0:
-        raise ValueError("frames: need at least one frame")
-    _, lo, hi = _distance_track(None, None, None, f)
-    return hi - lo
+    N = f.shape[1]
+    _, lo, hi = _distance_track(None, None, None, 0, f)
+    return np.zeros((N, N)) if lo is None or hi is None else hi - lo
 
 
 def _distance_track(
-    ema: np.ndarray | None, lo: np.ndarray | None, hi: np.ndarray | None, frames: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Smoothed pair distances and their running min / max, from the previous values
-    (None: no frame yet) after ``frames``.
+    ema: np.ndarray | None,
+    lo: np.ndarray | None,
+    hi: np.ndarray | None,
+    seen: int,
+    frames: np.ndarray,
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """Smoothed pair distances and their running min / max (tracked from frame
+    `DISTANCE_WARMUP` - 1 on) after ``frames``, from the values after ``seen`` frames
+    (None: not yet).
 
-    Shapes: ema, lo, hi (N, N) or None, frames (T, N, 2), T >= 1 -> (N, N) x 3, read-only
+    Shapes: ema, lo, hi (N, N) or None, frames (T, N, 2) -> (N, N) or None each, read-only
     """
-    dist = np.linalg.norm(frames[:, :, None] - frames[:, None], axis=-1)  # (T, N, N)
-    start = 0
-    if ema is None or lo is None or hi is None:
-        ema, lo, hi, start = dist[0], dist[0], dist[0], 1
     a = DISTANCE_SMOOTHING
-    for d in dist[start:]:
-        ema = ema + a * (d - ema)
-        lo, hi = np.minimum(lo, ema), np.maximum(hi, ema)
-    return _readonly(ema), _readonly(lo), _readonly(hi)
+    for k, d in enumerate(np.linalg.norm(frames[:, :, None] - frames[:, None], axis=-1), seen):
+        ema = d if ema is None else ema + a * (d - ema)
+        if lo is None or hi is None:
+            if k >= DISTANCE_WARMUP - 1:
+                lo, hi = ema, ema
+        else:
+            lo, hi = np.minimum(lo, ema), np.maximum(hi, ema)
+    return (
+        None if ema is None else _readonly(ema),
+        None if lo is None else _readonly(lo),
+        None if hi is None else _readonly(hi),
+    )
 
 
 def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -246,7 +263,8 @@ class BRDPN:
         self.class_prior: np.ndarray = prior4 / prior4.sum()
         self.rollout_workers = rollout_workers
         self.evidence_weight = float(self.meta.get("evidence_weight", EVIDENCE_WEIGHT))
-        self.fixed_veto_m = float(self.meta.get("fixed_veto_m", FIXED_VETO_M))
+        veto = self.meta.get("fixed_veto_m", FIXED_VETO_M)
+        self.fixed_veto_m = math.inf if veto is None else float(veto)
 
     @property
     def fixed_veto_m(self) -> float:
@@ -258,7 +276,10 @@ class BRDPN:
         together, then apart). The default `FIXED_VETO_M` is twice the largest span of a
         truly fixed pair in the validation sets (1.25 cm, in the shifted set's noisy
         observations; docs/MODEL.md, "The fixed veto"); ``inf`` turns it off; a model's
-        ``meta["fixed_veto_m"]`` overrides the default. Positive."""
+        ``meta["fixed_veto_m"]`` overrides the default (null: off). Positive. A pair once
+        ruled out stays ruled out for the session, so a tracker glitch that moves an
+        object by more than this (or swaps two ids) rules out "fixed" for its pairs from
+        then on; so can noise, rarely, in very long sessions."""
         return self._fixed_veto_m
 
     @fixed_veto_m.setter
@@ -358,10 +379,12 @@ class BRDPN:
             "belief_config": self.belief_net.config.to_dict(),
             "class_prior": self.class_prior[: self.model_classes].tolist(),
         }
+        meta.pop("evidence_weight", None)  # written below only where not the default
+        meta.pop("fixed_veto_m", None)
         if self.evidence_weight != EVIDENCE_WEIGHT:
             meta["evidence_weight"] = self.evidence_weight
-        if self.fixed_veto_m != FIXED_VETO_M:
-            meta["fixed_veto_m"] = self.fixed_veto_m
+        if self.fixed_veto_m != FIXED_VETO_M:  # off (inf) is null: JSON has no infinity
+            meta["fixed_veto_m"] = None if math.isinf(self.fixed_veto_m) else self.fixed_veto_m
         return checkpoint.save(stem, tensors, meta)
 
     # ----------------------------------------------------------------- belief
@@ -463,7 +486,7 @@ class BRDPN:
         moved = moved | (np.linalg.norm(new_frames - seg_start, axis=-1) > SEGMENT_MOVE_M).any(0)
         disp = p[-1] - p[-2] if p.shape[0] >= 2 else state.last_disp  # 0 at a push's 1st frame
         dist, lo, hi = _distance_track(
-            state.distance, state.distance_lo, state.distance_hi, new_frames
+            state.distance, state.distance_lo, state.distance_hi, state.n_frames, new_frames
         )
         return BeliefState(
             diameters=state.diameters,

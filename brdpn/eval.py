@@ -33,9 +33,9 @@ belief rescored by reconstruction of the observed history (``brdpn.rescore``),
 ``brdpn_1step`` thresholded belief from the previous frame only (a fresh
 belief that observed frames t-1 and t), ``propnet_gt`` true joints, ``propnet_f`` every
 pair whose surfaces are closer than 2.5 cm at the query frame fixed, ``propnet_n`` none,
-``propnet_obs`` a reference for what the observations up to t can reveal: true joints
-for every pair of which an object has moved (more than 1 cm from where it started), the
-belief's probabilities for the others.
+``propnet_obs`` BRDPN with the true joints substituted for every pair of which an object
+has moved (more than 1 cm from where it started) by t: a reference for what the
+observations up to t could reveal.
 
 Shapes: M trajectories, T frames, N objects (padded), C joint classes (4), Q query
 frames, R rollout rows, V relation variants, B bins.
@@ -299,23 +299,24 @@ def contact_fixed_relations(
 
 
 def observed_relations(
-    belief: np.ndarray, pos: np.ndarray, joint_type: np.ndarray, move: float = OBSERVED_MOVE
+    relations: np.ndarray, pos: np.ndarray, joint_type: np.ndarray, move: float = OBSERVED_MOVE
 ) -> np.ndarray:
-    """PropNet_obs: the true joints of every pair of which an object has moved, the belief
-    elsewhere.
+    """PropNet_obs: the true joints of every pair of which an object has moved, the given
+    relations (the evaluation passes BRDPN's thresholded belief) elsewhere.
 
     An object has moved once it has been more than ``move`` from its first position. A
-    pair none of whose objects has moved shows nothing of its joint, so no belief can
-    know more there than its prior: this is what a perfect belief could do at the query
-    frame, a reference for the full system that PropNet_gt (which knows every joint from
-    frame 0) is not.
+    pair none of whose objects has moved has shown nothing of its joint. So this is the
+    full system with its belief made right on every pair seen moving: a reference for
+    how much of the gap to PropNet_gt (which knows every joint from frame 0) the
+    observations up to t could close. It is not a bound: it is optimistic about pairs
+    that moved only a little, and the true joints need not give the better rollout.
 
     Shapes:
-        belief (N, N, C), pos (t + 1, N, 2) frames 0..t, joint_type (N, N) -> (N, N, C)
+        relations (N, N, C), pos (t + 1, N, 2) frames 0..t, joint_type (N, N) -> (N, N, C)
     """
     moved = (np.linalg.norm(pos - pos[:1], axis=-1) > move).any(0)  # (N,)
     seen = moved[:, None] | moved[None, :]
-    return np.where(seen[..., None], true_relations(joint_type), np.asarray(belief, dtype=float))
+    return np.where(seen[..., None], true_relations(joint_type), np.asarray(relations, float))
 
 
 def most_likely_relations(belief: np.ndarray) -> np.ndarray:
@@ -861,8 +862,9 @@ def variant_relations(
             out[v] = no_joint_relations(n)
         elif v == "propnet_obs":
             out[v] = observed_relations(
-                belief, data.pos[m, : t + 1, :n], data.joint_type[m, :n, :n]
-            )
+                thresholded_relations(belief, Cm), data.pos[m, : t + 1, :n],
+                data.joint_type[m, :n, :n],
+            )  # fmt: skip
         else:
             raise ValueError(f"variants: unknown variant {v!r}; expected one of {VARIANTS}")
     return out

@@ -370,12 +370,12 @@ def _targets(run: Run) -> list[tuple[str, str, str, str, str]]:
                              "(worst)", model, f"x{ratio:.2f} ({where})", f"<= x{lim:.2f}",
                              _met(ratio <= lim)))  # fmt: skip
         worst = _worst_ratio(mine, j, "propnet_obs")
-        if worst is not None:  # what a perfect belief could reach: is the target reachable?
+        if worst is not None:  # the full system made right on every pair seen moving by t
             ratio, where = worst
-            rows.append(("reference, not a target: a perfect belief (PropNet_obs, true joints "
-                         "of the pairs seen moving by t) within 10% of PropNet_gt, sparse, "
+            rows.append(("reference, not a target: BRDPN with the true joints of the pairs "
+                         "seen moving by t (PropNet_obs), ratio to PropNet_gt, sparse, "
                          "t >= 50 (worst)", model, f"x{ratio:.2f} ({where})",
-                         f"<= x{TARGET_GT_RATIO:.2f}", _met(ratio <= TARGET_GT_RATIO)))  # fmt: skip
+                         f"(x{TARGET_GT_RATIO:.2f})", "reference"))  # fmt: skip
     return rows
 
 

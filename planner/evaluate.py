@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from brdpn.api import BRDPN
+from brdpn.api import BRDPN, DISTANCE_SMOOTHING, DISTANCE_WARMUP, EVIDENCE_WEIGHT
 from brdpn.eval import contact_fixed_relations, no_joint_relations, pair_accuracy, true_relations
 from planner import candidates as cand
 from planner.api import Goal, ObjectTarget, PlanMode, PlanRequest, explore
@@ -596,15 +596,18 @@ class EpisodeLog:
 
 
 def weights_hash(model: BRDPN) -> str:
-    """Short hash of a model's weights and of the belief rule beside them,
-    ``BRDPN.fixed_veto_m`` (a model re-shipped under the same version string, or with
-    another veto, gets another hash)."""
+    """Short hash of a model's weights and of the belief rules beside them (the fixed
+    veto and its distance average; a non-default ``evidence_weight``): a model re-shipped
+    under the same version string, or with another rule, gets another hash."""
     h = hashlib.sha1()
     for net in (model.physics, model.belief_net):
         for name, t in sorted(net.state_dict().items()):
             h.update(name.encode())
             h.update(t.detach().cpu().contiguous().numpy().tobytes())
-    h.update(f"fixed_veto_m={model.fixed_veto_m!r}".encode())
+    rule = f"fixed_veto_m={model.fixed_veto_m!r},{DISTANCE_SMOOTHING!r},{DISTANCE_WARMUP}"
+    if model.evidence_weight != EVIDENCE_WEIGHT:
+        rule += f",evidence_weight={model.evidence_weight!r}"
+    h.update(rule.encode())
     return h.hexdigest()[:10]
 
 

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
-from brdpn.api import BRDPN, BeliefState, distance_span
+from brdpn.api import BRDPN, DISTANCE_WARMUP, BeliefState, distance_span
 from brdpn.joints import JointType
 
 N = 4
@@ -258,7 +262,9 @@ def _apart_and_together(T: int = 30) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return d, pos, hand
 
 
-def test_fixed_veto_rules_out_fixed_for_pairs_pulled_apart(model: BRDPN) -> None:
+def test_fixed_veto_rules_out_fixed_for_pairs_pulled_apart(
+    model: BRDPN, monkeypatch: pytest.MonkeyPatch
+) -> None:
     d, pos, hand = _apart_and_together()
     s = model.observe(model.new_belief(d), pos, hand)
     span = s.distance_span
@@ -267,11 +273,9 @@ def test_fixed_veto_rules_out_fixed_for_pairs_pulled_apart(model: BRDPN) -> None
     b = model.belief(s)
     assert b[2, 3, JointType.FIXED] == 0.0 and b[3, 2, JointType.FIXED] == 0.0
     np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
-    try:
-        model.fixed_veto_m = float("inf")  # off: the net's belief, fixed allowed
+    with monkeypatch.context() as mp:
+        mp.setattr(model, "fixed_veto_m", float("inf"))  # off: the net's belief, fixed allowed
         off = model.belief(s)
-    finally:
-        model.fixed_veto_m = 0.025
     assert off[2, 3, JointType.FIXED] > 0.0
     apart = span > 0.025  # object 2 moved away from every other object
     np.testing.assert_array_equal(apart[2], [True, True, False, True])
@@ -283,6 +287,30 @@ def test_fixed_veto_rules_out_fixed_for_pairs_pulled_apart(model: BRDPN) -> None
     allowed[2, 3] = allowed[3, 2] = [False, True, False, False]
     known = model.observe(model.new_belief(d, allowed=allowed), pos, hand)
     assert model.belief(known)[2, 3, JointType.FIXED] == pytest.approx(1.0)
+    # a vetoed pair whose net belief was all "fixed" falls back to the prior without it
+    raw = np.array(s.raw)
+    raw[2, 3] = raw[3, 2] = np.eye(4)[JointType.FIXED]
+    sure = model.belief(dataclasses.replace(s, raw=raw))
+    want = model.class_prior * (np.arange(4) != JointType.FIXED)
+    np.testing.assert_allclose(sure[2, 3], want / want.sum(), atol=1e-12)
+
+
+def test_fixed_veto_waits_for_the_distance_average_to_settle(model: BRDPN) -> None:
+    d, pos, hand = _apart_and_together()
+    w = DISTANCE_WARMUP
+    early = model.observe(model.new_belief(d), pos[: w - 1], hand[: w - 1])
+    assert early.distance is not None and early.distance_span is None  # no veto yet
+    np.testing.assert_array_equal(distance_span(pos[: w - 1]), np.zeros((N, N)))
+    settled = model.observe(early, pos[w - 1 :], hand[w - 1 :])
+    assert settled.distance_span[2, 3] > 0.025
+    # one bad first frame (object 1, which moves rigidly with 0, seen 5 cm off) is averaged
+    # away before the span is tracked, so it does not rule out a fixed 0-1
+    jolt = np.array(pos)
+    jolt[0, 1] += [0.05, 0.0]
+    st = model.observe(model.new_belief(d), jolt, hand)
+    assert 0.0 < st.distance_span[0, 1] < 0.025
+    assert model.belief(st)[0, 1, JointType.FIXED] > 0.0
+    assert distance_span(jolt)[0, 1] == pytest.approx(st.distance_span[0, 1])
 
 
 def test_distance_span_is_incremental_across_calls_and_pushes(model: BRDPN) -> None:
@@ -296,14 +324,22 @@ def test_distance_span_is_incremental_across_calls_and_pushes(model: BRDPN) -> N
     assert not inc.distance.flags.writeable and not inc.distance_hi.flags.writeable
 
 
-def test_fixed_veto_is_validated_and_saved(model: BRDPN, tmp_path) -> None:
+def test_fixed_veto_is_validated_and_saved(
+    model: BRDPN, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     for bad in (0.0, -0.01, float("nan")):
         with pytest.raises(ValueError, match="fixed_veto_m"):
             model.fixed_veto_m = bad
-    try:
-        model.fixed_veto_m = 0.05
-        back = BRDPN.load(model.save(tmp_path / "m").with_suffix(""))
-    finally:
-        model.fixed_veto_m = 0.025
+    monkeypatch.setattr(model, "fixed_veto_m", 0.05)
+    back = BRDPN.load(model.save(tmp_path / "m").with_suffix(""))
     assert back.fixed_veto_m == 0.05
-    assert BRDPN.load(model.save(tmp_path / "d").with_suffix("")).fixed_veto_m == 0.025
+    back.fixed_veto_m = float("inf")  # off is written as null (JSON has no infinity)
+    stem = back.save(tmp_path / "off").with_suffix("")
+    assert json.loads(stem.with_suffix(".json").read_text())["fixed_veto_m"] is None
+    off = BRDPN.load(stem)
+    assert off.fixed_veto_m == float("inf")
+    off.fixed_veto_m = 0.025  # back to the default: the key goes, not a stale copy of it
+    off.evidence_weight = 1.0
+    meta = json.loads(off.save(tmp_path / "d").with_suffix(".json").read_text())
+    assert "fixed_veto_m" not in meta and "evidence_weight" not in meta
+    assert BRDPN.load(tmp_path / "d").fixed_veto_m == 0.025

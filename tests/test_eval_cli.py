@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from brdpn import eval as ev
 from brdpn import eval_cli
 from sim.generate import GenConfig, generate
 
@@ -102,6 +103,22 @@ def test_report_structure_and_finite_numbers(test_sets: Path, tmp_path: Path) ->
     for v in summary.values():
         assert all(np.isfinite(x) for x in v["queries"].values()) and v["queries"]
         assert np.isfinite(v["physics_gt_mean_cm"]) and 0 <= v["belief_final"] <= 1
+
+
+def test_worst_ratio_takes_sparse_cells_from_t_50_only() -> None:
+    from types import SimpleNamespace as Ns
+
+    def cell(mean: float) -> ev.ErrorStats:
+        return ev.ErrorStats(mean, mean, 1.0, 1)
+
+    r = Ns(queries={(0, "propnet_gt"): cell(1.0), (0, "propnet_obs"): cell(9.0),
+                    (50, "propnet_gt"): cell(2.0), (50, "propnet_obs"): cell(2.4),
+                    (100, "propnet_gt"): cell(1.0), (100, "propnet_obs"): cell(1.1)})  # fmt: skip
+    dense = Ns(queries={(50, "propnet_gt"): cell(1.0), (50, "propnet_obs"): cell(5.0)})
+    mine = {"sparse-mixed-6": r, "dense-mixed-2x3": dense}
+    ratio, where = eval_cli._worst_ratio(mine, "mixed", "propnet_obs")  # type: ignore[arg-type]
+    assert ratio == pytest.approx(1.2) and where == "sparse-mixed-6, t=50"
+    assert eval_cli._worst_ratio(mine, "fixed", "propnet_obs") is None
 
 
 def test_seeded_runs_agree_and_parallel_equals_serial(test_sets: Path, tmp_path: Path) -> None:

@@ -264,3 +264,6 @@ def test_episode_model_hash_follows_weights_and_the_fixed_veto() -> None:
     before = weights_hash(a)
     a.fixed_veto_m = float("inf")  # the same weights, another belief: episodes must rerun
     assert weights_hash(a) != before
+    off = weights_hash(a)
+    a.evidence_weight = 0.5
+    assert weights_hash(a) != off
