@@ -273,8 +273,8 @@ class BRDPN:
         (unless the prior allows it no other class). Rigid bodies joined by a fixed joint
         keep their centres at one distance, so this is a law of the motion, not a learnt
         rule; the belief net alone called some such pairs fixed (two clusters pushed
-        together, then apart). The default `FIXED_VETO_M` is twice the largest span of a
-        truly fixed pair in the validation sets (1.25 cm, in the shifted set's noisy
+        together, then apart). The default `FIXED_VETO_M` is four times the largest span of
+        a truly fixed pair in the validation sets (0.62 cm, in the shifted set's noisy
         observations; docs/MODEL.md, "The fixed veto"); ``inf`` turns it off; a model's
         ``meta["fixed_veto_m"]`` overrides the default (null: off). Positive. A pair once
         ruled out stays ruled out for the session, so a tracker glitch that moves an

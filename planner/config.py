@@ -122,16 +122,22 @@ class ScoreConfig:
     auto_task_share: float = 0.6  # share of a time budget auto gives the task search when
     # it may explore; a sample budget goes whole to the task search, the exploring search
     # gets (1 - share) of it on top
+    coverage_weight: float = 0.3  # explore mode: weight of the uncertainty a push puts in
+    # motion (`scoring.coverage_gain`, nats) beside the information gain
+    coverage_move: float = 0.01  # metres an object must move for its pairs to count as seen
+    coverage_relative: bool = False  # count a pair only when its objects move relative to
+    # each other (their centre offset changes by coverage_move), not when either moves
 
     def __post_init__(self) -> None:
         for name in (
             "keep_out_weight", "still_weight", "effort_weight", "centre_weight",
             "explore_task_weight", "explore_constraint_weight", "min_info_gain",
             "explore_spread", "explore_regret", "explore_info_margin", "explore_resolve",
+            "coverage_weight",
         ):  # fmt: skip
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
-        for name in ("info_sigma", "cost_scale"):
+        for name in ("info_sigma", "cost_scale", "coverage_move"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         for name in ("info_frames", "explore_min_pushes_left"):

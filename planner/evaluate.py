@@ -174,7 +174,10 @@ class EvalConfig:
             own.pop("evidence_weight")  # so configurations of that behaviour keep their hash
         if not own["push_segments"]:
             own.pop("push_segments")
-        both = {"eval": own, "planner": asdict(DEFAULT_CONFIG)}
+        planner = asdict(DEFAULT_CONFIG)
+        for name in EXPLORE_RULE_FIELDS:  # explore mode alone reads them: see explore_rule
+            planner["score"].pop(name)
+        both = {"eval": own, "planner": planner}
         return hashlib.sha1(json.dumps(both, sort_keys=True).encode()).hexdigest()[:10]
 
     def selects(self, rec: dict) -> bool:
@@ -186,6 +189,21 @@ class EvalConfig:
 
 
 _SELECTORS = ("scenes", "families", "variants", "planners", "explore_scenes", "explore_families")
+
+EXPLORE_RULE_FIELDS: tuple[str, ...] = ("coverage_weight", "coverage_move", "coverage_relative")
+"""`ScoreConfig` fields only explore mode reads (added in session 9). They are left out of
+the fingerprint, so that task episodes stay reusable, and stamped on every episode of the
+information-driven explorer instead (`explore_rule`); one of another rule runs again."""
+
+_RULE_BEFORE_COVERAGE: dict[str, float | bool] = {
+    "coverage_weight": 0.0, "coverage_move": 0.01, "coverage_relative": False,
+}  # fmt: skip
+"""The rule of exploration episodes recorded before the stamp existed (no coverage term)."""
+
+
+def explore_rule() -> dict[str, float | bool]:
+    """The planner's `EXPLORE_RULE_FIELDS` as they are now."""
+    return {name: getattr(DEFAULT_CONFIG.score, name) for name in EXPLORE_RULE_FIELDS}
 
 
 # --------------------------------------------------------------------------- tasks
@@ -738,9 +756,13 @@ def run(
     versions = {v: m.version for v, m in models.items()}
     hashes = {v: weights_hash(m) for v, m in models.items()}
 
+    rule = explore_rule()
+
     def current(rec: dict) -> bool:
         if rec["suite"] == "task" and rec["planner"] in MODEL_FREE_PLANNERS:
             return True  # never read the weights: kept when a model is replaced
+        if rec["planner"] == "explore" and rec.get("explore_rule", _RULE_BEFORE_COVERAGE) != rule:
+            return False  # the information-driven explorer under another rule
         variant = rec["variant"]  # "mixed" for exploration episodes (`_jobs`)
         return rec["model"] == versions.get(variant) and rec.get("model_hash") == hashes[variant]
 
@@ -754,7 +776,8 @@ def run(
 
     def finished(job: tuple, rec: dict) -> None:
         variant = job[2]
-        elog.add({**rec, "commit": commit, "model_hash": hashes[variant]})
+        stamp = {"explore_rule": rule} if job[0] == "explore" and job[4] == "explore" else {}
+        elog.add({**rec, "commit": commit, "model_hash": hashes[variant], **stamp})
         if job[0] == "task":
             log.info("task %s-%s #%d %-10s success %s in %d pushes, %.3f m (%.1f s)",
                      job[1], job[2], job[3], job[4], rec["success"], rec["pushes"],

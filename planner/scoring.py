@@ -18,6 +18,7 @@ from planner.config import ScoreConfig
 
 __all__ = [
     "GoalArrays",
+    "coverage_gain",
     "goal_arrays",
     "goal_met_now",
     "info_gain",
@@ -189,6 +190,47 @@ def info_gain(
     w = np.asarray(weights, dtype=float)
     kernel = (w[None, None, :] * np.exp(-d2 / (8.0 * sigma**2))).sum(-1)  # (K, H)
     return np.maximum(-(w[None] * np.log(kernel)).sum(-1), 0.0)
+
+
+def coverage_gain(
+    traj: np.ndarray,
+    weights: np.ndarray,
+    entropy: np.ndarray,
+    move: float,
+    lengths: np.ndarray | None = None,
+    relative: bool = False,
+) -> np.ndarray:
+    """The belief's uncertainty a push puts in motion (nats): the entropy of every pair,
+    times the probability that one of its objects moves (``relative``: that the two move
+    relative to each other, the offset between their centres changing by more than
+    ``move``).
+
+    A pair's joint shows only in how its objects move, so a pair neither of whose
+    objects moves keeps its entropy whatever the belief net makes of the push. Per
+    candidate k: ``C_k = sum_{i<j} H_ij sum_h w_h [object i or j is more than move from
+    its start at some frame of the push, under hypothesis h]``. An upper bound on what the
+    push can tell about the pairs one by one; `info_gain` estimates what it tells about
+    the sampled joint hypotheses, and misses the pairs that those few samples happen to
+    agree on.
+
+    Shapes: traj (H, K, T+1, N, 2), weights (H,), entropy (N, N) nats (symmetric, zero
+    diagonal), lengths (K,) int (frames of each push's own horizon; default all) -> (K,).
+    """
+    traj = np.asarray(traj, dtype=float)
+    K, T1 = traj.shape[1:3]
+    L = np.full(K, T1) if lengths is None else np.asarray(lengths, dtype=int)
+    inside = np.arange(T1)[None, :] < L[:, None]  # (K, T+1): frames of the push's horizon
+    if relative:
+        off = traj[:, :, :, None, :] - traj[:, :, :, :, None]  # (H, K, T+1, N, N, 2)
+        d = np.linalg.norm(off - off[:, :, :1], axis=-1)  # change of each pair's offset
+        seen = (np.where(inside[None, :, :, None, None], d, 0.0) > move).any(2)  # (H, K, N, N)
+    else:
+        dist = np.linalg.norm(traj - traj[:, :, :1], axis=-1)  # (H, K, T+1, N)
+        moved = (np.where(inside[None, :, :, None], dist, 0.0) > move).any(2)  # (H, K, N)
+        seen = moved[..., :, None] | moved[..., None, :]  # (H, K, N, N)
+    ent = np.triu(np.asarray(entropy, dtype=float), 1)
+    w = np.asarray(weights, dtype=float)
+    return np.einsum("h,hkij,ij->k", w, seen.astype(float), ent)
 
 
 def relevant_info_gain(

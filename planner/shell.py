@@ -42,10 +42,17 @@ from planner.api import (
     validate_request,
 )
 from planner.config import PlannerConfig
-from planner.hypotheses import one_hot, relevant_classes, relevant_entropy, sample_hypotheses
+from planner.hypotheses import (
+    one_hot,
+    pair_entropy,
+    relevant_classes,
+    relevant_entropy,
+    sample_hypotheses,
+)
 from planner.optimizer import Search, minimise
 from planner.scoring import (
     GoalArrays,
+    coverage_gain,
     goal_arrays,
     goal_met_now,
     info_gain,
@@ -191,7 +198,7 @@ class _Choice:
     alternatives: tuple[Alternative, ...]
 
 
-_VALUE_KEYS = ("score", "cost", "cost_std", "info", "info_rel", "goal_p", "broken")
+_VALUE_KEYS = ("score", "cost", "cost_std", "info", "info_rel", "coverage", "goal_p", "broken")
 
 
 class _Objective:
@@ -210,8 +217,10 @@ class _Objective:
         cfg: PlannerConfig,
         aversion: float,
         classes: np.ndarray | None = None,
+        entropy: np.ndarray | None = None,
     ):
         self.mode, self.cfg, self.aversion, self.classes = mode, cfg, aversion, classes
+        self.entropy = entropy  # (N, N) pair entropies, nats: explore mode's coverage term
         self.goal: GoalArrays = goal_arrays(goal)
         g = goal or Goal()
         self.constraints = goal_arrays(Goal(keep_out=g.keep_out, still=g.still))
@@ -234,6 +243,11 @@ class _Objective:
         cost, met = task_cost(traj, hand, length, self.goal, sc)
         mean, std, risky = risk(cost, w, self.aversion)
         info = info_gain(traj, w, sc.info_sigma, sc.info_frames, frames)
+        cover = np.zeros_like(info)
+        if self.mode is PlanMode.EXPLORE and self.entropy is not None and sc.coverage_weight > 0:
+            cover = coverage_gain(
+                traj, w, self.entropy, sc.coverage_move, frames, sc.coverage_relative
+            )
         info_rel = info
         if self.classes is not None:
             cls = self.classes[: traj.shape[0]]
@@ -244,7 +258,7 @@ class _Objective:
         if self.mode is PlanMode.TASK:
             score = risky
         elif self.mode is PlanMode.EXPLORE:
-            score = -info + c_risky
+            score = -(info + sc.coverage_weight * cover) + c_risky
         else:  # auto's exploring search: relevant information first, within the goal's
             # constraints (an exploring push must not break what the task needs kept)
             score = -info_rel + self.task_weight * risky + sc.explore_constraint_weight * broken
@@ -254,6 +268,7 @@ class _Objective:
             "cost_std": std,
             "info": info,
             "info_rel": info_rel,
+            "coverage": cover,
             "goal_p": (w[:, None] * met).sum(0),
             "broken": np.maximum(broken, 0.0),
         }
@@ -882,7 +897,7 @@ def plan_scene(
         raise PlanRequestError("warm_start", f"rows must have {n_p} values, got {warm.shape}")
     if mode is PlanMode.AUTO:
         return _plan_auto(dynamics, scene, req, cfg, clock, rng, stage, warm, model_version)
-    objective = _Objective(mode, req.goal, cfg, req.risk_aversion)
+    objective = _Objective(mode, req.goal, cfg, req.risk_aversion, None, pair_entropy(scene.belief))
     choices, status, message = _plan_sequence(
         dynamics, scene, req, mode, objective, cfg, clock, rng, stage, clock.deadline, budget,
         req.sample_budget, req.n_pushes, warm,

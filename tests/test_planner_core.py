@@ -12,11 +12,18 @@ import numpy as np
 import pytest
 
 from planner import candidates as cand
-from planner.api import Goal, GroupTarget, ObjectTarget, Region
+from planner.api import Goal, GroupTarget, ObjectTarget, PlanMode, Region
 from planner.config import OptimiserConfig, PushSpace, ScoreConfig
 from planner.hypotheses import pair_entropy, relevant_classes, relevant_entropy, sample_hypotheses
 from planner.optimizer import minimise
-from planner.scoring import goal_arrays, info_gain, relevant_info_gain, risk, task_cost
+from planner.scoring import (
+    coverage_gain,
+    goal_arrays,
+    info_gain,
+    relevant_info_gain,
+    risk,
+    task_cost,
+)
 from planner.toy import components, toy_dynamics
 
 
@@ -151,6 +158,47 @@ def test_info_gain_reaches_the_hypothesis_entropy_when_outcomes_separate() -> No
     w = np.array([0.3, 0.7])
     gain = info_gain(traj, w, sigma=0.01, n_frames=2)
     assert gain[0] == pytest.approx(-(w * np.log(w)).sum(), rel=1e-6)
+
+
+def test_coverage_gain_counts_the_entropy_of_the_pairs_a_push_moves() -> None:
+    """Three objects; candidate 0 moves object 0 under both hypotheses and object 1 under
+    the first only (weight 0.25); candidate 1 moves nothing within its 2-frame horizon."""
+    H01, H02, H12 = 0.5, 0.25, 1.0
+    ent = np.array([[0.0, H01, H02], [H01, 0.0, H12], [H02, H12, 0.0]])
+    traj = np.zeros((2, 2, 4, 3, 2))
+    traj[:, 0, 2:, 0, 0] = 0.05  # object 0 moves 5 cm, both hypotheses
+    traj[0, 0, 3:, 1, 1] = 0.02  # object 1 moves 2 cm under hypothesis 0 only
+    traj[:, 1, 3:, 2, 0] = 0.05  # candidate 1: object 2 moves, but after its horizon
+    w = np.array([0.25, 0.75])
+    gain = coverage_gain(traj, w, ent, move=0.01, lengths=np.array([4, 3]))
+    assert gain[0] == pytest.approx(H01 + H02 + 0.25 * H12)  # 0-1 and 0-2 seen; 1-2 if h0
+    assert gain[1] == 0.0
+    assert coverage_gain(traj, w, ent, move=0.01)[1] == pytest.approx(H02 + H12)  # whole T
+    assert coverage_gain(traj, w, ent, move=0.06).max() == 0.0  # nothing moved 6 cm
+    assert coverage_gain(traj, w, np.zeros((3, 3)), 0.01).max() == 0.0  # a certain belief
+    # relative: objects 0 and 1 carried together 5 cm show nothing of their joint
+    block = np.zeros((1, 1, 3, 3, 2))
+    block[0, 0, 1:, :2, 0] = 0.05
+    one = np.ones(1)
+    assert coverage_gain(block, one, ent, 0.01)[0] == pytest.approx(H01 + H02 + H12)
+    assert coverage_gain(block, one, ent, 0.01, relative=True)[0] == pytest.approx(H02 + H12)
+
+
+def test_explore_objective_adds_the_weighted_coverage() -> None:
+    from planner.shell import DEFAULT_CONFIG, _Objective
+
+    ent = np.full((3, 3), 0.6) - 0.6 * np.eye(3)
+    traj = np.zeros((1, 2, 3, 3, 2))
+    traj[0, 0, 1:, 0, 0] = 0.05  # only candidate 0 moves anything: one hypothesis, IG 0
+    hand = np.zeros((2, 3, 2))
+    frames, length, w = np.array([3, 3]), np.array([0.1, 0.1]), np.ones(1)
+    cfg = replace(DEFAULT_CONFIG, score=replace(DEFAULT_CONFIG.score, coverage_weight=2.0))
+    v = _Objective(PlanMode.EXPLORE, None, cfg, 0.5, None, ent)(traj, hand, length, w, frames)
+    np.testing.assert_allclose(v["coverage"], [1.2, 0.0])
+    assert v["score"][0] == pytest.approx(v["score"][1] - 2.0 * 1.2)
+    none = replace(DEFAULT_CONFIG, score=replace(DEFAULT_CONFIG.score, coverage_weight=0.0))
+    off = _Objective(PlanMode.EXPLORE, None, none, 0.5, None, ent)
+    assert off(traj, hand, length, w, frames)["score"][0] == pytest.approx(v["score"][1])
 
 
 def test_relevant_classes_group_hypotheses_that_agree_on_the_goals_pairs() -> None:

@@ -267,3 +267,14 @@ def test_episode_model_hash_follows_weights_and_the_fixed_veto() -> None:
     off = weights_hash(a)
     a.evidence_weight = 0.5
     assert weights_hash(a) != off
+
+
+def test_the_explore_rule_is_left_out_of_the_fingerprint(monkeypatch: pytest.MonkeyPatch) -> None:
+    import planner.evaluate as pe
+
+    cfg = EvalConfig(scenes=1)
+    before, rule = cfg.fingerprint(), pe.explore_rule()
+    score = replace(pe.DEFAULT_CONFIG.score, coverage_weight=rule["coverage_weight"] + 1.0)
+    monkeypatch.setattr(pe, "DEFAULT_CONFIG", replace(pe.DEFAULT_CONFIG, score=score))
+    assert cfg.fingerprint() == before  # task episodes stay reusable
+    assert pe.explore_rule()["coverage_weight"] == rule["coverage_weight"] + 1.0

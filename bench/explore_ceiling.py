@@ -1,0 +1,154 @@
+"""How good can one exploratory push be? The best first push in hindsight, per scene.
+
+Issue 5 asks the explorer to reach 95 % pair accuracy with at most half the pushes random
+pushes need. On the dense grids random pushes need 3 (docs/PLANNER.md), so the explorer
+would have to be done after 1. This script measures whether any single first push
+could do that with the shipped belief net: for each scene of the exploration suite
+(``planner.evaluate.explore_scene``, the suite's seeds) it executes the explorer's first
+push and ``--candidates`` random first pushes (the random explorer's distribution) in
+the simulated world with the arm, each from the same start, and reads the belief's pair
+accuracy after each. The best of them, chosen knowing the true joints, is a ceiling for
+a 1-push explorer that draws from that candidate space; the mean is what a random first
+push gives. ``--coverage-weights`` runs the explorer once per weight of its coverage term
+(``ScoreConfig.coverage_weight``); with ``--candidates 0`` only the explorer runs.
+
+    python bench/explore_ceiling.py --family dense --scenes 30 --candidates 48 \\
+        --json bench/out/explore-ceiling-dense.json
+    python bench/explore_ceiling.py --family dense --seed 1 --candidates 0 \\
+        --coverage-weights 0,0.5,1,2,4 --json bench/out/explore-coverage-dense-s1.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from brdpn.api import BRDPN
+from planner.api import PlanMode, PlanRequest
+from planner.config import PlannerConfig
+from planner.evaluate import EvalConfig, _belief_stats, _execute, _seed, explore_scene, random_push
+from planner.loop import observe_at_rest
+from planner.shell import DEFAULT_CONFIG, run_plan
+from planner.ur10 import PUSHER_DIAMETER, REST_Q
+from sim.world import World, WorldConfig
+
+log = logging.getLogger("bench.explore_ceiling")
+
+RULE: dict[str, bool] = {}
+"""`ScoreConfig` overrides beside the coverage weight (``--relative``)."""
+
+
+def first_push_accuracies(
+    model: BRDPN,
+    family: str,
+    number: int,
+    cfg: EvalConfig,
+    candidates: int,
+    weights: tuple[float, ...] = (DEFAULT_CONFIG.score.coverage_weight,),
+) -> dict:
+    """Pair accuracy after the explorer's first push (one per coverage weight) and after
+    each random first push."""
+    scene, seed = explore_scene(family, number, cfg)
+    truth = scene.relation_arrays()[0].astype(int)
+    speed = PlanRequest(q_start=tuple(REST_Q)).speed
+    fresh = model.new_belief(scene.diameters, PUSHER_DIAMETER)
+    start = observe_at_rest(model, fresh, scene.positions)
+    req = PlanRequest(
+        q_start=tuple(map(float, REST_Q)), mode=PlanMode.EXPLORE, time_budget_s=None,
+        sample_budget=cfg.explore_budget, n_hypotheses=cfg.n_hypotheses, n_alternatives=0,
+        speed=speed, seed=_seed(seed, 17, 0),
+    )  # fmt: skip
+    paths = []
+    for wt in weights:
+        pc = PlannerConfig(score=replace(DEFAULT_CONFIG.score, coverage_weight=wt, **RULE))
+        res = run_plan(model, start, req, pc)
+        paths.append(res.push.path_xy if res.ok else None)
+    rng = np.random.default_rng(_seed(seed, 29))
+    for _ in range(candidates):
+        paths.append(random_push(rng, scene.positions, scene.diameters, REST_Q, speed).path)
+    acc = []
+    with World(WorldConfig(arm=cfg.arm)) as world:
+        for path in paths:
+            if path is None:
+                acc.append(float("nan"))
+                continue
+            world.reset(scene)
+            try:
+                rec = _execute(world, path, speed, cfg.arm)
+            except ValueError:
+                acc.append(float("nan"))
+                continue
+            state = model.observe(start, rec.pos, rec.hand, new_push=cfg.push_segments)
+            acc.append(_belief_stats(model.belief(state), truth)["accuracy"])
+    E = len(weights)
+    rand = np.array(acc[E:]) if candidates else np.array([np.nan])
+    return {
+        "scene": number, "seed": seed, "n_pairs": int(len(truth) * (len(truth) - 1) // 2),
+        "prior": _belief_stats(model.belief(start), truth)["accuracy"],
+        "explorer": dict(zip(map(str, weights), acc[:E], strict=True)),
+        "random_mean": float(np.nanmean(rand)), "random_best": float(np.nanmax(rand)),
+        "random": acc[E:],
+    }  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--family", default="dense", choices=("sparse", "dense"))
+    ap.add_argument("--scenes", type=int, default=30)
+    ap.add_argument("--candidates", type=int, default=48, help="random first pushes per scene")
+    ap.add_argument("--model", default="default-mixed")
+    ap.add_argument("--seed", type=int, default=0, help="the exploration suite's seed")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument(
+        "--coverage-weights", default=None,
+        help="comma-separated ScoreConfig.coverage_weight values for the explorer "
+        "(default: the planner's)",
+    )  # fmt: skip
+    ap.add_argument("--relative", action="store_true", help="ScoreConfig.coverage_relative")
+    a = ap.parse_args()
+    if a.relative:
+        RULE["coverage_relative"] = True
+    weights = (
+        (DEFAULT_CONFIG.score.coverage_weight,)
+        if a.coverage_weights is None
+        else tuple(float(x) for x in a.coverage_weights.split(","))
+    )
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(1)
+    model = BRDPN.load(a.model)
+    cfg = EvalConfig(seed=a.seed)
+    rows, t0 = [], time.perf_counter()
+    for k in range(a.scenes):
+        r = first_push_accuracies(model, a.family, k, cfg, a.candidates, weights)
+        rows.append(r)
+        ex = ", ".join(f"{w} {v:.3f}" for w, v in r["explorer"].items())
+        print(f"scene {k}: prior {r['prior']:.3f}, explorer (coverage weight: accuracy) {ex}, "
+              f"random mean {r['random_mean']:.3f}, best of {a.candidates} "
+              f"{r['random_best']:.3f}", flush=True)  # fmt: skip
+    best = np.nanmax([[*r["explorer"].values(), r["random_best"]] for r in rows], axis=1)
+    summary = {
+        "family": a.family, "scenes": a.scenes, "candidates": a.candidates,
+        "model": model.version, "seed": a.seed, "wall_s": time.perf_counter() - t0,
+        "mean_prior": float(np.mean([r["prior"] for r in rows])),
+        "mean_explorer": {
+            str(w): float(np.nanmean([r["explorer"][str(w)] for r in rows])) for w in weights
+        },
+        "mean_random": float(np.nanmean([r["random_mean"] for r in rows])),
+        "mean_best_in_hindsight": float(np.mean(best)),
+        "scenes_best_at_least_95": int((best >= 0.95).sum()),
+    }  # fmt: skip
+    print(json.dumps(summary, indent=1))
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps({"summary": summary, "scenes": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
