@@ -41,8 +41,8 @@ from sim.world import World, WorldConfig
 
 log = logging.getLogger("bench.explore_ceiling")
 
-RULE: dict[str, bool] = {}
-"""`ScoreConfig` overrides beside the coverage weight (``--relative``)."""
+RULE: dict[str, bool | float] = {}
+"""`ScoreConfig` overrides beside the coverage weight (``--relative``, ``--coverage-move``)."""
 
 
 def first_push_accuracies(
@@ -112,9 +112,12 @@ def main() -> None:
         "(default: the planner's)",
     )  # fmt: skip
     ap.add_argument("--relative", action="store_true", help="ScoreConfig.coverage_relative")
+    ap.add_argument("--coverage-move", type=float, default=None, help="ScoreConfig.coverage_move")
     a = ap.parse_args()
     if a.relative:
         RULE["coverage_relative"] = True
+    if a.coverage_move is not None:
+        RULE["coverage_move"] = a.coverage_move
     weights = (
         (DEFAULT_CONFIG.score.coverage_weight,)
         if a.coverage_weights is None
