@@ -15,7 +15,7 @@ push gives. ``--coverage-weights`` runs the explorer once per weight of its cove
     python bench/explore_ceiling.py --family dense --scenes 30 --candidates 48 \\
         --json bench/out/explore-ceiling-dense.json
     python bench/explore_ceiling.py --family dense --seed 1 --candidates 0 \\
-        --coverage-weights 0,0.5,1,2,4 --json bench/out/explore-coverage-dense-s1.json
+        --coverage-weights 0,0.1,0.3,1,3 --json bench/out/explore-coverage-dense-s1.json
 """
 
 from __future__ import annotations
@@ -88,12 +88,14 @@ def first_push_accuracies(
             state = model.observe(start, rec.pos, rec.hand, new_push=cfg.push_segments)
             acc.append(_belief_stats(model.belief(state), truth)["accuracy"])
     E = len(weights)
-    rand = np.array(acc[E:]) if candidates else np.array([np.nan])
+    rand = np.array(acc[E:])
+    some = candidates > 0 and bool(np.isfinite(rand).any())
     return {
         "scene": number, "seed": seed, "n_pairs": int(len(truth) * (len(truth) - 1) // 2),
         "prior": _belief_stats(model.belief(start), truth)["accuracy"],
         "explorer": dict(zip(map(str, weights), acc[:E], strict=True)),
-        "random_mean": float(np.nanmean(rand)), "random_best": float(np.nanmax(rand)),
+        "random_mean": float(np.nanmean(rand)) if some else None,
+        "random_best": float(np.nanmax(rand)) if some else None,
         "random": acc[E:],
     }  # fmt: skip
 
@@ -132,10 +134,11 @@ def main() -> None:
         r = first_push_accuracies(model, a.family, k, cfg, a.candidates, weights)
         rows.append(r)
         ex = ", ".join(f"{w} {v:.3f}" for w, v in r["explorer"].items())
-        print(f"scene {k}: prior {r['prior']:.3f}, explorer (coverage weight: accuracy) {ex}, "
-              f"random mean {r['random_mean']:.3f}, best of {a.candidates} "
-              f"{r['random_best']:.3f}", flush=True)  # fmt: skip
-    best = np.nanmax([[*r["explorer"].values(), r["random_best"]] for r in rows], axis=1)
+        rand = (f", random mean {r['random_mean']:.3f}, best of {a.candidates} "
+                f"{r['random_best']:.3f}" if r["random_best"] is not None else "")  # fmt: skip
+        print(f"scene {k}: prior {r['prior']:.3f}, explorer (coverage weight: accuracy) "
+              f"{ex}{rand}", flush=True)  # fmt: skip
+    with_random = [r for r in rows if r["random_best"] is not None]
     summary = {
         "family": a.family, "scenes": a.scenes, "candidates": a.candidates,
         "model": model.version, "seed": a.seed, "wall_s": time.perf_counter() - t0,
@@ -143,10 +146,16 @@ def main() -> None:
         "mean_explorer": {
             str(w): float(np.nanmean([r["explorer"][str(w)] for r in rows])) for w in weights
         },
-        "mean_random": float(np.nanmean([r["random_mean"] for r in rows])),
-        "mean_best_in_hindsight": float(np.mean(best)),
-        "scenes_best_at_least_95": int((best >= 0.95).sum()),
+        "mean_random": None,
+        "mean_best_in_hindsight": None,  # with random candidates only (a ceiling)
+        "scenes_best_at_least_95": None,
     }  # fmt: skip
+    if with_random:  # the best of the explorer's and the random pushes, in hindsight
+        best = np.array([np.nanmax([*r["explorer"].values(), r["random_best"]])
+                         for r in with_random])  # fmt: skip
+        summary["mean_random"] = float(np.mean([r["random_mean"] for r in with_random]))
+        summary["mean_best_in_hindsight"] = float(np.mean(best))
+        summary["scenes_best_at_least_95"] = int((best >= 0.95).sum())
     print(json.dumps(summary, indent=1))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)

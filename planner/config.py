@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 __all__ = ["OptimiserConfig", "PlannerConfig", "PushSpace", "ScoreConfig"]
@@ -140,6 +141,8 @@ class ScoreConfig:
         for name in ("info_sigma", "cost_scale", "coverage_move"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if not math.isfinite(self.coverage_weight):
+            raise ValueError(f"coverage_weight: must be finite, got {self.coverage_weight}")
         for name in ("info_frames", "explore_min_pushes_left"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")

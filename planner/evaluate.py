@@ -206,6 +206,21 @@ def explore_rule() -> dict[str, float | bool]:
     return {name: getattr(DEFAULT_CONFIG.score, name) for name in EXPLORE_RULE_FIELDS}
 
 
+def is_current(
+    rec: dict, versions: dict[str, str], hashes: dict[str, str], rule: dict[str, float | bool]
+) -> bool:
+    """Whether a stored episode can be reused: the model-free planners' task episodes
+    always; the others only under the loaded model (version and `weights_hash`), and the
+    information-driven explorer's only under the current `explore_rule` (records from
+    before the stamp count as the rule without coverage)."""
+    if rec["suite"] == "task" and rec["planner"] in MODEL_FREE_PLANNERS:
+        return True  # never read the weights: kept when a model is replaced
+    if rec["planner"] == "explore" and rec.get("explore_rule", _RULE_BEFORE_COVERAGE) != rule:
+        return False  # the information-driven explorer under another rule
+    variant = rec["variant"]  # "mixed" for exploration episodes (`_jobs`)
+    return rec["model"] == versions.get(variant) and rec.get("model_hash") == hashes.get(variant)
+
+
 # --------------------------------------------------------------------------- tasks
 
 
@@ -757,17 +772,8 @@ def run(
     hashes = {v: weights_hash(m) for v, m in models.items()}
 
     rule = explore_rule()
-
-    def current(rec: dict) -> bool:
-        if rec["suite"] == "task" and rec["planner"] in MODEL_FREE_PLANNERS:
-            return True  # never read the weights: kept when a model is replaced
-        if rec["planner"] == "explore" and rec.get("explore_rule", _RULE_BEFORE_COVERAGE) != rule:
-            return False  # the information-driven explorer under another rule
-        variant = rec["variant"]  # "mixed" for exploration episodes (`_jobs`)
-        return rec["model"] == versions.get(variant) and rec.get("model_hash") == hashes[variant]
-
     elog = EpisodeLog(path)
-    done = {elog.key(r) for r in elog.records if current(r)}
+    done = {elog.key(r) for r in elog.records if is_current(r, versions, hashes, rule)}
     if done:
         log.info("resuming: %d episodes of models %s already in %s", len(done), versions, path)
     commit = git_commit()
@@ -794,6 +800,10 @@ def run(
     else:
         _run_parallel(jobs, cfg, ran, torch.get_num_threads(), hashes, finished)
     order = {job: i for i, job in enumerate(every)}  # returned in it, whatever ran
+
+    def current(rec: dict) -> bool:
+        return is_current(rec, versions, hashes, rule)
+
     latest = {elog.key(r): r for r in elog.records if cfg.selects(r) and current(r)}
     records = sorted(latest.values(), key=lambda r: order.get(elog.key(r), len(order)))
     for rec in records:  # episodes written before records had it

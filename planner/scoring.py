@@ -215,6 +215,7 @@ def coverage_gain(
 
     Shapes: traj (H, K, T+1, N, 2), weights (H,), entropy (N, N) nats (symmetric, zero
     diagonal), lengths (K,) int (frames of each push's own horizon; default all) -> (K,).
+    ``relative`` builds an (H, K, T+1, N, N, 2) array of pair offsets.
     """
     traj = np.asarray(traj, dtype=float)
     K, T1 = traj.shape[1:3]

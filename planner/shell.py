@@ -220,9 +220,15 @@ class _Objective:
         entropy: np.ndarray | None = None,
     ):
         self.mode, self.cfg, self.aversion, self.classes = mode, cfg, aversion, classes
-        self.entropy = entropy  # (N, N) pair entropies, nats: explore mode's coverage term
-        self.goal: GoalArrays = goal_arrays(goal)
         g = goal or Goal()
+        if entropy is not None and g.still:  # moving a "still" object must not pay
+            entropy = np.array(entropy, dtype=float)
+            entropy[list(g.still), :] = 0.0
+            entropy[:, list(g.still)] = 0.0
+        # (N, N) pair entropies (nats) for explore mode's coverage term, the belief's at the
+        # plan's start: every push of a multi-push explore sequence is scored with them
+        self.entropy = entropy
+        self.goal: GoalArrays = goal_arrays(goal)
         self.constraints = goal_arrays(Goal(keep_out=g.keep_out, still=g.still))
         self.task_weight = cfg.score.explore_task_weight
 

@@ -199,6 +199,13 @@ def test_explore_objective_adds_the_weighted_coverage() -> None:
     none = replace(DEFAULT_CONFIG, score=replace(DEFAULT_CONFIG.score, coverage_weight=0.0))
     off = _Objective(PlanMode.EXPLORE, None, none, 0.5, None, ent)
     assert off(traj, hand, length, w, frames)["score"][0] == pytest.approx(v["score"][1])
+    # task and auto scores never see it; a "still" object's pairs do not count
+    for mode in (PlanMode.TASK, PlanMode.AUTO):
+        with_ent = _Objective(mode, None, cfg, 0.5, None, ent)(traj, hand, length, w, frames)
+        plain = _Objective(mode, None, cfg, 0.5)(traj, hand, length, w, frames)
+        np.testing.assert_array_equal(with_ent["score"], plain["score"])
+    still = _Objective(PlanMode.EXPLORE, Goal(still=(0,)), cfg, 0.5, None, ent)
+    assert still(traj, hand, length, w, frames)["coverage"][0] == 0.0
 
 
 def test_relevant_classes_group_hypotheses_that_agree_on_the_goals_pairs() -> None:

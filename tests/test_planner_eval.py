@@ -278,3 +278,22 @@ def test_the_explore_rule_is_left_out_of_the_fingerprint(monkeypatch: pytest.Mon
     monkeypatch.setattr(pe, "DEFAULT_CONFIG", replace(pe.DEFAULT_CONFIG, score=score))
     assert cfg.fingerprint() == before  # task episodes stay reusable
     assert pe.explore_rule()["coverage_weight"] == rule["coverage_weight"] + 1.0
+
+
+def test_stored_episodes_are_reused_only_under_the_same_model_and_explore_rule() -> None:
+    from planner.evaluate import _RULE_BEFORE_COVERAGE, is_current
+
+    versions, hashes = {"fixed": "f1", "mixed": "m1"}, {"fixed": "hf", "mixed": "hm"}
+    rule = {**_RULE_BEFORE_COVERAGE, "coverage_weight": 0.3}
+    task = {"suite": "task", "variant": "fixed", "planner": "brdpn", "model": "f1",
+            "model_hash": "hf"}  # fmt: skip
+    assert is_current(task, versions, hashes, rule)
+    assert not is_current({**task, "model_hash": "old"}, versions, hashes, rule)
+    assert is_current({**task, "planner": "oracle", "model": "f0"}, versions, hashes, rule)
+    ex = {"suite": "explore", "variant": "mixed", "planner": "explore", "model": "m1",
+          "model_hash": "hm"}  # fmt: skip
+    assert not is_current(ex, versions, hashes, rule)  # unstamped: made without coverage
+    assert is_current(ex, versions, hashes, _RULE_BEFORE_COVERAGE)
+    assert is_current({**ex, "explore_rule": rule}, versions, hashes, rule)
+    assert not is_current({**ex, "explore_rule": rule}, versions, hashes, _RULE_BEFORE_COVERAGE)
+    assert is_current({**ex, "planner": "random"}, versions, hashes, rule)  # never explores
