@@ -42,10 +42,8 @@ def seen_share(data: TrajectorySet, t: int, move: float = ev.OBSERVED_MOVE) -> f
         n, L = int(data.counts[m]), int(data.lengths[m])
         if t > L - 2:
             continue
-        pos = data.pos[m, : t + 1, :n]
-        moved = (np.linalg.norm(pos - pos[:1], axis=-1) > move).any(0)
         iu = np.triu_indices(n, 1)
-        seen += int((moved[:, None] | moved[None, :])[iu].sum())
+        seen += int(ev.seen_pairs(data.pos[m, : t + 1, :n], move)[iu].sum())
         total += len(iu[0])
     return seen / total if total else float("nan")
 

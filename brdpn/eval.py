@@ -298,6 +298,15 @@ def contact_fixed_relations(
     return true_relations(np.where(touch, int(JointType.FIXED), int(JointType.NONE)))
 
 
+def seen_pairs(pos: np.ndarray, move: float = OBSERVED_MOVE) -> np.ndarray:
+    """Pairs of which an object has been more than ``move`` from its first position.
+
+    Shapes: pos (t + 1, N, 2) frames 0..t -> (N, N) bool
+    """
+    moved = (np.linalg.norm(pos - pos[:1], axis=-1) > move).any(0)  # (N,)
+    return moved[:, None] | moved[None, :]
+
+
 def observed_relations(
     relations: np.ndarray, pos: np.ndarray, joint_type: np.ndarray, move: float = OBSERVED_MOVE
 ) -> np.ndarray:
@@ -314,8 +323,7 @@ def observed_relations(
     Shapes:
         relations (N, N, C), pos (t + 1, N, 2) frames 0..t, joint_type (N, N) -> (N, N, C)
     """
-    moved = (np.linalg.norm(pos - pos[:1], axis=-1) > move).any(0)  # (N,)
-    seen = moved[:, None] | moved[None, :]
+    seen = seen_pairs(pos, move)
     return np.where(seen[..., None], true_relations(joint_type), np.asarray(relations, float))
 
 
