@@ -772,8 +772,12 @@ def run(
     hashes = {v: weights_hash(m) for v, m in models.items()}
 
     rule = explore_rule()
+
+    def current(rec: dict) -> bool:
+        return is_current(rec, versions, hashes, rule)
+
     elog = EpisodeLog(path)
-    done = {elog.key(r) for r in elog.records if is_current(r, versions, hashes, rule)}
+    done = {elog.key(r) for r in elog.records if current(r)}
     if done:
         log.info("resuming: %d episodes of models %s already in %s", len(done), versions, path)
     commit = git_commit()
@@ -800,10 +804,6 @@ def run(
     else:
         _run_parallel(jobs, cfg, ran, torch.get_num_threads(), hashes, finished)
     order = {job: i for i, job in enumerate(every)}  # returned in it, whatever ran
-
-    def current(rec: dict) -> bool:
-        return is_current(rec, versions, hashes, rule)
-
     latest = {elog.key(r): r for r in elog.records if cfg.selects(r) and current(r)}
     records = sorted(latest.values(), key=lambda r: order.get(elog.key(r), len(order)))
     for rec in records:  # episodes written before records had it

@@ -903,7 +903,8 @@ def plan_scene(
         raise PlanRequestError("warm_start", f"rows must have {n_p} values, got {warm.shape}")
     if mode is PlanMode.AUTO:
         return _plan_auto(dynamics, scene, req, cfg, clock, rng, stage, warm, model_version)
-    objective = _Objective(mode, req.goal, cfg, req.risk_aversion, None, pair_entropy(scene.belief))
+    entropy = pair_entropy(scene.belief) if mode is PlanMode.EXPLORE else None  # coverage
+    objective = _Objective(mode, req.goal, cfg, req.risk_aversion, None, entropy)
     choices, status, message = _plan_sequence(
         dynamics, scene, req, mode, objective, cfg, clock, rng, stage, clock.deadline, budget,
         req.sample_budget, req.n_pushes, warm,
