@@ -66,12 +66,15 @@ class OptimiserConfig:
     # (x0, y0, heading, length, every via offset)
     patience: int = 2  # stop after this many iterations without improvement
     search_hypotheses: int = 2  # hypotheses (most likely first) scored during the search
+    explore_search_hypotheses: int = 8  # the same for an explore-mode search: it scores how
+    # hypotheses differ (information, coverage), which two of them show poorly (8: the
+    # default n_hypotheses, so all of them; docs/PLANNER.md, "Session 10")
     rescore: int = 4  # best distinct candidates re-scored under all hypotheses at the end
 
     def __post_init__(self) -> None:
         for name in (
             "n_candidates", "first_population", "n_elites", "max_iterations", "patience",
-            "search_hypotheses", "rescore",
+            "search_hypotheses", "explore_search_hypotheses", "rescore",
         ):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")

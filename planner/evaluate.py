@@ -175,8 +175,8 @@ class EvalConfig:
         if not own["push_segments"]:
             own.pop("push_segments")
         planner = asdict(DEFAULT_CONFIG)
-        for name in EXPLORE_RULE_FIELDS:  # explore mode alone reads them: see explore_rule
-            planner["score"].pop(name)
+        for section, name in EXPLORE_RULE_FIELDS:  # explore mode alone reads them: see
+            planner[section].pop(name)  # explore_rule
         both = {"eval": own, "planner": planner}
         return hashlib.sha1(json.dumps(both, sort_keys=True).encode()).hexdigest()[:10]
 
@@ -190,20 +190,31 @@ class EvalConfig:
 
 _SELECTORS = ("scenes", "families", "variants", "planners", "explore_scenes", "explore_families")
 
-EXPLORE_RULE_FIELDS: tuple[str, ...] = ("coverage_weight", "coverage_move", "coverage_relative")
-"""`ScoreConfig` fields only explore mode reads (added in session 9). They are left out of
-the fingerprint, so that task episodes stay reusable, and stamped on every episode of the
-information-driven explorer instead (`explore_rule`); one of another rule runs again."""
+EXPLORE_RULE_FIELDS: tuple[tuple[str, str], ...] = (
+    ("score", "coverage_weight"), ("score", "coverage_move"), ("score", "coverage_relative"),
+    ("opt", "explore_search_hypotheses"),
+)  # fmt: skip
+"""`PlannerConfig` fields (section, name) only explore mode reads (the coverage term of
+session 9, the search's hypotheses of session 10). They are left out of the fingerprint,
+so that task episodes stay reusable, and stamped on every episode of the
+information-driven explorer instead (`explore_rule`, keyed by name); one of another rule
+runs again."""
 
 _RULE_BEFORE_COVERAGE: dict[str, float | bool] = {
     "coverage_weight": 0.0, "coverage_move": 0.01, "coverage_relative": False,
+    "explore_search_hypotheses": 2,
 }  # fmt: skip
-"""The rule of exploration episodes recorded before the stamp existed (no coverage term)."""
+"""The rule of exploration episodes recorded before the stamp existed (no coverage term,
+the search under 2 hypotheses). A stamp without a field (one written before the field
+existed) has that field's value from here."""
 
 
 def explore_rule() -> dict[str, float | bool]:
-    """The planner's `EXPLORE_RULE_FIELDS` as they are now."""
-    return {name: getattr(DEFAULT_CONFIG.score, name) for name in EXPLORE_RULE_FIELDS}
+    """The planner's `EXPLORE_RULE_FIELDS` as they are now, keyed by field name."""
+    return {
+        name: getattr(getattr(DEFAULT_CONFIG, section), name)
+        for section, name in EXPLORE_RULE_FIELDS
+    }
 
 
 def is_current(
@@ -211,12 +222,14 @@ def is_current(
 ) -> bool:
     """Whether a stored episode can be reused: the model-free planners' task episodes
     always; the others only under the loaded model (version and `weights_hash`), and the
-    information-driven explorer's only under the current `explore_rule` (records from
-    before the stamp count as the rule without coverage)."""
+    information-driven explorer's only under the current `explore_rule` (fields a record's
+    stamp lacks count as `_RULE_BEFORE_COVERAGE`'s)."""
     if rec["suite"] == "task" and rec["planner"] in MODEL_FREE_PLANNERS:
         return True  # never read the weights: kept when a model is replaced
-    if rec["planner"] == "explore" and rec.get("explore_rule", _RULE_BEFORE_COVERAGE) != rule:
-        return False  # the information-driven explorer under another rule
+    if rec["planner"] == "explore":
+        stamped = {**_RULE_BEFORE_COVERAGE, **rec.get("explore_rule", {})}
+        if {k: stamped.get(k) for k in rule} != rule:
+            return False  # the information-driven explorer under another rule
     variant = rec["variant"]  # "mixed" for exploration episodes (`_jobs`)
     return rec["model"] == versions.get(variant) and rec.get("model_hash") == hashes.get(variant)
 

@@ -421,11 +421,14 @@ def _search_push(
     warm: np.ndarray | None,
     cache: Cache,
 ) -> Search:
-    """CEM under the first ``search_hypotheses`` hypotheses, then the best few re-scored.
+    """CEM under the first ``search_hypotheses`` hypotheses (``explore_search_hypotheses``
+    in explore mode), then the best few re-scored.
 
     ``cache`` receives the outcomes of every candidate scored under all hypotheses."""
     space = cfg.push
-    n_search = min(cfg.opt.search_hypotheses, len(stage.weights))
+    explore = objective.mode is PlanMode.EXPLORE
+    n_wanted = cfg.opt.explore_search_hypotheses if explore else cfg.opt.search_hypotheses
+    n_search = min(n_wanted, len(stage.weights))
     partial: Cache = cache if n_search == len(stage.weights) else {}
     base = _score_fn(dynamics, stage, n_search, layout, objective, cfg, req.speed, clock, partial)
     per: list[float] = []

@@ -278,6 +278,13 @@ def test_the_explore_rule_is_left_out_of_the_fingerprint(monkeypatch: pytest.Mon
     monkeypatch.setattr(pe, "DEFAULT_CONFIG", replace(pe.DEFAULT_CONFIG, score=score))
     assert cfg.fingerprint() == before  # task episodes stay reusable
     assert pe.explore_rule()["coverage_weight"] == rule["coverage_weight"] + 1.0
+    opt = replace(pe.DEFAULT_CONFIG.opt, explore_search_hypotheses=3)
+    monkeypatch.setattr(pe, "DEFAULT_CONFIG", replace(pe.DEFAULT_CONFIG, opt=opt))
+    assert cfg.fingerprint() == before
+    assert pe.explore_rule()["explore_search_hypotheses"] == 3
+    opt = replace(pe.DEFAULT_CONFIG.opt, search_hypotheses=3)  # read by every mode
+    monkeypatch.setattr(pe, "DEFAULT_CONFIG", replace(pe.DEFAULT_CONFIG, opt=opt))
+    assert cfg.fingerprint() != before
 
 
 def test_stored_episodes_are_reused_only_under_the_same_model_and_explore_rule() -> None:
@@ -296,4 +303,10 @@ def test_stored_episodes_are_reused_only_under_the_same_model_and_explore_rule()
     assert is_current(ex, versions, hashes, _RULE_BEFORE_COVERAGE)
     assert is_current({**ex, "explore_rule": rule}, versions, hashes, rule)
     assert not is_current({**ex, "explore_rule": rule}, versions, hashes, _RULE_BEFORE_COVERAGE)
+    # a stamp from before a field existed has the field's earlier value
+    session9 = {k: v for k, v in rule.items() if k != "explore_search_hypotheses"}
+    assert is_current({**ex, "explore_rule": session9}, versions, hashes, rule)
+    all8 = {**rule, "explore_search_hypotheses": 8}
+    assert not is_current({**ex, "explore_rule": session9}, versions, hashes, all8)
+    assert is_current({**ex, "explore_rule": all8}, versions, hashes, all8)
     assert is_current({**ex, "planner": "random"}, versions, hashes, rule)  # never explores

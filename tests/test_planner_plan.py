@@ -22,6 +22,7 @@ from planner.api import (
     Region,
     validate_request,
 )
+from planner.config import OptimiserConfig
 from planner.hypotheses import relevant_entropy
 from planner.shell import Scene, plan_scene
 from planner.toy import toy_dynamics
@@ -368,3 +369,25 @@ def test_plans_keep_objects_and_the_pusher_out_of_keep_out_regions(top: float) -
     assert res.expected_cost <= 0.15  # never worse than leaving object 0 where it is
     if top < -0.1:
         assert np.linalg.norm(res.pred_mean[-1, 0] - [0.0, 0.15]) <= 0.02 + 1e-9
+
+
+def test_explore_searches_under_every_hypothesis_and_task_under_the_first_few() -> None:
+    b = np.zeros((3, 3, 4))
+    b[..., 0] = 1.0
+    for i, j in ((0, 1), (0, 2), (1, 2)):  # three coin tosses: 8 hypotheses, enumerated
+        b[i, j] = b[j, i] = [0.5, 0.5, 0.0, 0.0]
+    scene = Scene(POS, np.zeros((3, 2)), D, 0.1, b)
+    seen: list[int] = []
+
+    def recording(pos0: np.ndarray, *rest: np.ndarray) -> np.ndarray:
+        seen.append(pos0.shape[0])  # hypotheses rolled out in this call
+        return DYN(pos0, *rest)
+
+    res = plan_scene(recording, scene, _req(mode=PlanMode.EXPLORE, goal=None, n_hypotheses=8))
+    assert res.ok and len(res.hypothesis_weights) == 8
+    assert seen and set(seen) == {8}  # DEFAULT_CONFIG.opt.explore_search_hypotheses
+    seen.clear()
+    res = plan_scene(recording, scene, _req(n_hypotheses=8))
+    assert res.ok and seen[0] == 2  # DEFAULT_CONFIG.opt.search_hypotheses, then a rescore
+    with pytest.raises(ValueError, match="explore_search_hypotheses"):
+        OptimiserConfig(explore_search_hypotheses=0)
