@@ -131,21 +131,25 @@ class ScoreConfig:
     coverage_move: float = 0.01  # metres an object must move for its pairs to count as seen
     coverage_relative: bool = False  # count a pair only when its objects move relative to
     # each other (their centre offset changes by coverage_move), not when either moves
+    pair_info_weight: float = 0.1  # explore mode: weight of the information about each
+    # pair's joint, summed over pairs (`scoring.pair_info_gain`, nats); chosen on the
+    # exploration suite's seed 1 (docs/PLANNER.md, "Session 10")
 
     def __post_init__(self) -> None:
         for name in (
             "keep_out_weight", "still_weight", "effort_weight", "centre_weight",
             "explore_task_weight", "explore_constraint_weight", "min_info_gain",
             "explore_spread", "explore_regret", "explore_info_margin", "explore_resolve",
-            "coverage_weight",
+            "coverage_weight", "pair_info_weight",
         ):  # fmt: skip
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         for name in ("info_sigma", "cost_scale", "coverage_move"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
-        if not math.isfinite(self.coverage_weight):
-            raise ValueError(f"coverage_weight: must be finite, got {self.coverage_weight}")
+        for name in ("coverage_weight", "pair_info_weight"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name}: must be finite, got {getattr(self, name)}")
         for name in ("info_frames", "explore_min_pushes_left"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")

@@ -192,7 +192,7 @@ _SELECTORS = ("scenes", "families", "variants", "planners", "explore_scenes", "e
 
 EXPLORE_RULE_FIELDS: tuple[tuple[str, str], ...] = (
     ("score", "coverage_weight"), ("score", "coverage_move"), ("score", "coverage_relative"),
-    ("opt", "explore_search_hypotheses"),
+    ("score", "pair_info_weight"), ("opt", "explore_search_hypotheses"),
 )  # fmt: skip
 """`PlannerConfig` fields (section, name) only explore mode reads (the coverage term of
 session 9, the search's hypotheses of session 10). They are left out of the fingerprint,
@@ -202,7 +202,7 @@ runs again."""
 
 _RULE_BEFORE_COVERAGE: dict[str, float | bool] = {
     "coverage_weight": 0.0, "coverage_move": 0.01, "coverage_relative": False,
-    "explore_search_hypotheses": 2,
+    "pair_info_weight": 0.0, "explore_search_hypotheses": 2,
 }  # fmt: skip
 """The rule of exploration episodes recorded before the stamp existed (no coverage term,
 the search under 2 hypotheses). A stamp without a field (one written before the field

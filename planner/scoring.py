@@ -192,6 +192,59 @@ def info_gain(
     return np.maximum(-(w[None] * np.log(kernel)).sum(-1), 0.0)
 
 
+def pair_info_gain(
+    traj: np.ndarray,
+    weights: np.ndarray,
+    hypotheses: np.ndarray,
+    sigma: float,
+    n_frames: int,
+    lengths: np.ndarray | None = None,
+) -> np.ndarray:
+    """Expected information (nats) a push gives about each pair's joint, summed over pairs.
+
+    Per unordered pair (i, j), the information that the motion of its own two objects
+    gives about its class alone: the outcome ``y^ij_kh`` is the positions of objects i and
+    j at ``n_frames`` evenly spaced frames of the push's own horizon, plus isotropic
+    Gaussian noise of std ``sigma``, and the hypotheses are grouped by their class of that
+    pair (as in `relevant_info_gain`), with `info_gain`'s pairwise bound:
+
+        I_k = sum_{i<j} -sum_h w_h [log sum_h' w_h' e_khh' - log (sum_{h' ~ h} w_h' e_khh'
+              / sum_{h' ~ h} w_h')],   e_khh' = exp(-|y^ij_kh - y^ij_kh'|^2 / (8 sigma^2))
+
+    where h' ~ h means the two agree on (i, j). The outcome is the pair's own because the
+    whole scene's would tell apart hypotheses that differ in any pair, so that every pair
+    would seem told whatever the push does to it (`info_gain` saturates so). It is 0 for
+    pairs on whose class the hypotheses agree and for pairs the push leaves at rest under
+    every hypothesis; each pair's term is at most the entropy of its class among them.
+
+    Shapes: traj (H, K, T+1, N, 2), weights (H,), hypotheses (H, N, N) int, lengths (K,)
+    int -> (K,).
+    """
+    traj = np.asarray(traj, dtype=float)
+    H, K, T1, N = traj.shape[:4]
+    if H == 1:
+        return np.zeros(K)
+    hyp = np.asarray(hypotheses)[:H]
+    iu, ju = np.triu_indices(N, 1)
+    cls = hyp[:, iu, ju].T  # (P, H) class of every pair under every hypothesis
+    open_pairs = np.flatnonzero((cls != cls[:, :1]).any(1))
+    if len(open_pairs) == 0:
+        return np.zeros(K)
+    L = np.full(K, T1) if lengths is None else np.asarray(lengths, dtype=int)
+    frac = np.linspace(0.0, 1.0, n_frames + 1)[1:]
+    idx = np.round(frac[None] * (L[:, None] - 1)).astype(int)  # (K, F)
+    y = traj[:, np.arange(K)[:, None], idx]  # (H, K, F, N, 2)
+    d2n = ((y[:, None] - y[None]) ** 2).sum((3, 5))  # (H, H, K, N): per object, over frames
+    i, j = iu[open_pairs], ju[open_pairs]
+    e = np.exp(-(d2n[..., i] + d2n[..., j]) / (8.0 * sigma**2))  # (H, H, K, P')
+    w = np.asarray(weights, dtype=float)
+    same = (cls[open_pairs, :, None] == cls[open_pairs, None, :]).astype(float)  # (P', H, H)
+    total = np.einsum("hjkp,j->khp", e, w)  # (K, H, P')
+    within = np.einsum("hjkp,phj,j->khp", e, same, w) / (same @ w).T[None]  # (K, H, P')
+    per_pair = -(w[None, :, None] * (np.log(total) - np.log(within))).sum(1)  # (K, P')
+    return np.maximum(per_pair, 0.0).sum(-1)
+
+
 def coverage_gain(
     traj: np.ndarray,
     weights: np.ndarray,

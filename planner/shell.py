@@ -56,6 +56,7 @@ from planner.scoring import (
     goal_arrays,
     goal_met_now,
     info_gain,
+    pair_info_gain,
     relevant_info_gain,
     risk,
     task_cost,
@@ -198,7 +199,9 @@ class _Choice:
     alternatives: tuple[Alternative, ...]
 
 
-_VALUE_KEYS = ("score", "cost", "cost_std", "info", "info_rel", "coverage", "goal_p", "broken")
+_VALUE_KEYS = (
+    "score", "cost", "cost_std", "info", "info_rel", "coverage", "pair_info", "goal_p", "broken",
+)  # fmt: skip
 
 
 class _Objective:
@@ -206,6 +209,7 @@ class _Objective:
 
     ``classes`` (H,) labels the stage's hypotheses by their goal-relevant pairs (None: each
     its own class); the search scores a prefix of the hypotheses, so a prefix is used.
+    ``hypotheses`` (H, N, N), explore mode's per-pair information term (a prefix too).
     Mode AUTO is auto's exploring search: goal-relevant information first, the task score
     as a tie-breaker.
     """
@@ -218,8 +222,10 @@ class _Objective:
         aversion: float,
         classes: np.ndarray | None = None,
         entropy: np.ndarray | None = None,
+        hypotheses: np.ndarray | None = None,
     ):
         self.mode, self.cfg, self.aversion, self.classes = mode, cfg, aversion, classes
+        self.hypotheses = hypotheses
         g = goal or Goal()
         if entropy is not None and g.still:  # moving a "still" object must not pay
             entropy = np.array(entropy, dtype=float)
@@ -249,10 +255,15 @@ class _Objective:
         cost, met = task_cost(traj, hand, length, self.goal, sc)
         mean, std, risky = risk(cost, w, self.aversion)
         info = info_gain(traj, w, sc.info_sigma, sc.info_frames, frames)
-        cover = np.zeros_like(info)
-        if self.mode is PlanMode.EXPLORE and self.entropy is not None and sc.coverage_weight > 0:
+        cover, pair_info = np.zeros_like(info), np.zeros_like(info)
+        explore = self.mode is PlanMode.EXPLORE
+        if explore and self.entropy is not None and sc.coverage_weight > 0:
             cover = coverage_gain(
                 traj, w, self.entropy, sc.coverage_move, frames, sc.coverage_relative
+            )
+        if explore and self.hypotheses is not None and sc.pair_info_weight > 0:
+            pair_info = pair_info_gain(
+                traj, w, self.hypotheses, sc.info_sigma, sc.info_frames, frames
             )
         info_rel = info
         if self.classes is not None:
@@ -264,7 +275,8 @@ class _Objective:
         if self.mode is PlanMode.TASK:
             score = risky
         elif self.mode is PlanMode.EXPLORE:
-            score = -(info + sc.coverage_weight * cover) + c_risky
+            score = -(info + sc.coverage_weight * cover + sc.pair_info_weight * pair_info)
+            score = score + c_risky
         else:  # auto's exploring search: relevant information first, within the goal's
             # constraints (an exploring push must not break what the task needs kept)
             score = -info_rel + self.task_weight * risky + sc.explore_constraint_weight * broken
@@ -275,6 +287,7 @@ class _Objective:
             "info": info,
             "info_rel": info_rel,
             "coverage": cover,
+            "pair_info": pair_info,
             "goal_p": (w[:, None] * met).sum(0),
             "broken": np.maximum(broken, 0.0),
         }
@@ -906,8 +919,11 @@ def plan_scene(
         raise PlanRequestError("warm_start", f"rows must have {n_p} values, got {warm.shape}")
     if mode is PlanMode.AUTO:
         return _plan_auto(dynamics, scene, req, cfg, clock, rng, stage, warm, model_version)
-    entropy = pair_entropy(scene.belief) if mode is PlanMode.EXPLORE else None  # coverage
-    objective = _Objective(mode, req.goal, cfg, req.risk_aversion, None, entropy)
+    explore = mode is PlanMode.EXPLORE  # its coverage and per-pair terms read these two
+    entropy = pair_entropy(scene.belief) if explore else None
+    objective = _Objective(
+        mode, req.goal, cfg, req.risk_aversion, None, entropy, hyps if explore else None
+    )
     choices, status, message = _plan_sequence(
         dynamics, scene, req, mode, objective, cfg, clock, rng, stage, clock.deadline, budget,
         req.sample_budget, req.n_pushes, warm,

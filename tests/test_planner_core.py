@@ -20,6 +20,7 @@ from planner.scoring import (
     coverage_gain,
     goal_arrays,
     info_gain,
+    pair_info_gain,
     relevant_info_gain,
     risk,
     task_cost,
@@ -206,6 +207,63 @@ def test_explore_objective_adds_the_weighted_coverage() -> None:
         np.testing.assert_array_equal(with_ent["score"], plain["score"])
     still = _Objective(PlanMode.EXPLORE, Goal(still=(0,)), cfg, 0.5, None, ent)
     assert still(traj, hand, length, w, frames)["coverage"][0] == 0.0
+
+
+def test_pair_info_gain_counts_each_pair_by_the_motion_of_its_own_objects() -> None:
+    """Four objects, two hypotheses that differ in the pairs 0-1 and 2-3. Candidate 0 moves
+    object 1 only under hypothesis 1 (so it tells 0-1) and leaves 2 and 3 at rest (so it
+    tells nothing about 2-3, although the whole scene's outcome separates the hypotheses);
+    candidate 1 moves nothing."""
+    hyps = np.zeros((2, 4, 4), dtype=int)
+    hyps[1, 0, 1] = hyps[1, 1, 0] = 1
+    hyps[1, 2, 3] = hyps[1, 3, 2] = 3
+    traj = np.zeros((2, 2, 4, 4, 2))
+    traj[1, 0, 1:, 1, 0] = 0.05
+    w = np.array([0.5, 0.5])
+    gain = pair_info_gain(traj, w, hyps, 0.01, 3)
+    assert gain[0] == pytest.approx(np.log(2), rel=1e-3)  # 0-1 told, 2-3 not
+    assert gain[1] == 0.0
+    assert info_gain(traj, w, 0.01, 3)[0] == pytest.approx(np.log(2), rel=1e-3)
+    same = np.zeros_like(hyps)  # the hypotheses agree on every pair: nothing to tell
+    assert pair_info_gain(traj, w, same, 0.01, 3).max() == 0.0
+    assert pair_info_gain(traj[:1], w[:1] * 2, hyps[:1], 0.01, 3).max() == 0.0
+    # any outcomes: the sum over pairs of relevant_info_gain on the pair's own objects
+    rng = np.random.default_rng(0)
+    traj = rng.normal(size=(5, 3, 6, 4, 2)) * 0.02
+    w = rng.dirichlet(np.ones(5))
+    hyps = np.triu(rng.integers(0, 4, size=(5, 4, 4)), 1)
+    hyps = hyps + hyps.transpose(0, 2, 1)
+    frames = np.array([6, 4, 2])
+    ref = sum(
+        relevant_info_gain(traj[..., [i, j], :], w, hyps[:, i, j], 0.01, 3, frames)
+        for i in range(4)
+        for j in range(i + 1, 4)
+    )
+    np.testing.assert_allclose(pair_info_gain(traj, w, hyps, 0.01, 3, frames), ref, rtol=1e-9)
+
+
+def test_explore_objective_adds_the_weighted_pair_information() -> None:
+    from planner.shell import DEFAULT_CONFIG, _Objective
+
+    hyps = np.zeros((2, 3, 3), dtype=int)
+    hyps[1, 0, 1] = hyps[1, 1, 0] = 1  # the hypotheses differ in the pair 0-1 only
+    traj = np.zeros((2, 2, 3, 3, 2))
+    traj[1, 0, 1:, 1, 0] = 0.5  # candidate 0 moves object 1 under hypothesis 1 only
+    traj[:, 1, 1:, 2, 0] = 0.5  # candidate 1 moves object 2 alike under both
+    hand = np.zeros((2, 3, 2))
+    frames, length, w = np.array([3, 3]), np.array([0.1, 0.1]), np.array([0.5, 0.5])
+    cfg = replace(DEFAULT_CONFIG, score=replace(DEFAULT_CONFIG.score, pair_info_weight=2.0,
+                                                coverage_weight=0.0))  # fmt: skip
+    v = _Objective(PlanMode.EXPLORE, None, cfg, 0.5, None, None, hyps)(traj, hand, length, w,
+                                                                      frames)  # fmt: skip
+    np.testing.assert_allclose(v["pair_info"], [np.log(2), 0.0], atol=1e-9)
+    assert v["score"][0] == pytest.approx(v["score"][1] - (1.0 + 2.0) * np.log(2))  # + info
+    for mode in (PlanMode.TASK, PlanMode.AUTO):  # task and auto scores never see it
+        with_h = _Objective(mode, None, cfg, 0.5, None, None, hyps)(traj, hand, length, w,
+                                                                    frames)  # fmt: skip
+        plain = _Objective(mode, None, cfg, 0.5)(traj, hand, length, w, frames)
+        np.testing.assert_array_equal(with_h["score"], plain["score"])
+        assert with_h["pair_info"].max() == 0.0
 
 
 def test_relevant_classes_group_hypotheses_that_agree_on_the_goals_pairs() -> None:
