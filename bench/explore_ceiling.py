@@ -10,12 +10,17 @@ the simulated world with the arm, each from the same start, and reads the belief
 accuracy after each. The best of them, chosen knowing the true joints, is a ceiling for
 a 1-push explorer that draws from that candidate space; the mean is what a random first
 push gives. ``--coverage-weights`` runs the explorer once per weight of its coverage term
-(``ScoreConfig.coverage_weight``); with ``--candidates 0`` only the explorer runs.
+(``ScoreConfig.coverage_weight``); ``--variant`` (repeatable) once per set of
+`ScoreConfig` / `OptimiserConfig` fields; with ``--candidates 0`` only the explorer runs.
 
     python bench/explore_ceiling.py --family dense --scenes 30 --candidates 48 \\
         --json bench/out/explore-ceiling-dense.json
     python bench/explore_ceiling.py --family dense --seed 1 --candidates 0 \\
         --coverage-weights 0,0.1,0.3,1,3 --json bench/out/explore-coverage-dense-s1.json
+    python bench/explore_ceiling.py --family dense --seed 1 --candidates 0 \\
+        --variant explore_search_hypotheses=2,pair_info_weight=0 \\
+        --variant pair_info_weight=0 --variant pair_info_weight=0.1 \\
+        --json bench/out/explore-variants-dense-s1.json
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import torch
 
 from brdpn.api import BRDPN
 from planner.api import PlanMode, PlanRequest
-from planner.config import PlannerConfig
+from planner.config import OptimiserConfig, PlannerConfig, ScoreConfig
 from planner.evaluate import EvalConfig, _belief_stats, _execute, _seed, explore_scene, random_push
 from planner.loop import observe_at_rest
 from planner.shell import DEFAULT_CONFIG, run_plan
@@ -45,16 +50,37 @@ RULE: dict[str, bool | float] = {}
 """`ScoreConfig` overrides beside the coverage weight (``--relative``, ``--coverage-move``)."""
 
 
+def variant(spec: str) -> PlannerConfig:
+    """The planner's configuration with ``field=value,...`` set (`ScoreConfig` or
+    `OptimiserConfig` fields, numbers or true/false), ``RULE`` under it."""
+    score, opt = dict(RULE), {}
+    fields = {f: "score" for f in ScoreConfig.__dataclass_fields__}
+    fields |= {f: "opt" for f in OptimiserConfig.__dataclass_fields__}
+    for item in filter(None, spec.split(",")):
+        name, _, text = item.partition("=")
+        if name not in fields:
+            raise SystemExit(f"--variant: no ScoreConfig or OptimiserConfig field {name!r}")
+        old = getattr(getattr(DEFAULT_CONFIG, fields[name]), name)
+        value = text.lower() == "true" if isinstance(old, bool) else type(old)(float(text))
+        (score if fields[name] == "score" else opt)[name] = value
+    return PlannerConfig(
+        score=replace(DEFAULT_CONFIG.score, **score), opt=replace(DEFAULT_CONFIG.opt, **opt)
+    )
+
+
 def first_push_accuracies(
     model: BRDPN,
     family: str,
     number: int,
     cfg: EvalConfig,
     candidates: int,
-    weights: tuple[float, ...] = (DEFAULT_CONFIG.score.coverage_weight,),
+    configs: dict[str, PlannerConfig] | None = None,
 ) -> dict:
-    """Pair accuracy after the explorer's first push (one per coverage weight) and after
+    """Pair accuracy after the explorer's first push (one per labelled planner
+    configuration; default: the planner's, labelled by its coverage weight) and after
     each random first push."""
+    if configs is None:
+        configs = {str(DEFAULT_CONFIG.score.coverage_weight): variant("")}
     scene, seed = explore_scene(family, number, cfg)
     truth = scene.relation_arrays()[0].astype(int)
     speed = PlanRequest(q_start=tuple(REST_Q)).speed
@@ -66,8 +92,7 @@ def first_push_accuracies(
         speed=speed, seed=_seed(seed, 17, 0),
     )  # fmt: skip
     paths = []
-    for wt in weights:
-        pc = PlannerConfig(score=replace(DEFAULT_CONFIG.score, coverage_weight=wt, **RULE))
+    for pc in configs.values():
         res = run_plan(model, start, req, pc)
         paths.append(res.push.path_xy if res.ok else None)
     rng = np.random.default_rng(_seed(seed, 29))
@@ -87,13 +112,13 @@ def first_push_accuracies(
                 continue
             state = model.observe(start, rec.pos, rec.hand, new_push=cfg.push_segments)
             acc.append(_belief_stats(model.belief(state), truth)["accuracy"])
-    E = len(weights)
+    E = len(configs)
     rand = np.array(acc[E:])
     some = candidates > 0 and bool(np.isfinite(rand).any())
     return {
         "scene": number, "seed": seed, "n_pairs": int(len(truth) * (len(truth) - 1) // 2),
         "prior": _belief_stats(model.belief(start), truth)["accuracy"],
-        "explorer": dict(zip(map(str, weights), acc[:E], strict=True)),
+        "explorer": dict(zip(configs, acc[:E], strict=True)),
         "random_mean": float(np.nanmean(rand)) if some else None,
         "random_best": float(np.nanmax(rand)) if some else None,
         "random": acc[E:],
@@ -113,6 +138,11 @@ def main() -> None:
         help="comma-separated ScoreConfig.coverage_weight values for the explorer "
         "(default: the planner's)",
     )  # fmt: skip
+    ap.add_argument(
+        "--variant", action="append", default=None,
+        help="field=value[,field=value...] of ScoreConfig/OptimiserConfig: one explorer run "
+        "per --variant (repeat it); replaces --coverage-weights",
+    )  # fmt: skip
     ap.add_argument("--relative", action="store_true", help="ScoreConfig.coverage_relative")
     ap.add_argument("--coverage-move", type=float, default=None, help="ScoreConfig.coverage_move")
     a = ap.parse_args()
@@ -120,23 +150,27 @@ def main() -> None:
         RULE["coverage_relative"] = True
     if a.coverage_move is not None:
         RULE["coverage_move"] = a.coverage_move
-    weights = (
-        (DEFAULT_CONFIG.score.coverage_weight,)
-        if a.coverage_weights is None
-        else tuple(float(x) for x in a.coverage_weights.split(","))
-    )
+    if a.variant:
+        configs = {spec: variant(spec) for spec in a.variant}
+    else:
+        weights = (
+            (DEFAULT_CONFIG.score.coverage_weight,)
+            if a.coverage_weights is None
+            else tuple(float(x) for x in a.coverage_weights.split(","))
+        )
+        configs = {str(w): variant(f"coverage_weight={w}") for w in weights}
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(1)
     model = BRDPN.load(a.model)
     cfg = EvalConfig(seed=a.seed)
     rows, t0 = [], time.perf_counter()
     for k in range(a.scenes):
-        r = first_push_accuracies(model, a.family, k, cfg, a.candidates, weights)
+        r = first_push_accuracies(model, a.family, k, cfg, a.candidates, configs)
         rows.append(r)
         ex = ", ".join(f"{w} {v:.3f}" for w, v in r["explorer"].items())
         rand = (f", random mean {r['random_mean']:.3f}, best of {a.candidates} "
                 f"{r['random_best']:.3f}" if r["random_best"] is not None else "")  # fmt: skip
-        print(f"scene {k}: prior {r['prior']:.3f}, explorer (coverage weight: accuracy) "
+        print(f"scene {k}: prior {r['prior']:.3f}, explorer (variant: accuracy) "
               f"{ex}{rand}", flush=True)  # fmt: skip
     with_random = [r for r in rows if r["random_best"] is not None]
     summary = {
@@ -144,7 +178,10 @@ def main() -> None:
         "model": model.version, "seed": a.seed, "wall_s": time.perf_counter() - t0,
         "mean_prior": float(np.mean([r["prior"] for r in rows])),
         "mean_explorer": {
-            str(w): float(np.nanmean([r["explorer"][str(w)] for r in rows])) for w in weights
+            c: float(np.nanmean([r["explorer"][c] for r in rows])) for c in configs
+        },
+        "scenes_explorer_at_least_95": {
+            c: int(sum(r["explorer"][c] >= 0.95 for r in rows)) for c in configs
         },
         "mean_random": None,
         "mean_best_in_hindsight": None,  # with random candidates only (a ceiling)
