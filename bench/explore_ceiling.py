@@ -143,6 +143,10 @@ def main() -> None:
         help="field=value[,field=value...] of ScoreConfig/OptimiserConfig: one explorer run "
         "per --variant (repeat it); replaces --coverage-weights",
     )  # fmt: skip
+    ap.add_argument(
+        "--explore-budget", type=int, default=EvalConfig.explore_budget,
+        help="the explorer's sample budget per push (the suite's --explore-budget)",
+    )  # fmt: skip
     ap.add_argument("--relative", action="store_true", help="ScoreConfig.coverage_relative")
     ap.add_argument("--coverage-move", type=float, default=None, help="ScoreConfig.coverage_move")
     a = ap.parse_args()
@@ -162,7 +166,7 @@ def main() -> None:
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(1)
     model = BRDPN.load(a.model)
-    cfg = EvalConfig(seed=a.seed)
+    cfg = EvalConfig(seed=a.seed, explore_budget=a.explore_budget)
     rows, t0 = [], time.perf_counter()
     for k in range(a.scenes):
         r = first_push_accuracies(model, a.family, k, cfg, a.candidates, configs)
@@ -175,7 +179,8 @@ def main() -> None:
     with_random = [r for r in rows if r["random_best"] is not None]
     summary = {
         "family": a.family, "scenes": a.scenes, "candidates": a.candidates,
-        "model": model.version, "seed": a.seed, "wall_s": time.perf_counter() - t0,
+        "model": model.version, "seed": a.seed, "explore_budget": a.explore_budget,
+        "wall_s": time.perf_counter() - t0,
         "mean_prior": float(np.mean([r["prior"] for r in rows])),
         "mean_explorer": {
             c: float(np.nanmean([r["explorer"][c] for r in rows])) for c in configs
