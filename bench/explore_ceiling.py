@@ -61,7 +61,14 @@ def variant(spec: str) -> PlannerConfig:
         if name not in fields:
             raise SystemExit(f"--variant: no ScoreConfig or OptimiserConfig field {name!r}")
         old = getattr(getattr(DEFAULT_CONFIG, fields[name]), name)
-        value = text.lower() == "true" if isinstance(old, bool) else type(old)(float(text))
+        if isinstance(old, bool):
+            if text.lower() not in ("true", "false"):
+                raise SystemExit(f"--variant: {name} takes true or false, got {text!r}")
+            value: bool | int | float = text.lower() == "true"
+        elif isinstance(old, (int, float)):
+            value = type(old)(float(text))
+        else:
+            raise SystemExit(f"--variant: {name} is not a number or a flag")
         (score if fields[name] == "score" else opt)[name] = value
     return PlannerConfig(
         score=replace(DEFAULT_CONFIG.score, **score), opt=replace(DEFAULT_CONFIG.opt, **opt)
@@ -77,10 +84,10 @@ def first_push_accuracies(
     configs: dict[str, PlannerConfig] | None = None,
 ) -> dict:
     """Pair accuracy after the explorer's first push (one per labelled planner
-    configuration; default: the planner's, labelled by its coverage weight) and after
-    each random first push."""
+    configuration; default: the planner's, labelled "default") and after each random first
+    push."""
     if configs is None:
-        configs = {str(DEFAULT_CONFIG.score.coverage_weight): variant("")}
+        configs = {"default": variant("")}
     scene, seed = explore_scene(family, number, cfg)
     truth = scene.relation_arrays()[0].astype(int)
     speed = PlanRequest(q_start=tuple(REST_Q)).speed
@@ -154,15 +161,15 @@ def main() -> None:
         RULE["coverage_relative"] = True
     if a.coverage_move is not None:
         RULE["coverage_move"] = a.coverage_move
+    if a.variant and a.coverage_weights is not None:
+        raise SystemExit("give --variant or --coverage-weights, not both")
     if a.variant:
         configs = {spec: variant(spec) for spec in a.variant}
-    else:
-        weights = (
-            (DEFAULT_CONFIG.score.coverage_weight,)
-            if a.coverage_weights is None
-            else tuple(float(x) for x in a.coverage_weights.split(","))
-        )
+    elif a.coverage_weights is not None:
+        weights = tuple(float(x) for x in a.coverage_weights.split(","))
         configs = {str(w): variant(f"coverage_weight={w}") for w in weights}
+    else:
+        configs = {"default": variant("")}
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(1)
     model = BRDPN.load(a.model)

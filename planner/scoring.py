@@ -199,13 +199,16 @@ def pair_info_gain(
     sigma: float,
     n_frames: int,
     lengths: np.ndarray | None = None,
+    skip: np.ndarray | None = None,
 ) -> np.ndarray:
     """Expected information (nats) a push gives about each pair's joint, summed over pairs.
 
     Per unordered pair (i, j), the information that the motion of its own two objects
-    gives about its class alone: the outcome ``y^ij_kh`` is the positions of objects i and
-    j at ``n_frames`` evenly spaced frames of the push's own horizon, plus isotropic
-    Gaussian noise of std ``sigma``, and the hypotheses are grouped by their class of that
+    gives about its class alone: the outcome ``y^ij_kh`` is the displacements of objects i
+    and j from the push's first frame (under hypothesis h: a later push of a sequence
+    starts from each hypothesis' own predicted positions) at ``n_frames`` evenly spaced
+    frames of the push's own horizon, plus isotropic Gaussian noise of std ``sigma``,
+    and the hypotheses are grouped by their class of that
     pair (as in `relevant_info_gain`), with `info_gain`'s pairwise bound:
 
         I_k = sum_{i<j} -sum_h w_h [log sum_h' w_h' e_khh' - log (sum_{h' ~ h} w_h' e_khh'
@@ -216,9 +219,10 @@ def pair_info_gain(
     would seem told whatever the push does to it (`info_gain` saturates so). It is 0 for
     pairs on whose class the hypotheses agree and for pairs the push leaves at rest under
     every hypothesis; each pair's term is at most the entropy of its class among them.
+    Pairs with an object marked in ``skip`` (a goal's "still" objects) do not count.
 
     Shapes: traj (H, K, T+1, N, 2), weights (H,), hypotheses (H, N, N) int, lengths (K,)
-    int -> (K,).
+    int, skip (N,) bool -> (K,).
     """
     traj = np.asarray(traj, dtype=float)
     H, K, T1, N = traj.shape[:4]
@@ -227,13 +231,17 @@ def pair_info_gain(
     hyp = np.asarray(hypotheses)[:H]
     iu, ju = np.triu_indices(N, 1)
     cls = hyp[:, iu, ju].T  # (P, H) class of every pair under every hypothesis
-    open_pairs = np.flatnonzero((cls != cls[:, :1]).any(1))
+    counted = np.ones(len(iu), dtype=bool)
+    if skip is not None:
+        sk = np.asarray(skip, dtype=bool)
+        counted = ~(sk[iu] | sk[ju])
+    open_pairs = np.flatnonzero((cls != cls[:, :1]).any(1) & counted)
     if len(open_pairs) == 0:
         return np.zeros(K)
     L = np.full(K, T1) if lengths is None else np.asarray(lengths, dtype=int)
     frac = np.linspace(0.0, 1.0, n_frames + 1)[1:]
     idx = np.round(frac[None] * (L[:, None] - 1)).astype(int)  # (K, F)
-    y = traj[:, np.arange(K)[:, None], idx]  # (H, K, F, N, 2)
+    y = traj[:, np.arange(K)[:, None], idx] - traj[:, :, :1]  # (H, K, F, N, 2) motion
     d2n = ((y[:, None] - y[None]) ** 2).sum((3, 5))  # (H, H, K, N): per object, over frames
     i, j = iu[open_pairs], ju[open_pairs]
     e = np.exp(-(d2n[..., i] + d2n[..., j]) / (8.0 * sigma**2))  # (H, H, K, P')

@@ -6,8 +6,10 @@
     search      elite-mixture CEM over push vectors (planner.optimizer), each candidate
                 -> contact path -> cheap feasibility -> 20 Hz pusher frames
                 -> rollout under the first ``search_hypotheses`` hypotheses
+                   (explore mode: the first ``explore_search_hypotheses``, by default all)
                 -> objective of the mode (planner.scoring)
-    rescore     the best few distinct candidates again under all H hypotheses
+    rescore     the best few distinct candidates again under all H hypotheses (none
+                when the search already used all)
     verify      best first, through IK + Ruckig (planner.trajectory) until one passes
 
 Later pushes of a sequence start from the previous push's predicted outcome under each
@@ -227,6 +229,10 @@ class _Objective:
         self.mode, self.cfg, self.aversion, self.classes = mode, cfg, aversion, classes
         self.hypotheses = hypotheses
         g = goal or Goal()
+        self.still: np.ndarray | None = None  # objects whose pairs the per-pair term skips
+        if hypotheses is not None and g.still:
+            self.still = np.zeros(np.shape(hypotheses)[-1], dtype=bool)
+            self.still[list(g.still)] = True
         if entropy is not None and g.still:  # moving a "still" object must not pay
             entropy = np.array(entropy, dtype=float)
             entropy[list(g.still), :] = 0.0
@@ -263,7 +269,7 @@ class _Objective:
             )
         if explore and self.hypotheses is not None and sc.pair_info_weight > 0:
             pair_info = pair_info_gain(
-                traj, w, self.hypotheses, sc.info_sigma, sc.info_frames, frames
+                traj, w, self.hypotheses, sc.info_sigma, sc.info_frames, frames, self.still
             )
         info_rel = info
         if self.classes is not None:

@@ -234,12 +234,27 @@ def test_pair_info_gain_counts_each_pair_by_the_motion_of_its_own_objects() -> N
     hyps = np.triu(rng.integers(0, 4, size=(5, 4, 4)), 1)
     hyps = hyps + hyps.transpose(0, 2, 1)
     frames = np.array([6, 4, 2])
+    motion = traj - traj[:, :, :1]  # each hypothesis from its own start (later pushes)
     ref = sum(
-        relevant_info_gain(traj[..., [i, j], :], w, hyps[:, i, j], 0.01, 3, frames)
+        relevant_info_gain(motion[..., [i, j], :], w, hyps[:, i, j], 0.01, 3, frames)
         for i in range(4)
         for j in range(i + 1, 4)
     )
     np.testing.assert_allclose(pair_info_gain(traj, w, hyps, 0.01, 3, frames), ref, rtol=1e-9)
+    skip = np.array([False, True, False, False])  # object 1 "still": its pairs do not count
+    ref_skip = sum(
+        relevant_info_gain(motion[..., [i, j], :], w, hyps[:, i, j], 0.01, 3, frames)
+        for i in range(4)
+        for j in range(i + 1, 4)
+        if 1 not in (i, j)
+    )
+    np.testing.assert_allclose(pair_info_gain(traj, w, hyps, 0.01, 3, frames, skip), ref_skip)
+    # a later push: the hypotheses start from different predicted places and stay there
+    rest = np.zeros((2, 1, 4, 4, 2))
+    rest[1, :, :, 0] = 0.05
+    two = np.zeros((2, 4, 4), dtype=int)
+    two[1, 0, 1] = two[1, 1, 0] = 1
+    assert pair_info_gain(rest, np.array([0.5, 0.5]), two, 0.01, 3)[0] == 0.0
 
 
 def test_explore_objective_adds_the_weighted_pair_information() -> None:
@@ -264,6 +279,8 @@ def test_explore_objective_adds_the_weighted_pair_information() -> None:
         plain = _Objective(mode, None, cfg, 0.5)(traj, hand, length, w, frames)
         np.testing.assert_array_equal(with_h["score"], plain["score"])
         assert with_h["pair_info"].max() == 0.0
+    still = _Objective(PlanMode.EXPLORE, Goal(still=(1,)), cfg, 0.5, None, None, hyps)
+    assert still(traj, hand, length, w, frames)["pair_info"][0] == 0.0  # 0-1 touches 1
 
 
 def test_relevant_classes_group_hypotheses_that_agree_on_the_goals_pairs() -> None:

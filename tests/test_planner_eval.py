@@ -304,6 +304,10 @@ def test_stored_episodes_are_reused_only_under_the_same_model_and_explore_rule()
     assert is_current({**ex, "explore_rule": rule}, versions, hashes, rule)
     assert not is_current({**ex, "explore_rule": rule}, versions, hashes, _RULE_BEFORE_COVERAGE)
     # a stamp from before a field existed has the field's earlier value
+    coverage_only = {k: rule[k] for k in ("coverage_weight", "coverage_move", "coverage_relative")}
+    now = {**rule, "explore_search_hypotheses": 8, "pair_info_weight": 0.1}
+    assert not is_current({**ex, "explore_rule": coverage_only}, versions, hashes, now)
+    assert is_current({**ex, "explore_rule": coverage_only}, versions, hashes, rule)
     session9 = {k: v for k, v in rule.items() if k != "explore_search_hypotheses"}
     assert is_current({**ex, "explore_rule": session9}, versions, hashes, rule)
     all8 = {**rule, "explore_search_hypotheses": 8}
