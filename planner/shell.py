@@ -242,6 +242,7 @@ class _Objective:
         self.entropy = entropy
         self.goal: GoalArrays = goal_arrays(goal)
         self.constraints = goal_arrays(Goal(keep_out=g.keep_out, still=g.still))
+        self.constrained = bool(g.keep_out or g.still)
         self.task_weight = cfg.score.explore_task_weight
 
     def __call__(
@@ -283,6 +284,9 @@ class _Objective:
         elif self.mode is PlanMode.EXPLORE:
             score = -(info + sc.coverage_weight * cover + sc.pair_info_weight * pair_info)
             score = score + c_risky
+            if self.constrained:  # as in auto's exploring search: what the goal asks kept
+                # weighs explore_constraint_weight times more against the information
+                score = score + sc.explore_constraint_weight * broken
         else:  # auto's exploring search: relevant information first, within the goal's
             # constraints (an exploring push must not break what the task needs kept)
             score = -info_rel + self.task_weight * risky + sc.explore_constraint_weight * broken

@@ -391,3 +391,21 @@ def test_explore_searches_under_every_hypothesis_and_task_under_the_first_few() 
     assert res.ok and seen[0] == 2  # DEFAULT_CONFIG.opt.search_hypotheses, then a rescore
     with pytest.raises(ValueError, match="explore_search_hypotheses"):
         OptimiserConfig(explore_search_hypotheses=0)
+
+
+def test_explore_keeps_a_goals_still_object_still_under_every_hypothesis() -> None:
+    """Pushing object 0 or 1 tells the coin-toss joint 0-1, but object 1 must stay: the
+    explorer may move it only up to its tolerance, under either hypothesis."""
+    scene = _scene([0.5, 0.5, 0, 0])
+
+    def worst_motion(res: object, i: int) -> float:
+        H = len(res.hypothesis_weights)
+        traj = DYN(np.repeat(POS[None], H, 0), np.zeros((H, 3, 2)), res.pred_hand[None],
+                   res.hypotheses)  # fmt: skip
+        return float(np.linalg.norm(traj[:, 0, :, i] - POS[i], axis=-1).max())
+
+    free = plan_scene(DYN, scene, _req(mode=PlanMode.EXPLORE, goal=None))
+    assert free.ok and worst_motion(free, 1) > 0.02  # unconstrained, it moves object 1
+    goal = Goal(still=(1,))
+    res = plan_scene(DYN, scene, _req(mode=PlanMode.EXPLORE, goal=goal))
+    assert res.ok and worst_motion(res, 1) <= goal.still_tolerance + 0.005
