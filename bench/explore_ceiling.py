@@ -57,7 +57,9 @@ def variant(spec: str) -> PlannerConfig:
     fields = {f: "score" for f in ScoreConfig.__dataclass_fields__}
     fields |= {f: "opt" for f in OptimiserConfig.__dataclass_fields__}
     for item in filter(None, spec.split(",")):
-        name, _, text = item.partition("=")
+        name, eq, text = item.partition("=")
+        if not eq:
+            raise SystemExit(f"--variant: expected field=value, got {item!r}")
         if name not in fields:
             raise SystemExit(f"--variant: no ScoreConfig or OptimiserConfig field {name!r}")
         old = getattr(getattr(DEFAULT_CONFIG, fields[name]), name)
@@ -66,7 +68,13 @@ def variant(spec: str) -> PlannerConfig:
                 raise SystemExit(f"--variant: {name} takes true or false, got {text!r}")
             value: bool | int | float = text.lower() == "true"
         elif isinstance(old, (int, float)):
-            value = type(old)(float(text))
+            try:
+                number = float(text)
+            except ValueError:
+                raise SystemExit(f"--variant: {name} takes a number, got {text!r}") from None
+            if isinstance(old, int) and not number.is_integer():
+                raise SystemExit(f"--variant: {name} takes an integer, got {text!r}")
+            value = type(old)(number)
         else:
             raise SystemExit(f"--variant: {name} is not a number or a flag")
         (score if fields[name] == "score" else opt)[name] = value
@@ -148,7 +156,7 @@ def main() -> None:
     ap.add_argument(
         "--variant", action="append", default=None,
         help="field=value[,field=value...] of ScoreConfig/OptimiserConfig: one explorer run "
-        "per --variant (repeat it); replaces --coverage-weights",
+        "per --variant (repeat it); not with --coverage-weights",
     )  # fmt: skip
     ap.add_argument(
         "--explore-budget", type=int, default=EvalConfig.explore_budget,

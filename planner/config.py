@@ -111,7 +111,8 @@ class ScoreConfig:
     info_frames: int = 4  # frames (evenly spaced, last included) the estimate compares
     explore_task_weight: float = 1.0  # task score weight inside auto's exploring objective
     explore_constraint_weight: float = 10.0  # ... and of its keep-out/still violations on
-    # top (an exploring push must not break what the goal needs kept)
+    # top (an exploring push must not break what the goal needs kept); explore mode adds
+    # the same on top of its constraint cost (since session 10)
     min_info_gain: float = 0.02  # nats: least goal-relevant gain of an exploring push
     explore_min_pushes_left: int = 3  # auto explores only with this many pushes left
     # (this one included): the exploring push and at least two task pushes after it

@@ -213,7 +213,10 @@ class _Objective:
     its own class); the search scores a prefix of the hypotheses, so a prefix is used.
     ``hypotheses`` (H, N, N), explore mode's per-pair information term (a prefix too).
     Mode AUTO is auto's exploring search: goal-relevant information first, the task score
-    as a tie-breaker.
+    as a tie-breaker. In explore mode a goal's "still" objects tell nothing (their motion
+    is left out of the information gain, their pairs out of coverage and the per-pair
+    term), and a goal's keep-out and still violations weigh ``explore_constraint_weight``
+    on top of the constraint cost, as in auto's exploring search.
     """
 
     def __init__(
@@ -243,6 +246,7 @@ class _Objective:
         self.goal: GoalArrays = goal_arrays(goal)
         self.constraints = goal_arrays(Goal(keep_out=g.keep_out, still=g.still))
         self.constrained = bool(g.keep_out or g.still)
+        self.still_objects = tuple(g.still)
         self.task_weight = cfg.score.explore_task_weight
 
     def __call__(
@@ -261,9 +265,12 @@ class _Objective:
         sc = self.cfg.score
         cost, met = task_cost(traj, hand, length, self.goal, sc)
         mean, std, risky = risk(cost, w, self.aversion)
-        info = info_gain(traj, w, sc.info_sigma, sc.info_frames, frames)
-        cover, pair_info = np.zeros_like(info), np.zeros_like(info)
         explore = self.mode is PlanMode.EXPLORE
+        told = traj
+        if explore and self.still_objects:  # a still object's motion must not pay
+            told = traj[:, :, :, np.setdiff1d(np.arange(traj.shape[3]), self.still_objects)]
+        info = info_gain(told, w, sc.info_sigma, sc.info_frames, frames)
+        cover, pair_info = np.zeros_like(info), np.zeros_like(info)
         if explore and self.entropy is not None and sc.coverage_weight > 0:
             cover = coverage_gain(
                 traj, w, self.entropy, sc.coverage_move, frames, sc.coverage_relative
@@ -284,8 +291,8 @@ class _Objective:
         elif self.mode is PlanMode.EXPLORE:
             score = -(info + sc.coverage_weight * cover + sc.pair_info_weight * pair_info)
             score = score + c_risky
-            if self.constrained:  # as in auto's exploring search: what the goal asks kept
-                # weighs explore_constraint_weight times more against the information
+            if self.constrained:  # as in auto's exploring search: explore_constraint_weight
+                # x the expected keep-out/still violation on top of the constraint cost
                 score = score + sc.explore_constraint_weight * broken
         else:  # auto's exploring search: relevant information first, within the goal's
             # constraints (an exploring push must not break what the task needs kept)

@@ -280,7 +280,22 @@ def test_explore_objective_adds_the_weighted_pair_information() -> None:
         np.testing.assert_array_equal(with_h["score"], plain["score"])
         assert with_h["pair_info"].max() == 0.0
     still = _Objective(PlanMode.EXPLORE, Goal(still=(1,)), cfg, 0.5, None, None, hyps)
-    assert still(traj, hand, length, w, frames)["pair_info"][0] == 0.0  # 0-1 touches 1
+    sv = still(traj, hand, length, w, frames)
+    assert sv["pair_info"][0] == 0.0  # 0-1 touches 1
+    assert sv["info"][0] == 0.0  # only object 1 told the hypotheses apart
+    # object 1 moves 0.5 m under hypothesis 1: 0.49 m beyond its tolerance, at 10 per metre
+    # in the constraint cost (risk-aware), then explore_constraint_weight (10) x its mean
+    excess = 0.5 - Goal().still_tolerance
+    c = np.array([0.0, 10.0 * excess]) + DEFAULT_CONFIG.score.effort_weight * 0.1
+    risky = (w * c).sum() + 0.5 * np.sqrt((w * (c - (w * c).sum()) ** 2).sum())
+    broken = 10.0 * excess * 0.5
+    assert sv["score"][0] == pytest.approx(risky + 10.0 * broken)
+    # without keep-out or still objects the score has no such term: bit-identical
+    plain = _Objective(PlanMode.EXPLORE, None, cfg, 0.5, None, None, hyps)(traj, hand, length,
+                                                                          w, frames)  # fmt: skip
+    assert plain["score"][1] == -(plain["info"][1] + 2.0 * plain["pair_info"][1]) + (
+        DEFAULT_CONFIG.score.effort_weight * 0.1
+    )
 
 
 def test_relevant_classes_group_hypotheses_that_agree_on_the_goals_pairs() -> None:
