@@ -297,7 +297,8 @@ def default_table(
     model: BRDPN, s9: tuple[BeliefState, int, np.ndarray], repeats: int, report: dict
 ) -> None:
     """The default request (2 s budget, auto, 8 hypotheses) at N = 9, ``repeats`` seeds, and
-    the same request in task mode; which mode each auto plan chose, and why."""
+    the same request in task and in explore mode; which mode each auto plan chose, and
+    why."""
     res = [run(model, *s9, seed=s) for s in range(repeats)]
     budget = PlanRequest(q_start=tuple(REST_Q)).time_budget_s
     default = {"budget_s": budget, **summarise(res)}
@@ -317,6 +318,10 @@ def default_table(
     print(f"\nauto chose: {', '.join(f'{m} x{modes.count(m)}' for m in sorted(set(modes)))}")
     print()
     print(table("The same request in task mode", "budget_s", report["default_task_mode"]))
+    explore = [run(model, *s9, seed=s, mode=PlanMode.EXPLORE) for s in range(repeats)]
+    report["default_explore_mode"] = [{"budget_s": budget, **summarise(explore)}]
+    print()
+    print(table("The same request in explore mode", "budget_s", report["default_explore_mode"]))
 
 
 def still_tasks(scenes: int, seed: int = 1000) -> list[tuple[object, int, int, np.ndarray, bool]]:
