@@ -155,6 +155,20 @@ def risk(
     return mean, std, mean + aversion * std
 
 
+def _outcome_frames(traj: np.ndarray, n_frames: int, lengths: np.ndarray | None) -> np.ndarray:
+    """Each push's predicted positions at ``n_frames`` evenly spaced frames of its own
+    horizon (``lengths[k]`` frames, the last included; default the whole T+1): the outcome
+    the information estimates compare.
+
+    Shapes: traj (H, K, T+1, N, 2), lengths (K,) int -> (H, K, n_frames, N, 2)
+    """
+    K, T1 = traj.shape[1:3]
+    L = np.full(K, T1) if lengths is None else np.asarray(lengths, dtype=int)
+    frac = np.linspace(0.0, 1.0, n_frames + 1)[1:]
+    idx = np.round(frac[None] * (L[:, None] - 1)).astype(int)  # (K, F)
+    return traj[:, np.arange(K)[:, None], idx]
+
+
 def info_gain(
     traj: np.ndarray,
     weights: np.ndarray,
@@ -178,13 +192,10 @@ def info_gain(
     Shapes: traj (H, K, T+1, N, 2), weights (H,), lengths (K,) int -> (K,).
     """
     traj = np.asarray(traj, dtype=float)
-    H, K, T1 = traj.shape[:3]
+    H, K = traj.shape[:2]
     if H == 1:
         return np.zeros(K)
-    L = np.full(K, T1) if lengths is None else np.asarray(lengths, dtype=int)
-    frac = np.linspace(0.0, 1.0, n_frames + 1)[1:]
-    idx = np.round(frac[None] * (L[:, None] - 1)).astype(int)  # (K, F)
-    y = traj[:, np.arange(K)[:, None], idx]  # (H, K, F, N, 2)
+    y = _outcome_frames(traj, n_frames, lengths)  # (H, K, F, N, 2)
     y = y.transpose(1, 0, 2, 3, 4).reshape(K, H, -1)  # (K, H, F*N*2)
     d2 = ((y[:, :, None] - y[:, None, :]) ** 2).sum(-1)  # (K, H, H), exact zeros kept
     w = np.asarray(weights, dtype=float)
@@ -199,7 +210,7 @@ def pair_info_gain(
     sigma: float,
     n_frames: int,
     lengths: np.ndarray | None = None,
-    skip: np.ndarray | None = None,
+    skip: tuple[int, ...] = (),
 ) -> np.ndarray:
     """Expected information (nats) a push gives about each pair's joint, summed over pairs.
 
@@ -219,29 +230,23 @@ def pair_info_gain(
     would seem told whatever the push does to it (`info_gain` saturates so). It is 0 for
     pairs on whose class the hypotheses agree and for pairs the push leaves at rest under
     every hypothesis; each pair's term is at most the entropy of its class among them.
-    Pairs with an object marked in ``skip`` (a goal's "still" objects) do not count.
+    Pairs with an object in ``skip`` (a goal's "still" objects) do not count.
 
     Shapes: traj (H, K, T+1, N, 2), weights (H,), hypotheses (H, N, N) int, lengths (K,)
-    int, skip (N,) bool -> (K,).
+    int -> (K,).
     """
     traj = np.asarray(traj, dtype=float)
-    H, K, T1, N = traj.shape[:4]
+    H, K, _, N = traj.shape[:4]
     if H == 1:
         return np.zeros(K)
     hyp = np.asarray(hypotheses)[:H]
     iu, ju = np.triu_indices(N, 1)
     cls = hyp[:, iu, ju].T  # (P, H) class of every pair under every hypothesis
-    counted = np.ones(len(iu), dtype=bool)
-    if skip is not None:
-        sk = np.asarray(skip, dtype=bool)
-        counted = ~(sk[iu] | sk[ju])
+    counted = ~(np.isin(iu, skip) | np.isin(ju, skip))
     open_pairs = np.flatnonzero((cls != cls[:, :1]).any(1) & counted)
     if len(open_pairs) == 0:
         return np.zeros(K)
-    L = np.full(K, T1) if lengths is None else np.asarray(lengths, dtype=int)
-    frac = np.linspace(0.0, 1.0, n_frames + 1)[1:]
-    idx = np.round(frac[None] * (L[:, None] - 1)).astype(int)  # (K, F)
-    y = traj[:, np.arange(K)[:, None], idx] - traj[:, :, :1]  # (H, K, F, N, 2) motion
+    y = _outcome_frames(traj, n_frames, lengths) - traj[:, :, :1]  # (H, K, F, N, 2) motion
     d2n = ((y[:, None] - y[None]) ** 2).sum((3, 5))  # (H, H, K, N): per object, over frames
     i, j = iu[open_pairs], ju[open_pairs]
     e = np.exp(-(d2n[..., i] + d2n[..., j]) / (8.0 * sigma**2))  # (H, H, K, P')

@@ -232,10 +232,6 @@ class _Objective:
         self.mode, self.cfg, self.aversion, self.classes = mode, cfg, aversion, classes
         self.hypotheses = hypotheses
         g = goal or Goal()
-        self.still: np.ndarray | None = None  # objects whose pairs the per-pair term skips
-        if hypotheses is not None and g.still:
-            self.still = np.zeros(np.shape(hypotheses)[-1], dtype=bool)
-            self.still[list(g.still)] = True
         if entropy is not None and g.still:  # moving a "still" object must not pay
             entropy = np.array(entropy, dtype=float)
             entropy[list(g.still), :] = 0.0
@@ -277,7 +273,13 @@ class _Objective:
             )
         if explore and self.hypotheses is not None and sc.pair_info_weight > 0:
             pair_info = pair_info_gain(
-                traj, w, self.hypotheses, sc.info_sigma, sc.info_frames, frames, self.still
+                traj,
+                w,
+                self.hypotheses,
+                sc.info_sigma,
+                sc.info_frames,
+                frames,
+                self.still_objects,
             )
         info_rel = info
         if self.classes is not None:

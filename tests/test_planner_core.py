@@ -241,7 +241,7 @@ def test_pair_info_gain_counts_each_pair_by_the_motion_of_its_own_objects() -> N
         for j in range(i + 1, 4)
     )
     np.testing.assert_allclose(pair_info_gain(traj, w, hyps, 0.01, 3, frames), ref, rtol=1e-9)
-    skip = np.array([False, True, False, False])  # object 1 "still": its pairs do not count
+    skip = (1,)  # object 1 "still": its pairs do not count
     ref_skip = sum(
         relevant_info_gain(motion[..., [i, j], :], w, hyps[:, i, j], 0.01, 3, frames)
         for i in range(4)
