@@ -90,11 +90,17 @@ def test_unknown_and_closed_sessions_get_not_found(tmp_path: Path, backend: Back
             deadline = time.monotonic() + 10
             while True:  # the closed session's keys are undeclared in the background
                 replies = _get(z, keys.session(sid, "belief"))
-                _assert_not_found(replies, 1)
-                if "never created" in replies[0][1]["message"] or time.monotonic() > deadline:
+                # a query that races the undeclaring may get no reply at all, which
+                # PROTOCOL.md defines as not_found too (the client maps it so); never two
+                _assert_not_found(replies, len(replies))
+                assert len(replies) <= 1, replies
+                done = bool(replies) and "never created" in replies[0][1]["message"]
+                if done or time.monotonic() > deadline:
                     break
                 time.sleep(0.05)
-            assert "never created" in replies[0][1]["message"], "fallback never took over"
+            assert done, "fallback never took over"
+            for _ in range(5):  # once retired: exactly one not_found, every time
+                _assert_not_found(_get(z, keys.session(sid, "belief")), 1)
     finally:
         svc.close()
 
