@@ -58,6 +58,9 @@ shifts a class's log-odds by at most log(1e6))."""
 EVIDENCE_WEIGHT: float = 1.0
 """Default `BRDPN.evidence_weight`."""
 
+PRIOR_CORRECTION: float = 0.0
+"""Default `BRDPN.prior_correction` (0: the belief net's probabilities as trained)."""
+
 REST_FRAMES: int = 2
 """Frames at rest (objects still, pusher out of range) a new push segment starts with."""
 
@@ -228,6 +231,25 @@ def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndar
     return a
 
 
+def loss_weighting_prior(meta: dict[str, Any], n_classes: int) -> np.ndarray | None:
+    """The class frequencies a model's belief net's loss was weighted by, from its
+    metadata (``TrainConfig.class_weighting``: w_c = 1 / sqrt(prior_c), floored at 1e-3 as
+    in training), padded to the 4 classes with ones; None when its training recorded no
+    class weighting. ``prior ** (alpha / 2)`` is `BRDPN.prior_correction`'s factor.
+
+    Shapes: -> (4,)
+    """
+    training = meta.get("belief_training") or {}
+    if not (training.get("train_config") or {}).get("class_weighting"):
+        return None
+    prior = (training.get("recipe") or {}).get("class_prior") or meta.get("class_prior")
+    if prior is None or len(prior) < n_classes:
+        return None
+    out = np.ones(NUM_JOINT_CLASSES)
+    out[:n_classes] = np.maximum(np.asarray(prior[:n_classes], dtype=float), 1e-3)
+    return out
+
+
 class BRDPN:
     """Physics predictor + belief regulator behind a numpy, SI-unit interface."""
 
@@ -265,6 +287,8 @@ class BRDPN:
         self.evidence_weight = float(self.meta.get("evidence_weight", EVIDENCE_WEIGHT))
         veto = self.meta.get("fixed_veto_m", FIXED_VETO_M)
         self.fixed_veto_m = math.inf if veto is None else float(veto)
+        self._loss_prior = loss_weighting_prior(self.meta, self.model_classes)
+        self.prior_correction = float(self.meta.get("prior_correction", PRIOR_CORRECTION))
 
     @property
     def fixed_veto_m(self) -> float:
@@ -301,6 +325,32 @@ class BRDPN:
         if not (np.isfinite(w) and w >= 0):
             raise ValueError(f"evidence_weight must be finite and >= 0, got {w!r}")
         self._evidence_weight = float(w)
+
+    @property
+    def prior_correction(self) -> float:
+        """How much of the class weighting of the belief net's training loss ``belief``
+        takes back out, from 0 (none: the net's probabilities as trained) to 1 (all).
+
+        A net trained with the loss weight w_c = 1 / sqrt(prior_c) of class c
+        (``TrainConfig.class_weighting``) learns p_w(c | x) proportional to
+        w_c p(c | x): it over-calls the rare jointed classes wherever the motion says
+        little, e.g. on pairs that have not moved. ``belief`` multiplies the net's
+        probabilities by w_c ** -alpha = prior_c ** (alpha / 2) and renormalises, so 1
+        gives the posterior under the training set's class frequencies (Menon et al.,
+        "Long-tail learning via logit adjustment", 2021). The prior fallback (no frames
+        yet) is left alone: it is the frequencies themselves. No effect on a net trained
+        without class weighting. A model's ``meta["prior_correction"]`` overrides the
+        default `PRIOR_CORRECTION`. In [0, 1]."""
+        return self._prior_correction
+
+    @prior_correction.setter
+    def prior_correction(self, alpha: float) -> None:
+        if not (0.0 <= alpha <= 1.0):  # nan refused
+            raise ValueError(f"prior_correction must be in [0, 1], got {alpha!r}")
+        self._prior_correction = float(alpha)
+        self._correction = (
+            None if self._loss_prior is None or alpha == 0 else self._loss_prior ** (alpha / 2.0)
+        )
 
     @property
     def rollout_workers(self) -> int:
@@ -584,6 +634,9 @@ class BRDPN:
             fused = np.exp(lp - lp.max(-1, keepdims=True)) * (raw > 0)
             total = fused.sum(-1, keepdims=True)  # 0 on the diagonal (no belief there)
             raw = np.where(total > 0, fused / np.where(total > 0, total, 1.0), raw)
+        if self._correction is not None and state.raw is not None:
+            raw = raw * self._correction  # the loss weighting out (``prior_correction``);
+            # the segments' evidence is a ratio of two net outputs, so it carries none
         allowed = self._allowed_now(state)
         b = raw * allowed
         total = b.sum(-1, keepdims=True)

@@ -441,9 +441,18 @@ def belief_trajectory_probs(
 
 @torch.no_grad()
 def evaluate_belief(
-    net: BeliefNet, val: TrajectorySet, max_traj: int, chunk: int = 8
+    net: BeliefNet,
+    val: TrajectorySet,
+    max_traj: int,
+    chunk: int = 8,
+    class_scale: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Accuracy of the causal belief (argmax of the symmetrised probabilities).
+
+    ``class_scale`` (C,) multiplies the probabilities before they are renormalised and
+    read (`brdpn.api.BRDPN.prior_correction`'s factor; None: as the net gives them).
+    ``nll_mean``: the mean negative log-likelihood (nats, probabilities floored at 1e-6)
+    of the true class over object pairs and frames, a calibration figure.
 
     ``acc_mean``: object pairs, averaged over all frames; ``acc_final``: at the last
     frame; ``acc_jointed_mean`` / ``acc_unjointed_mean``: jointed / unjointed pairs only,
@@ -455,11 +464,15 @@ def evaluate_belief(
     net.eval()
     idx_all = np.arange(min(len(val), max_traj))
     hit = tot = hit_j = tot_j = hit_f = tot_f = hit_p = tot_p = 0.0
-    hit0 = tot0 = 0.0
+    hit0 = tot0 = nll = 0.0
+    scale = None if class_scale is None else torch.as_tensor(class_scale, dtype=torch.float32)
     for s in range(0, len(idx_all), chunk):
         idx = idx_all[s : s + chunk]
         probs, graph = belief_trajectory_probs(net, val, idx)
         probs = 0.5 * (probs + probs[reverse_pairs(graph)])
+        if scale is not None:
+            probs = probs * scale.to(probs.device)[: probs.shape[-1]]
+            probs = probs / probs.sum(-1, keepdim=True)
         pred = probs.argmax(-1)  # (P, W)
         obj = (graph.pair_i >= 0) & (graph.pair_j >= 0)
         lab = torch.zeros_like(graph.pair_i)
@@ -467,6 +480,8 @@ def evaluate_belief(
             graph.pair_scene[obj], graph.pair_i[obj], graph.pair_j[obj]
         ]
         ok = (pred == lab[:, None]).double()
+        p_true = probs.gather(-1, lab[:, None, None].expand(-1, probs.shape[1], 1))[..., 0]
+        nll -= float(torch.log(p_true[obj].clamp_min(1e-6)).double().sum())
         hit += float(ok[obj].sum())
         tot += float(ok[obj].numel())
         j = obj & (lab > 0)
@@ -487,6 +502,7 @@ def evaluate_belief(
         "acc_balanced_mean": 0.5
         * (hit_j / max(tot_j, 1.0) + (hit - hit_j) / max(tot - tot_j, 1.0)),
         "acc_paper_final": hit_p / tot_p,
+        "nll_mean": nll / tot,
     }
 
 

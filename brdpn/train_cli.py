@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from brdpn.api import BRDPN
+from brdpn.api import BRDPN, loss_weighting_prior
 from brdpn.belief_net import BeliefNet
 from brdpn.data import TrajectorySet, load_dataset
 from brdpn.physics import PhysicsNet
@@ -134,6 +134,34 @@ def _net_source(spec: str, kind: str, joints: str | None) -> tuple[Any, dict[str
     return net, {"source": spec, **{k: meta.get(k) for k in keys}}
 
 
+def _alphas(text: str) -> list[float]:
+    """``--prior-correction`` of ``evaluate``: comma-separated values in [0, 1]."""
+    try:
+        out = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers in [0, 1], got {text!r}") from None
+    if not out or not all(0.0 <= a <= 1.0 for a in out):
+        raise argparse.ArgumentTypeError(f"expected numbers in [0, 1], got {text!r}")
+    return out
+
+
+def _alpha(text: str) -> float:
+    """``--prior-correction`` of ``package``: one value in [0, 1]."""
+    out = _alphas(text)
+    if len(out) != 1:
+        raise argparse.ArgumentTypeError(f"expected one number in [0, 1], got {text!r}")
+    return out[0]
+
+
+def _class_scale(meta: dict[str, Any], net: BeliefNet, alpha: float | None) -> np.ndarray | None:
+    """`BRDPN.prior_correction`'s factor (C,) for a belief net under a model's metadata
+    (``meta["belief_training"]``), or None (alpha None or 0, or no class weighting)."""
+    prior = loss_weighting_prior(meta, net.config.n_classes)
+    if prior is None or not alpha:
+        return None
+    return prior[: net.config.n_classes] ** (alpha / 2.0)
+
+
 def _package(args: argparse.Namespace) -> int:
     physics, pinfo = _net_source(args.physics, "physics", args.joints)
     belief, binfo = _net_source(args.belief, "belief", args.joints)
@@ -150,6 +178,8 @@ def _package(args: argparse.Namespace) -> int:
         "belief_training": binfo,
         "note": args.note,
     }
+    if args.prior_correction is not None:
+        meta["prior_correction"] = args.prior_correction
     if args.val:
         from brdpn.train import evaluate_belief, evaluate_physics
 
@@ -159,7 +189,9 @@ def _package(args: argparse.Namespace) -> int:
             "set": args.val,
             "n_trajectories": n,
             "physics_true_joints": evaluate_physics(physics, val, args.horizon, n),
-            "belief": evaluate_belief(belief, val, n),
+            "belief": evaluate_belief(
+                belief, val, n, class_scale=_class_scale(meta, belief, args.prior_correction)
+            ),
             "command": "brdpn-train " + " ".join(args.argv),
         }
     model = BRDPN(physics, belief, meta)
@@ -182,19 +214,29 @@ def _evaluate(args: argparse.Namespace) -> int:
             j = args.joints
             m = import_release(root / f"PN_{j}.hdf5", root / f"TPN_{j}.hdf5", root / "scalers.json")
             nets: list[Any] = [m.physics, m.belief_net]
+            bmeta = m.meta
         elif Path(stem).with_suffix(".json").is_file() and "physics_config" in json.loads(
             Path(stem).with_suffix(".json").read_text()
         ):
             m = BRDPN.load(stem)
             nets = [m.physics, m.belief_net]
+            bmeta = m.meta
         else:
-            nets = [load_trained_net(stem)[0]]
+            net, cmeta = load_trained_net(stem)
+            nets, bmeta = [net], {"belief_training": cmeta}
         res: dict[str, Any] = {}
         for net in nets:
             if isinstance(net, PhysicsNet):
                 res["physics"] = evaluate_physics(net, val, args.horizon, args.max_traj)
-            else:
+            elif args.prior_correction is None:
                 res["belief"] = evaluate_belief(net, val, args.max_traj)
+            else:  # one figure per alpha, under the model's (or checkpoint's) loss weighting
+                res["belief"] = {
+                    str(a): evaluate_belief(
+                        net, val, args.max_traj, class_scale=_class_scale(bmeta, net, a)
+                    )
+                    for a in args.prior_correction
+                }
         out[stem] = res
     print(json.dumps(out, indent=1))
     return 0
@@ -233,6 +275,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-traj", type=int, default=10_000)
     s.add_argument("--allow-partial", action="store_true")
     s.add_argument("--threads", type=int, default=1)
+    s.add_argument(
+        "--prior-correction", type=_alphas, default=None,
+        help="comma-separated BRDPN.prior_correction values: belief figures for each",
+    )  # fmt: skip
     s = sub.add_parser("average", help="average the parameters of checkpoints of one net")
     s.add_argument("checkpoint", nargs="+", help="training checkpoint stems")
     s.add_argument("--out", required=True, help="checkpoint stem to write")
@@ -251,6 +297,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--note", default="")
     s.add_argument("--joints", choices=("fixed", "mixed"), default=None, help="for release:")
     s.add_argument("--val", default=None, help="embed validation figures on this set")
+    s.add_argument(
+        "--prior-correction", type=_alpha, default=None,
+        help="BRDPN.prior_correction written into the model (0-1; default: none written)",
+    )  # fmt: skip
     s.add_argument("--horizon", type=int, default=100)
     s.add_argument("--max-traj", type=int, default=10_000, help="first N validation trajectories")
     return p

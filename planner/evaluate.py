@@ -49,7 +49,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from brdpn.api import BRDPN, DISTANCE_SMOOTHING, DISTANCE_WARMUP, EVIDENCE_WEIGHT
+from brdpn.api import (
+    BRDPN,
+    DISTANCE_SMOOTHING,
+    DISTANCE_WARMUP,
+    EVIDENCE_WEIGHT,
+    PRIOR_CORRECTION,
+)
 from brdpn.eval import contact_fixed_relations, no_joint_relations, pair_accuracy, true_relations
 from planner import candidates as cand
 from planner.api import Goal, ObjectTarget, PlanMode, PlanRequest, explore
@@ -112,6 +118,8 @@ class EvalConfig:
             before 2026-12-14.
         evidence_weight: `BRDPN.evidence_weight` for the loaded models (how much the
             closed push segments' evidence counts); None: each model's own.
+        prior_correction: `BRDPN.prior_correction` for the loaded models (how much of the
+            belief loss's class weighting is taken out); None: each model's own.
         models: BRDPN model per joint variant (name or path stem).
     """
 
@@ -134,6 +142,7 @@ class EvalConfig:
     arm: bool = True
     push_segments: bool = True
     evidence_weight: float | None = None
+    prior_correction: float | None = None
     models: tuple[tuple[str, str], ...] = (("fixed", "default-fixed"), ("mixed", "default-mixed"))
 
     def __post_init__(self) -> None:
@@ -143,6 +152,9 @@ class EvalConfig:
         w = self.evidence_weight
         if w is not None and not (np.isfinite(w) and w >= 0):
             raise ValueError(f"evidence_weight: must be finite and >= 0, got {w}")
+        a = self.prior_correction
+        if a is not None and not (0.0 <= a <= 1.0):
+            raise ValueError(f"prior_correction: must be in [0, 1], got {a}")
         for name in ("explore_scenes", "explore_pushes", "explore_budget"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
@@ -172,6 +184,8 @@ class EvalConfig:
             own.pop(name)
         if own["evidence_weight"] is None:  # absent before 2026-12-14, like push_segments:
             own.pop("evidence_weight")  # so configurations of that behaviour keep their hash
+        if own["prior_correction"] is None:  # absent before session 11: likewise
+            own.pop("prior_correction")
         if not own["push_segments"]:
             own.pop("push_segments")
         planner = asdict(DEFAULT_CONFIG)
@@ -653,6 +667,8 @@ def weights_hash(model: BRDPN) -> str:
     rule = f"fixed_veto_m={model.fixed_veto_m!r},{DISTANCE_SMOOTHING!r},{DISTANCE_WARMUP}"
     if model.evidence_weight != EVIDENCE_WEIGHT:
         rule += f",evidence_weight={model.evidence_weight!r}"
+    if model.prior_correction != PRIOR_CORRECTION:
+        rule += f",prior_correction={model.prior_correction!r}"
     h.update(rule.encode())
     return h.hexdigest()[:10]
 
@@ -696,9 +712,11 @@ def _jobs(cfg: EvalConfig) -> list[tuple]:
 def _load_models(cfg: EvalConfig) -> dict[str, BRDPN]:
     """The models of ``cfg`` per joint variant (mixed always: the exploration suite's)."""
     models = {v: BRDPN.load(cfg.model_name(v)) for v in sorted({*cfg.variants, "mixed"})}
-    if cfg.evidence_weight is not None:
-        for m in models.values():
+    for m in models.values():
+        if cfg.evidence_weight is not None:
             m.evidence_weight = cfg.evidence_weight
+        if cfg.prior_correction is not None:
+            m.prior_correction = cfg.prior_correction
     return models
 
 
@@ -866,6 +884,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-arm", action="store_true", help="kinematic pusher (fallback only)")
     ap.add_argument("--no-push-segments", action="store_true", help="one continuous belief history")
     ap.add_argument("--evidence-weight", type=float, default=None, help="default: the model's")
+    ap.add_argument("--prior-correction", type=float, default=None,
+                    help="BRDPN.prior_correction, 0-1 (default: the model's)")  # fmt: skip
     ap.add_argument("--fixed-model", default=d.model_name("fixed"))
     ap.add_argument("--mixed-model", default=d.model_name("mixed"))
     ap.add_argument("--threads", type=int, default=1, help="torch threads (per worker)")
@@ -889,6 +909,7 @@ def main(argv: list[str] | None = None) -> None:
         explore_pushes=args.explore_pushes, explore_families=_tuple(args.explore_families),
         explore_budget=args.explore_budget, arm=not args.no_arm,
         push_segments=not args.no_push_segments, evidence_weight=args.evidence_weight,
+        prior_correction=args.prior_correction,
         models=(("fixed", args.fixed_model), ("mixed", args.mixed_model)),
     )  # fmt: skip
     records, meta = run(cfg, args.out, fresh=args.fresh, workers=args.workers)

@@ -229,6 +229,43 @@ def test_evidence_weight_tempers_the_kept_evidence(
         model.evidence_weight = 1.0
 
 
+def _weighted(model: BRDPN, weighting: bool = True, **meta: object) -> BRDPN:
+    """``model``'s nets under the metadata of a belief net trained with (or without) the
+    class-weighted loss, on a set of the given class frequencies."""
+    prior = [0.8, 0.2] if model.model_classes == 2 else [0.82, 0.06, 0.06, 0.06]
+    training = {"train_config": {"class_weighting": weighting}, "recipe": {"class_prior": prior}}
+    return BRDPN(model.physics, model.belief_net, {"belief_training": training, **meta})
+
+
+def test_prior_correction_takes_the_loss_weighting_out(model: BRDPN) -> None:
+    m = _weighted(model)
+    m.fixed_veto_m = float("inf")
+    assert m.prior_correction == 0.0  # the default: the net as trained
+    d, pos, hand = _scene()
+    s0 = m.new_belief(d)
+    s = m.observe(m.observe(s0, pos[:6], hand[:6]), pos[6:], hand[6:], new_push=True)
+    C, off = m.model_classes, ~np.eye(N, dtype=bool)
+    prior = np.array([0.8, 0.2] if C == 2 else [0.82, 0.06, 0.06, 0.06])
+    as_trained, at_rest = m.belief(s), m.belief(s0)
+    for alpha in (0.5, 1.0):
+        m.prior_correction = alpha
+        want = as_trained[off][:, :C] * prior ** (alpha / 2)  # w_c ** -alpha
+        want /= want.sum(-1, keepdims=True)
+        b = m.belief(s)
+        np.testing.assert_allclose(b[off][:, :C], want, atol=1e-9)
+        assert (b[off][:, 0] > as_trained[off][:, 0]).all()  # "none" is the common class
+        np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
+        np.testing.assert_array_equal(m.belief(s0), at_rest)  # the prior itself: unchanged
+    unweighted = _weighted(model, weighting=False, prior_correction=1.0)
+    unweighted.fixed_veto_m = float("inf")
+    assert unweighted.prior_correction == 1.0  # read from the metadata ...
+    np.testing.assert_allclose(unweighted.belief(s), as_trained, atol=1e-12)  # ... no effect
+    for bad in (float("nan"), -0.1, 1.5):
+        with pytest.raises(ValueError, match="prior_correction"):
+            m.prior_correction = bad
+    assert m.prior_correction == 1.0
+
+
 def test_a_new_push_restarts_the_history_velocity_and_rescoring_window(model: BRDPN) -> None:
     d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
     a = model.observe(model.new_belief(d), pos_a, hand_a)

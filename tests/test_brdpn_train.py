@@ -107,12 +107,34 @@ def test_cli_trains_and_packages_a_loadable_model(tmp_path: Path) -> None:
     pkg += ["--belief", str(tmp_path / "b" / "best"), "--out", str(stem)]
     assert train_main(pkg) == 0
     m = BRDPN.load(stem)
-    assert m.joints == "fixed"
+    assert m.joints == "fixed" and m.prior_correction == 0.0  # none written
     meta = json.loads(stem.with_suffix(".json").read_text())
     assert "rollout_cm" in meta["physics_training"]["metrics"]
     assert "acc_mean" in meta["belief_training"]["metrics"]
+    assert train_main([*pkg[:-1], str(tmp_path / "half"), "--prior-correction", "0.5"]) == 0
+    half = BRDPN.load(tmp_path / "half")
+    assert half.prior_correction == 0.5 and half._correction is not None  # class-weighted net
+    with pytest.raises(SystemExit):  # refused before anything is written
+        train_main([*pkg[:-1], str(tmp_path / "bad"), "--prior-correction", "1.5"])
+    assert not (tmp_path / "bad.json").exists()
     assert train_main(["physics", "--joints", "fixed", "--toy", "4", "--out", str(tmp_path / "x"),
                        "--set", "batch_size=0"]) == 2  # fmt: skip
+
+
+def test_evaluate_belief_reads_the_probabilities_under_a_class_scale(toy: tuple) -> None:
+    from brdpn.belief_net import BeliefConfig
+    from brdpn.train import build_net, evaluate_belief
+
+    _, val = toy
+    net = build_net(BeliefConfig(n_classes=2))
+    plain = evaluate_belief(net, val, 4)
+    assert evaluate_belief(net, val, 4, class_scale=np.ones(2)) == pytest.approx(plain, abs=1e-6)
+    assert 0 < plain["nll_mean"] < 20
+    # all weight on "none": every pair called unjointed (all frames, every jointed pair wrong)
+    none = evaluate_belief(net, val, 4, class_scale=np.array([1.0, 1e-12]))
+    assert none["acc_jointed_mean"] == 0.0 and none["acc_unjointed_mean"] == 1.0
+    fixed = evaluate_belief(net, val, 4, class_scale=np.array([1e-12, 1.0]))
+    assert fixed["acc_jointed_mean"] == 1.0 and fixed["acc_unjointed_mean"] == 0.0
 
 
 def test_checkpoint_refuses_missing_files_and_unknown_config_fields(tmp_path: Path) -> None:

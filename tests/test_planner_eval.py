@@ -257,7 +257,7 @@ def test_parallel_workers_give_the_serial_records(tmp_path, monkeypatch) -> None
     assert [outcome(r) for r in again] == [outcome(r) for r in parallel]
 
 
-def test_episode_model_hash_follows_weights_and_the_fixed_veto() -> None:
+def test_episode_model_hash_follows_weights_and_the_belief_rules() -> None:
     a, b = BRDPN.untrained("fixed", seed=0), BRDPN.untrained("fixed", seed=1)
     assert weights_hash(a) == weights_hash(BRDPN.untrained("fixed", seed=0))
     assert weights_hash(a) != weights_hash(b)
@@ -267,6 +267,9 @@ def test_episode_model_hash_follows_weights_and_the_fixed_veto() -> None:
     off = weights_hash(a)
     a.evidence_weight = 0.5
     assert weights_hash(a) != off
+    tempered = weights_hash(a)
+    a.prior_correction = 0.5
+    assert weights_hash(a) != tempered
 
 
 def test_the_explore_rule_is_left_out_of_the_fingerprint(monkeypatch: pytest.MonkeyPatch) -> None:
