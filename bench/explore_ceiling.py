@@ -37,7 +37,7 @@ import torch
 
 from brdpn.api import BRDPN
 from planner.api import PlanMode, PlanRequest
-from planner.config import OptimiserConfig, PlannerConfig, ScoreConfig
+from planner.config import OptimiserConfig, PlannerConfig, PushSpace, ScoreConfig
 from planner.evaluate import EvalConfig, _belief_stats, _execute, _seed, explore_scene, random_push
 from planner.loop import observe_at_rest
 from planner.shell import DEFAULT_CONFIG, run_plan
@@ -51,17 +51,19 @@ RULE: dict[str, bool | float] = {}
 
 
 def variant(spec: str) -> PlannerConfig:
-    """The planner's configuration with ``field=value,...`` set (`ScoreConfig` or
-    `OptimiserConfig` fields, numbers or true/false), ``RULE`` under it."""
-    score, opt = dict(RULE), {}
+    """The planner's configuration with ``field=value,...`` set (`ScoreConfig`,
+    `OptimiserConfig` or `PushSpace` fields, numbers or true/false), ``RULE`` under it.
+    `PushSpace` fields change the explorer's pushes only, not the random ones."""
+    sections: dict[str, dict] = {"score": dict(RULE), "opt": {}, "push": {}}
     fields = {f: "score" for f in ScoreConfig.__dataclass_fields__}
     fields |= {f: "opt" for f in OptimiserConfig.__dataclass_fields__}
+    fields |= {f: "push" for f in PushSpace.__dataclass_fields__}
     for item in filter(None, spec.split(",")):
         name, eq, text = item.partition("=")
         if not eq:
             raise SystemExit(f"--variant: expected field=value, got {item!r}")
         if name not in fields:
-            raise SystemExit(f"--variant: no ScoreConfig or OptimiserConfig field {name!r}")
+            raise SystemExit(f"--variant: no such config field {name!r}")
         old = getattr(getattr(DEFAULT_CONFIG, fields[name]), name)
         if isinstance(old, bool):
             if text.lower() not in ("true", "false"):
@@ -77,10 +79,10 @@ def variant(spec: str) -> PlannerConfig:
             value = type(old)(number)
         else:
             raise SystemExit(f"--variant: {name} is not a number or a flag")
-        (score if fields[name] == "score" else opt)[name] = value
-    return PlannerConfig(
-        score=replace(DEFAULT_CONFIG.score, **score), opt=replace(DEFAULT_CONFIG.opt, **opt)
-    )
+        sections[fields[name]][name] = value
+    return replace(DEFAULT_CONFIG, **{
+        k: replace(getattr(DEFAULT_CONFIG, k), **v) for k, v in sections.items()
+    })  # fmt: skip
 
 
 def first_push_accuracies(
@@ -155,8 +157,8 @@ def main() -> None:
     )  # fmt: skip
     ap.add_argument(
         "--variant", action="append", default=None,
-        help="field=value[,field=value...] of ScoreConfig/OptimiserConfig: one explorer run "
-        "per --variant (repeat it); not with --coverage-weights",
+        help="field=value[,field=value...] of ScoreConfig/OptimiserConfig/PushSpace: one "
+        "explorer run per --variant (repeat it); not with --coverage-weights",
     )  # fmt: skip
     ap.add_argument(
         "--explore-budget", type=int, default=EvalConfig.explore_budget,
