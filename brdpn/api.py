@@ -429,10 +429,12 @@ class BRDPN:
             "belief_config": self.belief_net.config.to_dict(),
             "class_prior": self.class_prior[: self.model_classes].tolist(),
         }
-        meta.pop("evidence_weight", None)  # written below only where not the default
-        meta.pop("fixed_veto_m", None)
+        for rule in ("evidence_weight", "fixed_veto_m", "prior_correction"):
+            meta.pop(rule, None)  # written below only where not the default
         if self.evidence_weight != EVIDENCE_WEIGHT:
             meta["evidence_weight"] = self.evidence_weight
+        if self.prior_correction != PRIOR_CORRECTION:
+            meta["prior_correction"] = self.prior_correction
         if self.fixed_veto_m != FIXED_VETO_M:  # off (inf) is null: JSON has no infinity
             meta["fixed_veto_m"] = None if math.isinf(self.fixed_veto_m) else self.fixed_veto_m
         return checkpoint.save(stem, tensors, meta)

@@ -266,6 +266,16 @@ def test_prior_correction_takes_the_loss_weighting_out(model: BRDPN) -> None:
     assert m.prior_correction == 1.0
 
 
+def test_save_writes_the_prior_correction_set_now(model: BRDPN, tmp_path: Path) -> None:
+    m = _weighted(model, prior_correction=1.0)
+    m.prior_correction = 0.25
+    assert BRDPN.load(m.save(tmp_path / "quarter")).prior_correction == 0.25
+    m.prior_correction = 0.0  # the default: not written, so the loaded model has 0 too
+    back = BRDPN.load(m.save(tmp_path / "none"))
+    assert back.prior_correction == 0.0
+    assert "prior_correction" not in json.loads((tmp_path / "none.json").read_text())
+
+
 def test_a_new_push_restarts_the_history_velocity_and_rescoring_window(model: BRDPN) -> None:
     d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
     a = model.observe(model.new_belief(d), pos_a, hand_a)
