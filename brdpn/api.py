@@ -288,7 +288,8 @@ class BRDPN:
         veto = self.meta.get("fixed_veto_m", FIXED_VETO_M)
         self.fixed_veto_m = math.inf if veto is None else float(veto)
         self._loss_prior = loss_weighting_prior(self.meta, self.model_classes)
-        self.prior_correction = float(self.meta.get("prior_correction", PRIOR_CORRECTION))
+        alpha = self.meta.get("prior_correction")  # absent or null: the default
+        self.prior_correction = float(PRIOR_CORRECTION if alpha is None else alpha)
 
     @property
     def fixed_veto_m(self) -> float:
@@ -638,7 +639,10 @@ class BRDPN:
             raw = np.where(total > 0, fused / np.where(total > 0, total, 1.0), raw)
         if self._correction is not None and state.raw is not None:
             raw = raw * self._correction  # the loss weighting out (``prior_correction``);
-            # the segments' evidence is a ratio of two net outputs, so it carries none
+            # the segments' evidence is a ratio of two net outputs, so it carries none.
+            # Renormalised here, so the fallback test below sees the mass it saw before
+            total = raw.sum(-1, keepdims=True)
+            raw = np.where(total > 0, raw / np.where(total > 0, total, 1.0), raw)
         allowed = self._allowed_now(state)
         b = raw * allowed
         total = b.sum(-1, keepdims=True)

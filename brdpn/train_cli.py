@@ -157,6 +157,9 @@ def _class_scale(meta: dict[str, Any], net: BeliefNet, alpha: float | None) -> n
     """`BRDPN.prior_correction`'s factor (C,) for a belief net under a model's metadata
     (``meta["belief_training"]``), or None (alpha None or 0, or no class weighting)."""
     prior = loss_weighting_prior(meta, net.config.n_classes)
+    if prior is None and alpha:
+        log.warning("prior_correction %s has no effect: the belief net was trained without "
+                    "class weighting", alpha)  # fmt: skip
     if prior is None or not alpha:
         return None
     return prior[: net.config.n_classes] ** (alpha / 2.0)
@@ -277,7 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=1)
     s.add_argument(
         "--prior-correction", type=_alphas, default=None,
-        help="comma-separated BRDPN.prior_correction values: belief figures for each",
+        help="comma-separated BRDPN.prior_correction values: belief figures for each "
+        "(without it: the net's own output, alpha 0, whatever a model's prior_correction)",
     )  # fmt: skip
     s = sub.add_parser("average", help="average the parameters of checkpoints of one net")
     s.add_argument("checkpoint", nargs="+", help="training checkpoint stems")

@@ -657,8 +657,11 @@ class EpisodeLog:
 
 def weights_hash(model: BRDPN) -> str:
     """Short hash of a model's weights and of the belief rules beside them (the fixed
-    veto and its distance average; a non-default ``evidence_weight``): a model re-shipped
-    under the same version string, or with another rule, gets another hash."""
+    veto and its distance average; a non-default ``evidence_weight`` or
+    ``prior_correction``): a model re-shipped under the same version string, or with
+    another rule, gets another hash. (The class frequencies ``prior_correction`` divides
+    out come from the model's metadata and are not hashed: a model re-packaged with other
+    ones must get a new version string.)"""
     h = hashlib.sha1()
     for net in (model.physics, model.belief_net):
         for name, t in sorted(net.state_dict().items()):

@@ -256,6 +256,18 @@ def test_prior_correction_takes_the_loss_weighting_out(model: BRDPN) -> None:
         assert (b[off][:, 0] > as_trained[off][:, 0]).all()  # "none" is the common class
         np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
         np.testing.assert_array_equal(m.belief(s0), at_rest)  # the prior itself: unchanged
+    # a caller's prior that allows pair (0, 1) only "none" and "fixed": the same factor
+    allowed = np.ones((N, N, 4), dtype=bool)
+    allowed[0, 1, 2:] = allowed[1, 0, 2:] = False
+    r0 = m.new_belief(d, allowed=allowed)
+    r = m.observe(m.observe(r0, pos[:6], hand[:6]), pos[6:], hand[6:], new_push=True)
+    m.prior_correction = 0.0
+    plain = m.belief(r)[0, 1]
+    m.prior_correction = 1.0
+    want = plain * np.append(prior, np.ones(4 - C)) ** 0.5
+    np.testing.assert_allclose(m.belief(r)[0, 1], want / want.sum(), atol=1e-9)
+    assert m.belief(r)[0, 1, 2:].sum() == 0.0
+    assert _weighted(model, prior_correction=None).prior_correction == 0.0  # null: default
     unweighted = _weighted(model, weighting=False, prior_correction=1.0)
     unweighted.fixed_veto_m = float("inf")
     assert unweighted.prior_correction == 1.0  # read from the metadata ...

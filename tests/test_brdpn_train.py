@@ -121,6 +121,19 @@ def test_cli_trains_and_packages_a_loadable_model(tmp_path: Path) -> None:
                        "--set", "batch_size=0"]) == 2  # fmt: skip
 
 
+def test_prior_correction_flags_parse_and_refuse() -> None:
+    import argparse
+
+    from brdpn.train_cli import _alpha, _alphas
+
+    assert _alphas("0, 0.5,,1") == [0.0, 0.5, 1.0] and _alpha("0.25") == 0.25
+    for bad in ("", "nan", "-0.1", "1.5", "a", "0,2"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _alphas(bad)
+    with pytest.raises(argparse.ArgumentTypeError):
+        _alpha("0,1")
+
+
 def test_evaluate_belief_reads_the_probabilities_under_a_class_scale(toy: tuple) -> None:
     from brdpn.belief_net import BeliefConfig
     from brdpn.train import build_net, evaluate_belief
