@@ -250,6 +250,15 @@ def loss_weighting_prior(meta: dict[str, Any], n_classes: int) -> np.ndarray | N
     return out
 
 
+def prior_correction_factor(prior: np.ndarray | None, alpha: float) -> np.ndarray | None:
+    """`BRDPN.prior_correction`'s factor prior ** (alpha / 2) for the frequencies
+    `loss_weighting_prior` read; None where it changes nothing (alpha 0, or no prior).
+
+    Shapes: prior (4,) -> (4,)
+    """
+    return None if prior is None or alpha == 0 else prior ** (alpha / 2.0)
+
+
 class BRDPN:
     """Physics predictor + belief regulator behind a numpy, SI-unit interface."""
 
@@ -349,9 +358,7 @@ class BRDPN:
         if not (0.0 <= alpha <= 1.0):  # nan refused
             raise ValueError(f"prior_correction must be in [0, 1], got {alpha!r}")
         self._prior_correction = float(alpha)
-        self._correction = (
-            None if self._loss_prior is None or alpha == 0 else self._loss_prior ** (alpha / 2.0)
-        )
+        self._correction = prior_correction_factor(self._loss_prior, alpha)
 
     @property
     def rollout_workers(self) -> int:

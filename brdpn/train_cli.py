@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from brdpn.api import BRDPN, loss_weighting_prior
+from brdpn.api import BRDPN, loss_weighting_prior, prior_correction_factor
 from brdpn.belief_net import BeliefNet
 from brdpn.data import TrajectorySet, load_dataset
 from brdpn.physics import PhysicsNet
@@ -160,9 +160,8 @@ def _class_scale(meta: dict[str, Any], net: BeliefNet, alpha: float | None) -> n
     if prior is None and alpha:
         log.warning("prior_correction %s has no effect: the belief net was trained without "
                     "class weighting", alpha)  # fmt: skip
-    if prior is None or not alpha:
-        return None
-    return prior[: net.config.n_classes] ** (alpha / 2.0)
+    factor = prior_correction_factor(prior, alpha or 0.0)
+    return None if factor is None else factor[: net.config.n_classes]
 
 
 def _package(args: argparse.Namespace) -> int:
