@@ -7,7 +7,8 @@ pure pipeline, vectorised over K candidates:
     project(U)             -> U (K, P)          wrap heading, clip length and vias
     polylines(U)           -> (K, V+2, 2)       start, via points, end
     smooth(polylines)      -> (K, M, 2)         rounded corners, resampled by arc length
-    feasible(paths)        -> (K,) reason code  table, reach, start inside an object
+    feasible(paths)        -> (K,) reason code  table, reach, start inside an object,
+                                                pusher into a keep-out box
     hand_frames(paths)     -> (K, T+1, 2), (K,) pusher positions at the model's frame rate,
                                                 timed by a 1-DoF Ruckig profile along the
                                                 path, and each push's own frame count
@@ -17,7 +18,7 @@ Shapes: K candidates, P parameters, V via points, M path samples, T frames, N ob
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Trajectory
@@ -27,6 +28,7 @@ from planner.config import PushSpace
 __all__ = [
     "FEASIBLE",
     "HEADING",
+    "KEEP_OUT_MARGIN_M",
     "LENGTH",
     "REASONS",
     "VIA",
@@ -38,6 +40,7 @@ __all__ = [
     "feasible",
     "hand_frames",
     "n_params",
+    "path_box_distance",
     "polylines",
     "prior_sample",
     "project",
@@ -48,7 +51,13 @@ X0, Y0, HEADING, LENGTH = 0, 1, 2, 3
 VIA = slice(4, None)
 
 FEASIBLE = 0
-REASONS = ("ok", "off_table", "out_of_reach", "start_in_object")
+REASONS = ("ok", "off_table", "out_of_reach", "start_in_object", "pusher_in_keep_out")
+
+KEEP_OUT_MARGIN_M: float = 0.01
+"""Clearance kept between the pusher's disc and a keep-out box beyond the contact path:
+the arm's pusher, wherever it is low, stays within this of the path (`build_trajectory`
+rejects a contact phase more than 6 mm off it and an approach or retreat that is low more
+than 1 cm from the path's start or end)."""
 
 
 def n_params(space: PushSpace) -> int:
@@ -62,6 +71,7 @@ class Layout:
 
     Shapes: centres (N, 2), radii (N,); focus (N,) sampling weights of the objects to push;
     targets (N, 2) per-object target (NaN where the object has none). base_xy: UR10 base.
+    keep_lo, keep_hi (R, 2): corners of the keep-out boxes the pusher must not enter.
     """
 
     centres: np.ndarray
@@ -70,6 +80,8 @@ class Layout:
     focus: np.ndarray
     targets: np.ndarray
     base_xy: tuple[float, float]
+    keep_lo: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    keep_hi: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
 
 def prior_sample(rng: np.random.Generator, n: int, layout: Layout, space: PushSpace) -> np.ndarray:
@@ -182,11 +194,15 @@ def contact_paths(U: np.ndarray, space: PushSpace) -> tuple[np.ndarray, np.ndarr
 def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
     """Cheap geometric checks before any model or IK work: index into `REASONS` (0 = ok).
 
-    Off the workspace disc, out of the arm's planar reach annulus, or a descent onto an
-    object.
+    Off the workspace disc, out of the arm's planar reach annulus, a descent onto an
+    object, or a path that brings the pusher's disc within `KEEP_OUT_MARGIN_M` of a
+    keep-out box (a hard limit: such a push is never scored).
     Shapes: paths (K, M, 2) -> (K,) int.
     """
     reason = np.zeros(len(paths), dtype=int)
+    if len(layout.keep_lo) and len(paths):
+        clear = path_box_distance(paths, layout.keep_lo, layout.keep_hi).min(-1)  # (K,)
+        reason[clear < layout.hand_radius + KEEP_OUT_MARGIN_M] = REASONS.index("pusher_in_keep_out")
     start_d = np.linalg.norm(paths[:, None, 0] - layout.centres[None], axis=-1)  # (K, N)
     blocked = (start_d < layout.radii[None] + layout.hand_radius + 0.5 * space.standoff).any(-1)
     reason[blocked] = REASONS.index("start_in_object")
@@ -197,6 +213,43 @@ def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
     off = (np.linalg.norm(paths, axis=-1) > space.workspace_radius).any(-1)
     reason[off] = REASONS.index("off_table")
     return reason
+
+
+def path_box_distance(paths: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Shortest distance from each polyline to each axis-aligned box (0 where they meet).
+
+    A segment and a box that do not meet are closest at an end of the segment or a corner
+    of the box (both are convex); whether they meet is the slab test (Liang-Barsky).
+
+    Shapes: paths (K, M, 2), lo / hi (R, 2) -> (K, R).
+    """
+    p = np.asarray(paths, dtype=float)
+    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    a, b = p[:, :-1, None], p[:, 1:, None]  # (K, S, 1, 2); one point: a zero-length segment
+    if p.shape[1] == 1:
+        a = b = p[:, :, None]
+    ends = np.minimum(_point_box(a, lo, hi), _point_box(b, lo, hi))  # (K, S, R)
+    corners = np.stack([lo, np.stack([lo[:, 0], hi[:, 1]], -1), hi,
+                        np.stack([hi[:, 0], lo[:, 1]], -1)], 1)  # (R, 4, 2)  # fmt: skip
+    d = b - a  # (K, S, 1, 2)
+    dd = np.maximum((d * d).sum(-1), 1e-300)[..., None]  # (K, S, 1, 1)
+    rel = corners[None, None] - a[..., None, :]  # (K, S, R, 4, 2)
+    t = np.clip((rel * d[..., None, :]).sum(-1) / dd, 0.0, 1.0)  # (K, S, R, 4)
+    gap = np.linalg.norm(rel - t[..., None] * d[..., None, :], axis=-1).min(-1)  # (K, S, R)
+    dist = np.minimum(ends, gap)
+    with np.errstate(divide="ignore", invalid="ignore"):  # axis-parallel segments: +-inf
+        t1, t2 = (lo - a) / d, (hi - a) / d  # (K, S, R, 2)
+    inside = (a >= lo) & (a <= hi)  # a parallel axis meets the slab only from inside it
+    t_in = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2)).max(-1)
+    t_out = np.where(d == 0, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2)).min(-1)
+    meets = np.maximum(t_in, 0.0) <= np.minimum(t_out, 1.0)
+    return np.where(meets, 0.0, dist).min(1)
+
+
+def _point_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance of points to boxes, 0 inside. Shapes: p (..., 1, 2), lo/hi (R, 2) -> (..., R)."""
+    g = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+    return np.sqrt((g * g).sum(-1))
 
 
 def arc_profile(length: float, speed: float, accel: float, jerk: float, dt: float) -> np.ndarray:

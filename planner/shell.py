@@ -659,7 +659,12 @@ def _layout(scene: Scene, pos: np.ndarray, goal: Goal | None, mode: PlanMode) ->
             focus[i] = 0.05
     if mode is not PlanMode.TASK:
         targets[:] = np.nan  # exploration (auto's exploring search too): any heading
-    return cand.Layout(pos, scene.diameters / 2, scene.hand_diameter / 2, focus, targets, BASE_XY)
+    boxes = goal.keep_out if goal is not None else ()
+    return cand.Layout(
+        pos, scene.diameters / 2, scene.hand_diameter / 2, focus, targets, BASE_XY,
+        keep_lo=np.array([r.lo for r in boxes], dtype=float).reshape(-1, 2),
+        keep_hi=np.array([r.hi for r in boxes], dtype=float).reshape(-1, 2),
+    )  # fmt: skip
 
 
 def _empty_result(

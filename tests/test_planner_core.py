@@ -6,6 +6,7 @@ Small literal cases with hand-checked answers; the toy quasi-static push model
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -422,6 +423,44 @@ def test_feasibility_reasons() -> None:
         "off_table",
         "out_of_reach",
     ]
+
+
+def test_a_push_whose_pusher_disc_comes_near_a_keep_out_box_is_infeasible() -> None:
+    """The pusher (radius 5 cm) goes up x = 0 from y = -0.11 to -0.01. A box whose nearest
+    side is 5.5 cm from the path is within the disc plus the 1 cm margin; at 6.5 cm it is
+    not. A box crossed by the path between two samples is caught too."""
+    space = PushSpace()
+    U = np.array([[0.0, -0.11, np.pi / 2, 0.1, 0, 0]])
+    paths = cand.contact_paths(U, space)[0]
+
+    def reason(lo: tuple[float, float], hi: tuple[float, float]) -> str:
+        lay = replace(_layout(), keep_lo=np.array([lo]), keep_hi=np.array([hi]))
+        return cand.REASONS[cand.feasible(paths, lay, space)[0]]
+
+    assert reason((0.055, -0.2), (0.2, 0.2)) == "pusher_in_keep_out"
+    assert reason((0.065, -0.2), (0.2, 0.2)) == "ok"
+    assert reason((-0.2, -0.05), (-0.055, -0.04)) == "pusher_in_keep_out"  # beside, left
+    assert reason((-0.001, -0.0601), (0.001, -0.0599)) == "pusher_in_keep_out"  # a sliver
+
+
+def test_path_box_distance_matches_dense_sampling() -> None:
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        paths = rng.uniform(-1, 1, (3, 1 + trial % 4, 2))
+        if trial % 3 == 0:
+            paths[..., 1] = paths[:, :1, 1]  # horizontal segments
+        lo = rng.uniform(-0.5, 0.3, (2, 2))
+        hi = lo + rng.uniform(0.01, 0.5, (2, 2))
+        got = cand.path_box_distance(paths, lo, hi)
+        s = np.linspace(0.0, 1.0, 2001)[:, None]
+        for k in range(3):
+            p = paths[k]
+            segs = [a + s * (b - a) for a, b in itertools.pairwise(p)]
+            pts = p if len(p) == 1 else np.concatenate(segs)
+            gap = np.maximum(np.maximum(lo[:, None] - pts, pts - hi[:, None]), 0.0)
+            want = np.sqrt((gap**2).sum(-1)).min(-1)  # (R,)
+            np.testing.assert_allclose(got[k], want, atol=2e-3)
+            assert (got[k] <= want + 1e-12).all()  # exact: never above any sampled point's
 
 
 def test_prior_samples_start_behind_the_focus_object_heading_to_its_target() -> None:

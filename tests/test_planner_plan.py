@@ -22,6 +22,7 @@ from planner.api import (
     Region,
     validate_request,
 )
+from planner.candidates import path_box_distance
 from planner.config import OptimiserConfig
 from planner.hypotheses import relevant_entropy
 from planner.shell import Scene, plan_scene
@@ -175,9 +176,9 @@ def test_auto_does_not_explore_when_the_uncertain_pair_does_not_change_the_goal(
 
 
 def test_auto_explores_when_the_hypotheses_predict_different_goal_outcomes() -> None:
-    """The task push under the belief cannot move 0 safely (it stays put: no goal under any
-    hypothesis, nothing learnt), while the best push under "none" reaches the target: the
-    regret is large. A push of 0 sideways tells the joint (1 follows or not) and keeps 1
+    """The task push under the belief cannot move 0 safely (it barely moves it: no goal
+    under any hypothesis, little learnt), while the best push under "none" reaches the
+    target: the regret is large. A push of 0 sideways tells the joint (1 follows or not) and keeps 1
     out of the box under both hypotheses: auto explores."""
     goal = _keep_out_goal(0.06)
     res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO, goal=goal))
@@ -189,7 +190,7 @@ def test_auto_explores_when_the_hypotheses_predict_different_goal_outcomes() -> 
     # 1 stays below the box under both hypotheses (two of weight 1/2: mean +- std)
     assert (res.pred_mean[:, 1, 1] + res.pred_std[:, 1, 1]).max() < 0.06
     task = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.TASK, goal=goal))
-    assert task.ok and task.info_gain < 0.1 and task.goal_probability == 0.0
+    assert task.ok and task.info_gain < 0.3 * res.info_gain and task.goal_probability == 0.0
     # under a time budget the task search and the exploring search share it
     timed = plan_scene(
         DYN, _scene([0.5, 0.5, 0, 0]),
@@ -200,13 +201,13 @@ def test_auto_explores_when_the_hypotheses_predict_different_goal_outcomes() -> 
 
 def test_auto_does_not_explore_when_the_task_push_tells_the_joint_itself() -> None:
     """With room for a safe 2 cm push up, the task push moves 0 and tells whether 1 follows
-    (0.69 nats): an exploring push could tell no more, so auto plans the task."""
+    (most of the 0.69 nats): an exploring push could tell no more, so auto plans the task."""
     goal = _keep_out_goal(0.07)
     auto = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.AUTO, goal=goal))
     task = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.TASK, goal=goal))
     assert auto.ok and auto.mode is PlanMode.TASK
     assert "at stake" in auto.mode_reason and "exploring does not pay" in auto.mode_reason
-    assert auto.push.params == task.push.params and auto.info_gain > 0.6
+    assert auto.push.params == task.push.params and auto.info_gain > 0.5
 
 
 @pytest.mark.parametrize(("left", "explores"), [(1, False), (2, False), (3, True), (None, True)])
@@ -355,10 +356,11 @@ def test_non_finite_predictions_fail_the_plan_with_a_clear_status() -> None:
     assert "not finite" in res.message
 
 
-@pytest.mark.parametrize("top", [-0.12, -0.06])
+@pytest.mark.parametrize("top", [-0.18, -0.06])
 def test_plans_keep_objects_and_the_pusher_out_of_keep_out_regions(top: float) -> None:
-    """A box below object 0: with its top at -0.12 the straight push up from just below
-    the object still fits; at -0.06 every start behind the object is inside it."""
+    """A box below object 0. The straight push up starts with the pusher's centre 11 cm
+    below the object's: with the box's top at -0.18 its disc (5 cm) still clears the box
+    by more than the 1 cm margin; at -0.06 every push from below would enter the box."""
     box = Region((-0.08, -0.3), (0.08, top))
     goal = Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), keep_out=(box,))
     res = plan_scene(DYN, _scene(), _req(goal=goal, sample_budget=240))
@@ -366,9 +368,32 @@ def test_plans_keep_objects_and_the_pusher_out_of_keep_out_regions(top: float) -
     lo, hi = np.asarray(box.lo), np.asarray(box.hi)
     for pts in (res.pred_hand, res.pred_mean.reshape(-1, 2), res.push.path_xy):
         assert not ((pts > lo) & (pts < hi)).all(-1).any()
+    # the arm's pusher, wherever it is low (descent, contact, lift), keeps its whole disc
+    # out of the box: a hard limit, not a cost
+    low = res.pusher_xyz[:, 2] < res.pusher_xyz[:, 2].min() + 0.05
+    gap = np.maximum(np.maximum(lo - res.pusher_xyz[low, :2], res.pusher_xyz[low, :2] - hi), 0)
+    assert np.sqrt((gap**2).sum(-1)).min() >= 0.05
+    for alt in res.alternatives:
+        assert path_box_distance(alt.push.path_xy[None], lo[None], hi[None]).min() >= 0.06
     assert res.expected_cost <= 0.15  # never worse than leaving object 0 where it is
     if top < -0.1:
         assert np.linalg.norm(res.pred_mean[-1, 0] - [0.0, 0.15]) <= 0.02 + 1e-9
+
+
+def test_a_keep_out_box_over_every_push_leaves_no_candidate() -> None:
+    """A keep-out box over the whole table: every push is rejected before the model, and
+    the status says so with the reason (nothing is rolled out)."""
+    calls: list[int] = []
+
+    def counting(*args: np.ndarray) -> np.ndarray:
+        calls.append(1)
+        return DYN(*args)
+
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), keep_out=(Region((-2, -2), (2, 2)),))
+    res = plan_scene(counting, _scene(), _req(goal=goal))
+    assert not res.ok and res.status is PlanStatus.NO_REACHABLE_CANDIDATE
+    assert "pusher_in_keep_out" in res.message
+    assert not calls
 
 
 def test_explore_searches_under_every_hypothesis_and_task_under_the_first_few() -> None:
