@@ -115,9 +115,10 @@ class Goal:
     Attributes:
         targets: per-object target positions with tolerances.
         groups: target regions for groups of objects.
-        keep_out: table regions the pusher never enters (a hard limit: pushes that bring
-            its disc within `planner.candidates.KEEP_OUT_MARGIN_M` of one are rejected)
-            and object centres should not enter (a cost: `ScoreConfig.keep_out_weight`).
+        keep_out: table regions the low pusher's disc never overlaps (a hard limit, on
+            the planned path and the executed trajectory; the lift out of a low start
+            is exempt) and object centres should not enter (a cost:
+            `ScoreConfig.keep_out_weight`).
         still: objects that must not move (more than ``still_tolerance`` metres).
         still_tolerance: allowed displacement of a ``still`` object, metres.
     """

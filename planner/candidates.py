@@ -54,10 +54,11 @@ FEASIBLE = 0
 REASONS = ("ok", "off_table", "out_of_reach", "start_in_object", "pusher_in_keep_out")
 
 KEEP_OUT_MARGIN_M: float = 0.01
-"""Clearance kept between the pusher's disc and a keep-out box beyond the contact path:
-the arm's pusher, wherever it is low, stays within this of the path (`build_trajectory`
-rejects a contact phase more than 6 mm off it and an approach or retreat that is low more
-than 1 cm from the path's start or end)."""
+"""Clearance `feasible` keeps between the pusher's disc and a keep-out box beyond the
+planned contact path, before any model work: the arm's low pusher stays within about
+this of the path (`build_trajectory` rejects a contact phase more than 6 mm off it and an
+approach or retreat that is low more than 1 cm from the path's start or end). It is a
+cheap first filter; `build_trajectory` then checks the executed pusher itself."""
 
 
 def n_params(space: PushSpace) -> int:
@@ -195,14 +196,12 @@ def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
     """Cheap geometric checks before any model or IK work: index into `REASONS` (0 = ok).
 
     Off the workspace disc, out of the arm's planar reach annulus, a descent onto an
-    object, or a path that brings the pusher's disc within `KEEP_OUT_MARGIN_M` of a
-    keep-out box (a hard limit: such a push is never scored).
+    object, or (looked for last, on the pushes that pass the others) a path that brings
+    the pusher's disc within `KEEP_OUT_MARGIN_M` of a keep-out box: such a push is never
+    scored. A push failing several of the first three gets the last one's reason.
     Shapes: paths (K, M, 2) -> (K,) int.
     """
     reason = np.zeros(len(paths), dtype=int)
-    if len(layout.keep_lo) and len(paths):
-        clear = path_box_distance(paths, layout.keep_lo, layout.keep_hi).min(-1)  # (K,)
-        reason[clear < layout.hand_radius + KEEP_OUT_MARGIN_M] = REASONS.index("pusher_in_keep_out")
     start_d = np.linalg.norm(paths[:, None, 0] - layout.centres[None], axis=-1)  # (K, N)
     blocked = (start_d < layout.radii[None] + layout.hand_radius + 0.5 * space.standoff).any(-1)
     reason[blocked] = REASONS.index("start_in_object")
@@ -212,6 +211,11 @@ def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
     )
     off = (np.linalg.norm(paths, axis=-1) > space.workspace_radius).any(-1)
     reason[off] = REASONS.index("off_table")
+    rest = np.flatnonzero(reason == FEASIBLE)  # the keep-out check last: it costs the most
+    if len(layout.keep_lo) and len(rest):
+        clear = path_box_distance(paths[rest], layout.keep_lo, layout.keep_hi).min(-1)
+        near = ~(clear >= layout.hand_radius + KEEP_OUT_MARGIN_M)  # a NaN path is near
+        reason[rest[near]] = REASONS.index("pusher_in_keep_out")
     return reason
 
 
@@ -237,7 +241,9 @@ def path_box_distance(paths: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
     t = np.clip((rel * d[..., None, :]).sum(-1) / dd, 0.0, 1.0)  # (K, S, R, 4)
     gap = np.linalg.norm(rel - t[..., None] * d[..., None, :], axis=-1).min(-1)  # (K, S, R)
     dist = np.minimum(ends, gap)
-    with np.errstate(divide="ignore", invalid="ignore"):  # axis-parallel segments: +-inf
+    with np.errstate(
+        divide="ignore", invalid="ignore", over="ignore"
+    ):  # axis-parallel segments: +-inf
         t1, t2 = (lo - a) / d, (hi - a) / d  # (K, S, R, 2)
     inside = (a >= lo) & (a <= hi)  # a parallel axis meets the slab only from inside it
     t_in = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2)).max(-1)

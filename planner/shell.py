@@ -542,10 +542,13 @@ def _verify(
     clock: _Clock,
     soft_deadline: float,
     hard_deadline: float,
+    layout: cand.Layout,
 ) -> tuple[_Choice | None, PlanStatus, str]:
     """Best first through IK + Ruckig; the first that passes is the plan, the next few that
-    pass (before ``soft_deadline``) are its ranked alternatives."""
+    pass (before ``soft_deadline``) are its ranked alternatives. The executed pusher is
+    checked against the layout's keep-out boxes (`build_trajectory`)."""
     space = cfg.push
+    keep_out = (layout.keep_lo, layout.keep_hi)
     order = _ranked(search, cfg.max_verify, space)
     if len(order) == 0:
         reasons = search.values.get("reason", np.zeros(0)).astype(int)
@@ -569,7 +572,10 @@ def _verify(
             break
         t0 = time.perf_counter()
         try:
-            robot = build_trajectory(paths[r], stage.q_start, req.speed, space, cfg.traj_dt)
+            robot = build_trajectory(
+                paths[r], stage.q_start, req.speed, space, cfg.traj_dt,
+                keep_out=keep_out, pusher_radius=layout.hand_radius,
+            )  # fmt: skip
         except UnreachableError as err:
             failures.append(str(err))
             clock.add("ik", t0)  # a rejection is (almost all) IK time
@@ -779,7 +785,7 @@ def _plan_sequence(
         )  # fmt: skip
         hard = deadline + 0.5 * budget if budget is not None else np.inf
         choice, st, msg = _verify(
-            search, stage, dynamics, objective, cache, cfg, req, clock, deadline, hard
+            search, stage, dynamics, objective, cache, cfg, req, clock, deadline, hard, layout
         )
         if choice is None:
             if p == 0:

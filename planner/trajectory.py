@@ -37,6 +37,8 @@ FRAME_DT: float = 0.05
 
 _DESCENT_STEPS = 3
 _MAX_PATH_ERROR_M = 0.006
+_NEAR_M = 0.01  # a low pusher must be this close (xy) to the push's start or end, or to
+# where it already was (the lift); `candidates.KEEP_OUT_MARGIN_M` is sized from these two
 
 
 class UnreachableError(ValueError):
@@ -119,13 +121,21 @@ def build_trajectory(
     space: PushSpace,
     dt: float,
     limits: ArmLimits = LIMITS,
+    keep_out: tuple[np.ndarray, np.ndarray] | None = None,
+    pusher_radius: float = 0.0,
 ) -> RobotPlan:
     """The full joint trajectory of one push, from ``q_start`` (at rest) back to rest.
 
+    ``keep_out`` (lo, hi), each (R, 2): boxes the pusher's disc (``pusher_radius``) must
+    not overlap at any low sample of the trajectory (below half the approach height),
+    checked on the forward kinematics of every sample; the lift from where the pusher
+    already is, when it starts low, is exempt (it leaves whatever it is in).
+
     Raises:
         UnreachableError: an IK point fails (unreachable, joint limits, branch flip), Ruckig
-            cannot time a segment, the contact phase leaves the path by more than 6 mm, or
-            the approach or retreat dips low away from the push's start or end point.
+            cannot time a segment, the contact phase leaves the path by more than 6 mm,
+            the approach or retreat dips low away from the push's start or end point, or
+            the low pusher overlaps a keep-out box (message starting "pusher_in_keep_out").
 
     Shapes: path_xy (M, 2), q_start (D,) -> RobotPlan.
     """
@@ -188,10 +198,23 @@ def build_trajectory(
     low = xyz[:, 2] < space.push_z + 0.5 * space.approach_height
     near = np.linalg.norm(xyz[:, None, :2] - np.stack([xy_c[0], xy_c[-1], here[:2]]), axis=-1)
     near = near.min(-1)  # distance to the push's start, its end or where the pusher was
-    outside = low & (near > 0.01)
+    outside = low & (near > _NEAR_M)
     outside[i_c0 : i_c1 + 1] = False
     if outside.any():
         raise UnreachableError("approach/retreat: the pusher dips low away from the push")
+    if keep_out is not None and len(keep_out[0]):
+        checked = low.copy()
+        if lift:  # the lift out of a low start: every sample before the pusher is up
+            up_at = np.flatnonzero(xyz[:i_c0, 2] >= z_top - 0.005)
+            checked[: int(up_at[0]) if len(up_at) else i_c0] = False
+        lo, hi = (np.asarray(b, dtype=float) for b in keep_out)
+        gap = np.maximum(np.maximum(lo - xyz[checked, None, :2], xyz[checked, None, :2] - hi), 0)
+        clear = np.sqrt((gap * gap).sum(-1))  # (S', R)
+        if clear.size and not (clear >= pusher_radius).all():
+            raise UnreachableError(
+                f"pusher_in_keep_out: the pusher's disc comes within {clear.min() * 1000:.1f}"
+                f" mm of a keep-out box's edge (radius {pusher_radius * 1000:.0f} mm)"
+            )
     timings["ik"] += time.perf_counter() - t0
     t = traj.t
     phases = (

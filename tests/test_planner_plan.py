@@ -25,7 +25,7 @@ from planner.api import (
 from planner.candidates import path_box_distance
 from planner.config import OptimiserConfig
 from planner.hypotheses import relevant_entropy
-from planner.shell import Scene, plan_scene
+from planner.shell import DEFAULT_CONFIG, Scene, plan_scene
 from planner.toy import toy_dynamics
 from planner.ur10 import JOINT_NAMES, REST_Q
 
@@ -370,7 +370,8 @@ def test_plans_keep_objects_and_the_pusher_out_of_keep_out_regions(top: float) -
         assert not ((pts > lo) & (pts < hi)).all(-1).any()
     # the arm's pusher, wherever it is low (descent, contact, lift), keeps its whole disc
     # out of the box: a hard limit, not a cost
-    low = res.pusher_xyz[:, 2] < res.pusher_xyz[:, 2].min() + 0.05
+    space = DEFAULT_CONFIG.push
+    low = res.pusher_xyz[:, 2] < space.push_z + 0.5 * space.approach_height
     gap = np.maximum(np.maximum(lo - res.pusher_xyz[low, :2], res.pusher_xyz[low, :2] - hi), 0)
     assert np.sqrt((gap**2).sum(-1)).min() >= 0.05
     for alt in res.alternatives:

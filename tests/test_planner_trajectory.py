@@ -100,3 +100,24 @@ def test_a_low_start_lifts_straight_up_before_moving_over() -> None:
     assert not (low & away & ~near_push).any()  # low only above the old or the new point
     first_high = np.flatnonzero(~low)[0]
     assert not away[:first_high].any()  # it rose straight up from where it was
+
+
+def test_the_low_pusher_keeps_its_disc_out_of_keep_out_boxes() -> None:
+    """Starting low inside a box, the lift out of it is allowed; every other low sample of
+    the executed pusher keeps its 5 cm disc out of the box, or the push is refused."""
+    low_start = ik_path(np.array([[0.2, 0.2]]), SPACE.push_z, REST_Q).q[0]
+    box = (np.array([[0.15, 0.15]]), np.array([[0.25, 0.25]]))  # around the low start
+    path = _path([-0.2, 0.0, 0.0, 0.15, 0.0, 0.0])
+    plan = build_trajectory(path, low_start, 0.2, SPACE, DT, keep_out=box, pusher_radius=0.05)
+    xyz = plan.pusher_xyz
+    low = xyz[:, 2] < SPACE.push_z + 0.5 * SPACE.approach_height
+    gap = np.maximum(np.maximum(box[0] - xyz[:, :2], xyz[:, :2] - box[1]), 0.0)
+    clear = np.sqrt((gap**2).sum(-1))
+    first_high = np.flatnonzero(~low)[0]
+    assert clear[:first_high].min() == 0.0  # it starts inside, and lifts out of it
+    assert clear[first_high:][low[first_high:]].min() >= 0.05
+    # a box 3 cm beside the push's start: the descent's disc overlaps it
+    beside = (np.array([[-0.25, 0.03]]), np.array([[-0.15, 0.1]]))
+    with pytest.raises(UnreachableError, match="pusher_in_keep_out"):
+        build_trajectory(path, REST_Q, 0.2, SPACE, DT, keep_out=beside, pusher_radius=0.05)
+    build_trajectory(path, REST_Q, 0.2, SPACE, DT, keep_out=beside, pusher_radius=0.02)
