@@ -16,7 +16,8 @@
 
 Scene, frames and path files are JSON with the fields of docs/PROTOCOL.md (units SI,
 table frame); ``-`` reads standard input. Errors print ``{"error": {code, message,
-field}}`` and exit 2 (3 for no answer). Write ``--straight=-0.2,0,...`` (with ``=``)
+field}}`` and exit 2 (3 for no answer; code ``bad_input`` when this side's input, such as a
+scene file, is missing or malformed). Write ``--straight=-0.2,0,...`` (with ``=``)
 when the first number is negative.
 """
 
@@ -225,19 +226,27 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``brdpn-client``."""
     args = _parser().parse_args(argv)
     try:
-        with BrdpnClient(
+        client = BrdpnClient(
             connect=args.connect,
             zenoh_config=args.zenoh_config,
             prefix=args.prefix,
             timeout=args.timeout,
-        ) as c:
+        )
+    except Exception as e:  # zenoh.open failures (bad config, refused credentials)
+        print(json.dumps({"error": {"code": "unavailable", "message": str(e), "field": ""}}))
+        return 3
+    try:
+        with client as c:
             out = run(args, c)
     except ServiceError as e:
         print(json.dumps({"error": {"code": e.code, "message": e.message, "field": e.field}}))
         return 3 if e.code in ("unavailable", "timeout") else 2
-    except Exception as e:  # zenoh.open failures (bad config, refused credentials)
-        print(json.dumps({"error": {"code": "unavailable", "message": str(e), "field": ""}}))
-        return 3
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+        # this side's input (a file that is missing or not the JSON a command needs): the
+        # service was not asked, or did not fail
+        msg = f"{type(e).__name__}: {e}"
+        print(json.dumps({"error": {"code": "bad_input", "message": msg, "field": ""}}))
+        return 2
     print(json.dumps(_jsonable(out), indent=1))
     if args.cmd == "health" and getattr(out, "status", "") not in ("ok", "degraded"):
         return 1

@@ -27,12 +27,25 @@ class Pool:
         self._lock = threading.Lock()
         self.max_queued = max_queued
         self.queued = 0
+        self._waiting = 0
         self.running = 0
         self.served = 0
 
     def full(self) -> bool:
-        """True when ``max_queued`` tasks already wait for a worker."""
-        return self.queued >= self.max_queued
+        """True when ``max_queued`` tasks already wait: for a worker, or behind a busy
+        session's `Lane` (those count too, so a flood of one session's updates is refused
+        like any other)."""
+        with self._lock:
+            return self.queued + self.waiting >= self.max_queued
+
+    @property
+    def waiting(self) -> int:
+        """Tasks queued in lanes (a session's updates behind its running one)."""
+        return self._waiting
+
+    def _lane_wait(self, n: int) -> None:
+        with self._lock:
+            self._waiting += n
 
     def submit(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` on a worker; exceptions are logged (handlers answer errors themselves)."""
@@ -68,6 +81,7 @@ class Lane:
         self._active = False
 
     def submit(self, fn: Callable[[], None]) -> None:
+        self._pool._lane_wait(1)  # until it starts (`Pool.full` counts it)
         with self._lock:
             self._tasks.append(fn)
             if self._active:
@@ -82,6 +96,7 @@ class Lane:
                     self._active = False
                     return
                 fn = self._tasks.popleft()
+            self._pool._lane_wait(-1)
             try:
                 fn()
             except Exception:

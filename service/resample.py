@@ -59,6 +59,24 @@ class GridState:
         return self.grid_time(self.next_k - 1, frame_dt)
 
 
+def grid_frames_completed(
+    state: GridState, t: np.ndarray, frame_dt: float, restart: bool = False
+) -> int:
+    """How many grid frames `resample_frames` would emit for received times ``t`` (the
+    work an observe call makes: a long gap since the last frame makes many).
+
+    Shapes: t (T,) strictly increasing, after ``state.last_t``.
+    """
+    if len(t) == 0:
+        return 0
+    if state.t0 is None or restart:
+        t0, next_k = float(t[0]), 0
+    else:
+        t0, next_k = state.t0, state.next_k
+    k_end = math.floor((float(t[-1]) - t0) / frame_dt + 1e-9)
+    return max(0, k_end + 1 - next_k)
+
+
 def resample_frames(
     state: GridState,
     t: np.ndarray,

@@ -81,6 +81,8 @@ class Service:
             config.model, allow_untrained=config.allow_untrained_fallback
         )
         self.store = Store(config.state_dir)
+        self.unrecovered: list[str] = []  # stored sessions that failed to replay
+        self.recovered_other_model = 0  # sessions replayed with a model other than theirs
         self.pool = Pool(config.workers, config.limits.max_queued)
         self.sessions: dict[str, Session] = {}
         self._lock = threading.Lock()  # guards self.sessions, _retiring and session creation
@@ -164,9 +166,21 @@ class Service:
         self.close()
 
     def _recover(self) -> None:
+        """Rebuild every stored session; the ones that cannot be are counted in ``info``'s
+        load (``unrecovered_sessions``: moved aside as corrupt, or failing to replay) and
+        those written by another model (``recovered_other_model``) are logged."""
         for rec in self.store.recover():
             try:
                 first = rec.records[0]
+                made_by = (first.get("model"), first.get("model_version"))
+                now = (self.backend.name, self.backend.info.version)
+                if made_by[0] != now[0] or made_by[1] not in (None, now[1]):
+                    log.warning(
+                        "session %s was created with model %s (version %s) and is replayed "
+                        "with %s (version %s): its belief may differ from the one its caller "
+                        "saw", rec.session_id, made_by[0], made_by[1], now[0], now[1],
+                    )  # fmt: skip
+                    self.recovered_other_model += 1
                 scene = wire.Scene.from_wire(
                     first["scene"], _replay_limits(self.limits), self.backend.supported
                 )
@@ -181,6 +195,7 @@ class Service:
                 sess.replay(rec.records[1:], _REPLAY_LIMITS)
             except Exception:
                 log.exception("session %s could not be rebuilt; left on disk", rec.session_id)
+                self.unrecovered.append(rec.session_id)
                 continue
             self._declare_session(sess)
             self.sessions[sess.id] = sess
@@ -299,7 +314,8 @@ class Service:
         if self.pool.full():
             _safe(
                 lambda: _Reply(query).err(
-                    wire.ErrorCode.OVERLOADED, f"{self.pool.queued} queries queued; retry later"
+                    wire.ErrorCode.OVERLOADED,
+                    f"{self.pool.queued + self.pool.waiting} queries queued; retry later",
                 )
             )
             return
@@ -346,7 +362,9 @@ class Service:
         return {
             "sessions": len(self.sessions),
             "in_flight": self.pool.running,
-            "queued": self.pool.queued,
+            "queued": self.pool.queued + self.pool.waiting,
+            "unrecovered_sessions": len(self.store.set_aside) + len(self.unrecovered),
+            "recovered_other_model": self.recovered_other_model,
             "served": self.pool.served,
             "uptime_s": round(time.monotonic() - self.started_at, 3),
             "idle_timeout_s": self.config.idle_timeout_s,
@@ -365,7 +383,7 @@ class Service:
             round(time.monotonic() - self.started_at, 3),
             len(self.sessions),
             self.pool.running,
-            self.pool.queued,
+            self.pool.queued + self.pool.waiting,
         )
 
     def _op_create(self, obj: dict[str, Any]) -> wire.CreateReply:
@@ -383,6 +401,7 @@ class Service:
                 "scene": req.scene.to_wire(),
                 "created_at": created_at,
                 "model": self.backend.name,
+                "model_version": self.backend.info.version,
             }
             sess_log = self.store.create(sid, first)
             try:
@@ -412,7 +431,7 @@ class Service:
     def _op_observe(self, sess: Session, obj: dict[str, Any]) -> wire.BeliefReply:
         self._live(sess)
         req = wire.ObserveRequest.from_wire(obj, sess.n_objects, self.limits)
-        snap = sess.observe(req.frames, req.new_push)
+        snap = sess.observe(req.frames, req.new_push, self.limits.max_frames_per_call)
         return sess.belief_reply(snap)
 
     def _put_frames(self, sess: Session, data: bytes) -> None:
@@ -421,7 +440,7 @@ class Service:
             obj = wire.unpackb(data, self.limits.max_payload_bytes)
             wire.check_schema_version(obj)
             req = wire.ObserveRequest.from_wire(obj, sess.n_objects, self.limits)
-            sess.observe(req.frames, req.new_push)
+            sess.observe(req.frames, req.new_push, self.limits.max_frames_per_call)
         except wire.WireError as e:
             self._put_failed(sess, e)
         except Exception as e:
@@ -441,6 +460,7 @@ class Service:
 
     def _op_predict(self, sess: Session, obj: dict[str, Any]) -> wire.PredictReply:
         self._live(sess)
+        sess.touch()  # at the start: a long predict must not let the session expire under it
         req = wire.PredictRequest.from_wire(obj, self.limits)
         snap = sess.snapshot
         dt, limit = self.backend.frame_dt, self.limits.max_predict_frames

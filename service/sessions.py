@@ -21,7 +21,7 @@ import numpy as np
 from service import wire
 from service.lanes import Lane, Pool
 from service.model import Backend
-from service.resample import GridState, resample_frames
+from service.resample import GridState, grid_frames_completed, resample_frames
 from service.store import SessionLog
 
 log = logging.getLogger(__name__)
@@ -79,14 +79,20 @@ class Session:
     def touch(self) -> None:
         self.last_used = time.monotonic()
 
-    def advance(self, frames: wire.Frames, new_push: bool = False) -> Snapshot:
+    def advance(
+        self, frames: wire.Frames, new_push: bool = False, max_grid_frames: int | None = None
+    ) -> Snapshot:
         """The snapshot after ``frames`` (pure: nothing in the session changes).
 
         ``new_push``: the frames begin a new push (`wire.ObserveRequest`): the grid restarts
         at ``frames.t[0]`` and the model gets the flag with this call's grid frames.
+        ``max_grid_frames``: most model-grid frames the call may complete (None: any; a
+        replay rebuilds what was accepted).
 
         Raises:
-            WireError: STALE_FRAMES when ``frames.t[0]`` is not after the last frame.
+            WireError: STALE_FRAMES when ``frames.t[0]`` is not after the last frame;
+                TOO_LARGE on ``frames.t`` when the frames (with the gap since the last
+                one) span more than ``max_grid_frames`` grid frames.
         """
         snap = self.snapshot
         last_t = snap.grid.last_t
@@ -96,6 +102,17 @@ class Session:
                 f"t = {float(frames.t[0])} is not after the last accepted frame's t = {last_t}",
                 "frames.t[0]",
             )
+        if max_grid_frames is not None:
+            dt = self.backend.frame_dt
+            n = grid_frames_completed(snap.grid, frames.t, dt, new_push)
+            if n > max_grid_frames:
+                raise wire.WireError(
+                    wire.ErrorCode.TOO_LARGE,
+                    f"these frames span {n} model frames of {dt} s since the last one "
+                    f"(at most {max_grid_frames}); after a gap, start a new push "
+                    f"(new_push: true)",
+                    "frames.t",
+                )
         grid, gt, gp, gh = resample_frames(
             snap.grid, frames.t, frames.positions, frames.pusher, self.backend.frame_dt, new_push
         )
@@ -108,9 +125,11 @@ class Session:
             state, grid, snap.n_frames + len(gt), snap.frames_received + len(frames.t), pos, hand
         )
 
-    def observe(self, frames: wire.Frames, new_push: bool = False) -> Snapshot:
+    def observe(
+        self, frames: wire.Frames, new_push: bool = False, max_grid_frames: int | None = None
+    ) -> Snapshot:
         """Advance, persist (fsync) and swap in; call only from this session's lane."""
-        new = self.advance(frames, new_push)
+        new = self.advance(frames, new_push, max_grid_frames)
         rec: dict[str, Any] = {"op": "observe", "frames": frames.to_wire()}
         if new_push:  # omitted otherwise: logs written before the flag replay unchanged
             rec["new_push"] = True

@@ -12,7 +12,14 @@ the same code rebuilds the same belief. Each append is flushed and fsync'd
 before the caller is answered. A session directory is first written under a temporary
 name and renamed into place (then the parent is fsync'd), so a session exists whole or
 not at all. On open, a torn or corrupt tail record (a kill -9 in the middle of an append,
-whose caller never got a reply) is cut off; everything before it is kept.
+whose caller never got a reply) is cut off; everything before it is kept. A bad record
+with more data after it is not a torn tail (appends are sequential and a failed one is
+undone, below): such a log is moved aside whole, as ``.corrupt-<session_id>``, and not
+loaded, so that no acknowledged record after it is cut. An append that fails (a write,
+flush or fsync error, a full disk) is truncated back off the file before the error
+reaches the caller, who is told nothing changed; if even that fails the log refuses
+every later append (`LogBrokenError`), so the file never holds a record its caller saw fail
+followed by one it saw succeed.
 
 Bodies are plain msgpack (numpy arrays as ndarray maps, see `service.wire`); nothing is
 ever unpickled.
@@ -60,21 +67,48 @@ class Recovered:
     truncated_bytes: int
 
 
+class LogBrokenError(OSError):
+    """A session log that could not undo a failed append; it takes no more records."""
+
+
 class SessionLog:
-    """The open append-only log of one session."""
+    """The open append-only log of one session (unbuffered: a failed append can be undone)."""
 
     def __init__(self, directory: Path) -> None:
         self.directory = directory
-        self._f = open(directory / _LOG, "ab")  # noqa: SIM115 - held open for appends
+        self._fd = os.open(directory / _LOG, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
+        self.broken: str | None = None  # why appends are refused, once an undo failed
 
     def append(self, body: dict[str, Any]) -> None:
-        """Append one record and make it durable (flush + fsync) before returning."""
-        self._f.write(_frame(body))
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        """Append one record and make it durable (fsync) before returning.
+
+        Raises:
+            OSError: the record could not be written; the file is as it was before the
+                call (the partial record truncated off and fsync'd), or, if that failed
+                too, `LogBrokenError` now and on every later call.
+        """
+        if self.broken is not None:
+            raise LogBrokenError(f"session log refuses appends: {self.broken}")
+        data = memoryview(_frame(body))
+        start = os.lseek(self._fd, 0, os.SEEK_END)
+        try:
+            while data:
+                data = data[os.write(self._fd, data) :]
+            os.fsync(self._fd)
+        except BaseException as err:
+            try:
+                os.ftruncate(self._fd, start)
+                os.fsync(self._fd)
+            except OSError as undo:
+                self.broken = f"a failed append ({err}) could not be undone ({undo})"
+                log.error("%s: %s", self.directory.name, self.broken)
+                raise LogBrokenError(self.broken) from err
+            raise
 
     def close(self) -> None:
-        self._f.close()
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
 
 
 class Store:
@@ -83,6 +117,7 @@ class Store:
     def __init__(self, state_dir: Path) -> None:
         self.root = Path(state_dir) / "sessions"
         self.root.mkdir(parents=True, exist_ok=True)
+        self.set_aside: list[str] = []  # sessions `recover` moved aside as .corrupt-<id>
 
     def create(self, session_id: str, first: dict[str, Any]) -> SessionLog:
         """Write a new session whose record 0 is ``first``; atomic (tmp dir + rename)."""
@@ -120,10 +155,13 @@ class Store:
         for d in sorted(self.root.iterdir()):
             if not d.is_dir() or not wire.SESSION_ID_RE.match(d.name):
                 continue
-            records, good_end, size = _read_log(d / _LOG)
-            if not records or records[0].get("op") != "create":
-                log.error("session %s has no readable create record; moved aside", d.name)
+            records, good_end, size, tail = _read_log(d / _LOG)
+            if not records or records[0].get("op") != "create" or not tail:
+                why = "a corrupt record before its end" if tail else "no readable create record"
+                log.error("session %s has %s; moved aside whole (not loaded)", d.name, why)
                 os.rename(d, self.root / f".corrupt-{d.name}")
+                _fsync_dir(self.root)
+                self.set_aside.append(d.name)
                 continue
             if good_end < size:
                 log.warning("session %s: cutting a torn tail of %d bytes", d.name, size - good_end)
@@ -136,22 +174,28 @@ class Store:
         return SessionLog(self.root / session_id)
 
 
-def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int]:
-    """Records up to the first torn or corrupt one, the byte offset where they end, file size."""
+def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, bool]:
+    """Records up to the first torn or corrupt one, the byte offset where they end, the
+    file size, and whether what follows them (if anything) is a tail that may be cut: a
+    header or body that runs past the end of the file, or a bad last record. A bad
+    record with bytes after its end is not a tail."""
     data = path.read_bytes() if path.exists() else b""
     records: list[dict[str, Any]] = []
     off = 0
     while off + _HEADER.size <= len(data):
         n, crc = _HEADER.unpack_from(data, off)
-        body = data[off + _HEADER.size : off + _HEADER.size + n]
-        if len(body) < n or zlib.crc32(body) != crc:
-            break
-        try:
-            rec = wire.unpackb(body)
-        except wire.WireError:
-            break
+        end = off + _HEADER.size + n
+        if end > len(data):
+            break  # torn: the file ends inside this record
+        body = data[off + _HEADER.size : end]
+        rec: Any = None
+        if zlib.crc32(body) == crc:
+            try:
+                rec = wire.unpackb(body)
+            except wire.WireError:
+                rec = None
         if not isinstance(rec, dict):
-            break
+            return records, off, len(data), end == len(data)
         records.append(rec)
-        off += _HEADER.size + n
-    return records, off, len(data)
+        off = end
+    return records, off, len(data), True

@@ -98,6 +98,10 @@ def _is_ndarray_map(obj: object) -> bool:
     return isinstance(obj, Mapping) and obj.get("__ndarray__") is True
 
 
+_MAX_NDIM = 32
+"""Most dimensions of an ndarray map (numpy's own bound is 64; no field needs more than 5)."""
+
+
 def decode_array(obj: Mapping[str, Any], path: str = "") -> np.ndarray:
     """Decode an ndarray map; refuses non-numeric dtypes and inconsistent sizes.
 
@@ -119,11 +123,19 @@ def decode_array(obj: Mapping[str, Any], path: str = "") -> np.ndarray:
         raise WireError(ErrorCode.INVALID_FIELD, f"refusing non-numeric dtype {dtype_s!r}", path)
     if not isinstance(shape, list) or not all(_is_int(s) and s >= 0 for s in shape):
         raise WireError(ErrorCode.INVALID_FIELD, "ndarray shape must be a list of ints >= 0", path)
+    if len(shape) > _MAX_NDIM:
+        raise WireError(
+            ErrorCode.INVALID_FIELD, f"ndarray has {len(shape)} dimensions (at most {_MAX_NDIM})",
+            path,
+        )  # fmt: skip
     if len(data) != math.prod(shape) * dtype.itemsize:
         raise WireError(
             ErrorCode.INVALID_FIELD, f"{len(data)} bytes do not fit shape {shape} of {dtype}", path
         )
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    try:
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    except ValueError as e:  # e.g. a zero-size array with a dimension numpy cannot hold
+        raise WireError(ErrorCode.INVALID_FIELD, f"bad ndarray shape {shape}: {e}", path) from None
 
 
 def _default(obj: object) -> object:
@@ -191,7 +203,7 @@ class Fields:
             raise WireError(
                 ErrorCode.INVALID_FIELD, f"must be a map, got {type(obj).__name__}", where
             )
-        unknown = sorted(set(obj) - set(known) - {"schema_version"})
+        unknown = sorted(set(obj) - set(known) - {"schema_version"}, key=repr)
         if unknown:
             raise WireError(
                 ErrorCode.INVALID_FIELD,

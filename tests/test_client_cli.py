@@ -107,6 +107,19 @@ def test_cli_reports_service_errors(
     }
 
 
+def test_cli_reports_its_own_bad_input_apart_from_the_service(
+    port: int, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A missing or malformed scene file is this side's error (bad_input, exit 2), not a
+    service that is down (unavailable, exit 3)."""
+    rc, out = cli(port, "create", "--scene", str(tmp_path / "missing.json"), capsys=capsys)
+    assert rc == 2 and out["error"]["code"] == "bad_input"
+    assert "missing.json" in out["error"]["message"]
+    (tmp_path / "broken.json").write_text("{not json")
+    rc, out = cli(port, "create", "--scene", str(tmp_path / "broken.json"), capsys=capsys)
+    assert rc == 2 and out["error"]["code"] == "bad_input"
+
+
 def test_cli_health_exit_code_when_nothing_answers(capsys: pytest.CaptureFixture) -> None:
     rc = main(["--connect", endpoint(free_port()), "--timeout", "1", "health"])
     assert rc == 3 and json.loads(capsys.readouterr().out)["error"]["code"] == "unavailable"

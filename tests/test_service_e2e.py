@@ -216,6 +216,22 @@ def test_new_push_restarts_the_grid_and_keeps_the_evidence(
     np.testing.assert_allclose(client.belief(streamed).probabilities, want, atol=1e-9)
 
 
+def test_a_long_gap_needs_new_push(client: BrdpnClient) -> None:
+    """Frames 500 s after the last ones would complete 10,000 grid frames: refused (too
+    large) and nothing changes; the same frames starting a new push are accepted."""
+    sid = client.create(scene()).session.session_id
+    client.observe(sid, push_frames(np.arange(20) * 0.05))
+    f = push_frames(np.arange(10) * 0.05 + 1.0)
+    late = wire.Frames(f.t + 499.0, f.positions, f.pusher)  # the same frames, 499 s later
+    with pytest.raises(ServiceError) as e:
+        client.observe(sid, late)
+    assert e.value.code == "too_large" and e.value.field == "frames.t"
+    assert "new_push" in e.value.message
+    assert client.belief(sid).n_frames == 20
+    b = client.observe(sid, late, new_push=True)
+    assert b.n_frames == 30 and b.last_t == pytest.approx(500.45)
+
+
 def test_predict_before_any_frame_starts_from_the_scene(client: BrdpnClient) -> None:
     sid = client.create(scene()).session.session_id
     pred = client.predict(sid, [wire.StraightPush((-0.2, 0.0), (-0.15, 0.0), 0.1)])
@@ -309,6 +325,9 @@ BAD = [
         "frames.positions",
     ),
     ("observe", wire.packb(_nan_pos()), "non_finite", "frames.positions[0][1][0]"),
+    # 500 s after the last frame without new_push: 10,000 grid frames to interpolate
+    ("observe", wire.packb(_obs(t=(np.arange(10) * 0.05 + 500).tolist())), "too_large", "frames.t"),
+    ("observe", wire.packb({**_obs(), b"x": 1, "y": 2}), "invalid_field", "y"),  # mixed key types
     ("observe", wire.packb(_obs(t=[5.0, float("inf")] + [6.0] * 8)), "non_finite", "frames.t[1]"),
     (
         "observe",

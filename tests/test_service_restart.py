@@ -117,3 +117,45 @@ def test_kill9_and_restart_give_the_same_belief(tmp_path: Path) -> None:
             assert more.n_frames > after.n_frames
     finally:
         stop(proc)
+
+
+def test_a_log_damaged_before_its_end_is_set_aside_and_counted(tmp_path: Path) -> None:
+    """Two sessions; one log gets a flipped byte in its first observe record (damage with
+    good records after it). On restart the other session comes back, the damaged one is
+    moved aside whole, not cut, and `info` counts it."""
+    from service.server import Service
+    from service.settings import ServiceConfig
+
+    backend = load_backend("untrained")
+
+    def start() -> tuple[Service, int]:
+        port = free_port()
+        cfg = ServiceConfig(state_dir=tmp_path, model="untrained", listen=(endpoint(port),))
+        return Service(cfg, backend).start(), port
+
+    svc, port = start()
+    try:
+        with BrdpnClient(connect=[endpoint(port)], timeout=20) as c:
+            good, bad = (c.create(_scene()).session.session_id for _ in range(2))
+            for sid in (good, bad):
+                for k in range(3):
+                    c.observe(sid, _frames(np.arange(10) * 0.05 + k))
+            before = c.belief(good)
+    finally:
+        svc.close()
+    path = tmp_path / "sessions" / bad / "log.bin"
+    data = bytearray(path.read_bytes())
+    first = int.from_bytes(data[:4], "little")
+    data[8 + first + 8 + 5] ^= 0xFF
+    path.write_bytes(bytes(data))
+    svc, port = start()
+    try:
+        with BrdpnClient(connect=[endpoint(port)], timeout=20) as c:
+            assert [s.session_id for s in c.list_sessions()] == [good]
+            np.testing.assert_array_equal(c.belief(good).probabilities, before.probabilities)
+            load = c.info().load
+            assert load["unrecovered_sessions"] == 1 and load["recovered_other_model"] == 0
+        kept = tmp_path / "sessions" / f".corrupt-{bad}" / "log.bin"
+        assert kept.read_bytes() == bytes(data)
+    finally:
+        svc.close()

@@ -3,13 +3,24 @@
 from __future__ import annotations
 
 import pickle
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from service import wire
-from service.resample import GridState, resample_frames, straight_path, timed_path
+from service.lanes import Lane, Pool
+from service.resample import (
+    GridState,
+    grid_frames_completed,
+    resample_frames,
+    straight_path,
+    timed_path,
+)
 from service.store import Store
 
 L = wire.Limits()
@@ -218,6 +229,114 @@ def test_store_cuts_a_torn_tail_and_keeps_the_rest(tmp_path: Path) -> None:
     assert [r.session_id for r in Store(tmp_path).recover()] == [sid]
     Store(tmp_path).delete(sid)
     assert list(Store(tmp_path).recover()) == []
+
+
+def test_store_moves_a_log_with_a_bad_middle_record_aside_whole(tmp_path: Path) -> None:
+    """A bad record followed by good ones is damage, not a torn append: nothing is cut,
+    the log is kept whole as .corrupt-<id> and not loaded."""
+    st = Store(tmp_path)
+    sid = "ef" * 16
+    log = st.create(sid, {"op": "create", "n": 1})
+    for k in range(5):
+        log.append({"op": "observe", "k": k})
+    log.close()
+    path = tmp_path / "sessions" / sid / "log.bin"
+    data = bytearray(path.read_bytes())
+    size = len(data)
+    first_len = int.from_bytes(data[:4], "little")
+    data[8 + first_len + 8 + 2] ^= 0xFF  # inside record 1's body: CRC fails, 4 records follow
+    path.write_bytes(bytes(data))
+    st2 = Store(tmp_path)
+    assert list(st2.recover()) == [] and st2.set_aside == [sid]
+    kept = tmp_path / "sessions" / f".corrupt-{sid}" / "log.bin"
+    assert kept.read_bytes() == bytes(data) and len(data) == size
+
+
+_FAILING_APPEND = """
+import os, resource, signal, sys
+from pathlib import Path
+from service.store import Store
+root = Path(sys.argv[1])
+st = Store(root)
+log = st.create("ab" * 16, {"op": "create"})
+log.append({"op": "observe", "k": 0})
+path = root / "sessions" / ("ab" * 16) / "log.bin"
+size = path.stat().st_size
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a full disk, as the OS reports it: EFBIG
+resource.setrlimit(resource.RLIMIT_FSIZE, (size + 64, resource.RLIM_INFINITY))
+try:
+    log.append({"op": "observe", "k": 1, "pad": "x" * 200})
+except OSError as e:
+    print("refused", e.errno, path.stat().st_size == size)
+log.append({"op": "observe", "k": 2})  # a small one still fits
+"""
+
+
+def test_a_failed_append_is_truncated_back_off_the_log(tmp_path: Path) -> None:
+    """A real write failure (the file size limit, as a full disk gives) part-way through a
+    record: the partial record is cut back off before the error is raised, so the log
+    holds exactly the records whose appends succeeded, and later appends go on."""
+    res = subprocess.run(
+        [sys.executable, "-c", _FAILING_APPEND, str(tmp_path)],
+        capture_output=True, text=True, timeout=60, check=True,
+    )  # fmt: skip
+    assert res.stdout.split()[0] == "refused" and res.stdout.split()[-1] == "True", res.stdout
+    (rec,) = list(Store(tmp_path).recover())
+    assert [r.get("k") for r in rec.records] == [None, 0, 2] and rec.truncated_bytes == 0
+
+
+def test_lane_backlog_counts_towards_overloaded() -> None:
+    """Updates queued behind a session's running one count in `Pool.full`, so a flood of
+    one session's frames puts is refused like any other work."""
+    pool = Pool(1, 4)
+    lane = Lane(pool)
+    release = threading.Event()
+    started = threading.Event()
+    ran: list[int] = []
+
+    def first() -> None:
+        started.set()
+        release.wait(10)
+
+    lane.submit(first)
+    assert started.wait(10)
+    for k in range(4):
+        assert not pool.full()
+        lane.submit(lambda k=k: ran.append(k))
+    assert pool.full() and pool.waiting == 4 and lane.pending() == 4
+    release.set()
+    deadline = time.monotonic() + 10
+    while (len(ran) < 4 or pool.waiting) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert ran == [0, 1, 2, 3] and pool.waiting == 0 and not pool.full()
+    pool.shutdown()
+
+
+def test_grid_frames_completed_counts_what_resampling_emits() -> None:
+    rng = np.random.default_rng(0)
+    st = GridState()
+    t = 0.0
+    for call in range(30):
+        n = int(rng.integers(1, 6))
+        ts = t + np.cumsum(rng.uniform(0.001, 0.3 if call % 7 else 4.0, n))
+        restart = call % 5 == 3
+        want = grid_frames_completed(st, ts, 0.05, restart)
+        st, gt, _, _ = resample_frames(st, ts, np.zeros((n, 1, 2)), np.zeros((n, 2)), 0.05, restart)
+        assert len(gt) == want
+        t = float(ts[-1])
+
+
+def test_malformed_ndarray_maps_and_keys_are_invalid_field() -> None:
+    def arr(shape: list[int], data: bytes = b"") -> dict:
+        return {"__ndarray__": True, "dtype": "<f8", "shape": shape, "data": data}
+
+    for bad in (arr([0, 2**63]), arr([0, 2**62, 2**62]), arr([1] * 40, b"\0" * 8)):
+        with pytest.raises(wire.WireError) as e:
+            wire.decode_array(bad, "frames.t")
+        assert e.value.code is wire.ErrorCode.INVALID_FIELD and e.value.field == "frames.t"
+    with pytest.raises(wire.WireError) as e:
+        wire.ObserveRequest.from_wire({"schema_version": 1, b"x": 1, "y": 2}, 2, wire.Limits())
+    assert e.value.code is wire.ErrorCode.INVALID_FIELD and e.value.field in ("x", "y", "b'x'")
 
 
 def test_field_errors_name_the_field() -> None:
