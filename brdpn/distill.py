@@ -16,12 +16,14 @@ The belief net is the teacher's, unchanged; the result is a whole model (``stem.
 ``stem.safetensors``) that `BRDPN.load` and the service take by path.
 
     brdpn-distill --teacher default-mixed --out runs/distill/mixed --steps 9000 \\
-        --budget-min 40 --seed 0
+        --budget-min 48 --seed 0
     brdpn-distill ... --resume                    # continues from runs/.../last
 
 Checkpoints (student weights + optimiser + step) go to ``OUT/last`` every
-``--every`` steps and at the end; ``--resume`` continues from there, so a run that is
-stopped loses at most that many steps.
+``--every`` steps and at the end; ``--resume`` continues from there (the step count and
+the learning-rate schedule go on; the pool of teacher rollouts and the random stream are
+rebuilt from (seed, step), so a resumed run is not bit-identical to an uninterrupted
+one), so a run that is stopped loses at most that many steps.
 """
 
 from __future__ import annotations
@@ -233,6 +235,11 @@ def distil(
     last = out / "last"
     if resume and last.with_suffix(".json").exists():
         tensors, meta = checkpoint.load(last)
+        if (meta.get("teacher"), meta.get("seed")) != (model.version, seed):
+            raise ValueError(
+                f"{last} is a run of teacher {meta.get('teacher')} with seed "
+                f"{meta.get('seed')}, not {model.version} with seed {seed}"
+            )
         student.load_state_dict(checkpoint.unprefixed("student", tensors))
         checkpoint.optimizer_from_flat(opt, tensors, meta["optimizer"])
         step = int(meta["step"])
@@ -241,7 +248,7 @@ def distil(
         log.info("resumed at step %d", step)
     pool = _Pool(teacher, rng, size=24, frames=60)
     t_end = time.monotonic() + 60.0 * budget_min
-    sched_total = max_steps or steps
+    sched_total = steps  # --max-steps only stops earlier; the schedule stays
     ema = None
     student.train()
     stop = max_steps or steps
@@ -262,28 +269,51 @@ def distil(
         if step % 10 == 0:
             pool.refresh(1)
         if step % every == 0:
-            _save(student, opt, step, last, ema)
+            _save(student, opt, step, last, ema, model.version, seed)
             log.info("step %d: loss %.5f (ema)", step, ema)
-    _save(student, opt, step, last, ema)
+    _save(student, opt, step, last, ema, model.version, seed)
     student.eval()
+    teacher_version = model.version
     model.physics = student
+    meta = {k: v for k, v in model.meta.items() if k not in _TEACHER_PHYSICS_META}
+    if "belief" in model.meta.get("validation", {}):  # the belief net is the teacher's
+        meta["teacher_belief_validation"] = model.meta["validation"]["belief"]
     model.meta = {
-        **model.meta,
-        "version": f"{model.version}-fast",
-        "distilled_from": model.version,
-        "distill": {"steps": step, "seed": seed, **dataclasses.asdict(shape)},
-    }
+        **meta,
+        "version": f"{teacher_version}-fast",
+        "distilled_from": teacher_version,
+        "note": f"physics net distilled from {teacher_version} by brdpn.distill; belief net "
+        "unchanged (teacher_belief_validation); no physics validation recorded here",
+        "distill": {
+            "teacher": teacher_name, "steps_done": step, "steps": steps, "seed": seed,
+            "lr": lr, "per_item": per_item, "budget_min": budget_min,
+            "loss_ema": ema, **dataclasses.asdict(shape),
+        },
+    }  # fmt: skip
     return model.save(out / "model")
 
 
+_TEACHER_PHYSICS_META = ("physics_training", "note", "validation")
+"""Model meta keys that describe the teacher (its physics net's training and figures),
+dropped from the student's."""
+
+
 def _save(
-    student: PhysicsNet, opt: torch.optim.Optimizer, step: int, last: Path, ema: float | None
-) -> None:
+    student: PhysicsNet, opt: torch.optim.Optimizer, step: int, last: Path, ema: float | None,
+    teacher: str, seed: int,
+) -> None:  # fmt: skip
     opt_tensors, opt_rest = checkpoint.optimizer_to_flat(opt)
     checkpoint.save(
         last,
         {**checkpoint.prefixed("student", student.state_dict()), **opt_tensors},
-        {"step": step, "loss_ema": ema, "config": student.config.to_dict(), "optimizer": opt_rest},
+        {
+            "step": step,
+            "loss_ema": ema,
+            "config": student.config.to_dict(),
+            "optimizer": opt_rest,
+            "teacher": teacher,
+            "seed": seed,
+        },
     )
 
 

@@ -65,7 +65,12 @@ class Pool:
                     self.running -= 1
                     self.served += 1
 
-        self._ex.submit(run)
+        try:
+            self._ex.submit(run)
+        except BaseException:  # shut down (a callback racing close): nothing is queued
+            with self._lock:
+                self.queued -= 1
+            raise
 
     def shutdown(self) -> None:
         self._ex.shutdown(wait=True, cancel_futures=False)
@@ -77,17 +82,35 @@ class Lane:
     def __init__(self, pool: Pool) -> None:
         self._pool = pool
         self._lock = threading.Lock()
-        self._tasks: deque[Callable[[], None]] = deque()
+        self._tasks: deque[tuple[Callable[[], None], bool]] = deque()  # (task, waits)
         self._active = False
 
     def submit(self, fn: Callable[[], None]) -> None:
-        self._pool._lane_wait(1)  # until it starts (`Pool.full` counts it)
+        """Run ``fn`` after this lane's earlier tasks. A task behind a running one counts
+        in `Pool.waiting` until it starts; the first of an idle lane waits in the pool's
+        own queue (its drain is a pool task), so it is counted there once.
+
+        Raises:
+            RuntimeError: the pool is shut down (nothing is queued then).
+        """
         with self._lock:
-            self._tasks.append(fn)
-            if self._active:
+            behind = self._active
+            if behind:
+                self._pool._lane_wait(1)
+            self._tasks.append((fn, behind))
+            if behind:
                 return
             self._active = True
-        self._pool.submit(self._drain)
+        try:
+            self._pool.submit(self._drain)
+        except BaseException:  # the pool is shut down: none of this lane's tasks can run
+            with self._lock:
+                counted = sum(1 for _, c in self._tasks if c)
+                self._tasks.clear()
+                self._active = False
+                if counted:
+                    self._pool._lane_wait(-counted)
+            raise
 
     def _drain(self) -> None:
         while True:
@@ -95,8 +118,9 @@ class Lane:
                 if not self._tasks:
                     self._active = False
                     return
-                fn = self._tasks.popleft()
-            self._pool._lane_wait(-1)
+                fn, counted = self._tasks.popleft()
+                if counted:
+                    self._pool._lane_wait(-1)
             try:
                 fn()
             except Exception:

@@ -169,34 +169,34 @@ class Service:
         """Rebuild every stored session; the ones that cannot be are counted in ``info``'s
         load (``unrecovered_sessions``: moved aside as corrupt, or failing to replay) and
         those written by another model (``recovered_other_model``) are logged."""
+        now = (self.backend.name, self.backend.info.version)
         for rec in self.store.recover():
+            sess_log = None
             try:
                 first = rec.records[0]
-                made_by = (first.get("model"), first.get("model_version"))
-                now = (self.backend.name, self.backend.info.version)
-                if made_by[0] != now[0] or made_by[1] not in (None, now[1]):
-                    log.warning(
-                        "session %s was created with model %s (version %s) and is replayed "
-                        "with %s (version %s): its belief may differ from the one its caller "
-                        "saw", rec.session_id, made_by[0], made_by[1], now[0], now[1],
-                    )  # fmt: skip
-                    self.recovered_other_model += 1
                 scene = wire.Scene.from_wire(
                     first["scene"], _replay_limits(self.limits), self.backend.supported
                 )
+                sess_log = self.store.open_log(rec.session_id)
                 sess = Session(
-                    rec.session_id,
-                    scene,
-                    self.backend,
-                    float(first["created_at"]),
-                    self.store.open_log(rec.session_id),
+                    rec.session_id, scene, self.backend, float(first["created_at"]), sess_log,
                     self.pool,
-                )
+                )  # fmt: skip
                 sess.replay(rec.records[1:], _REPLAY_LIMITS)
             except Exception:
                 log.exception("session %s could not be rebuilt; left on disk", rec.session_id)
                 self.unrecovered.append(rec.session_id)
+                if sess_log is not None:
+                    sess_log.close()
                 continue
+            made_by = (first.get("model"), first.get("model_version"))
+            if made_by[0] != now[0] or made_by[1] not in (None, now[1]):
+                log.warning(
+                    "session %s was created with model %s (version %s) and is replayed with "
+                    "%s (version %s): its belief may differ from the one its caller saw",
+                    rec.session_id, made_by[0], made_by[1], now[0], now[1],
+                )  # fmt: skip
+                self.recovered_other_model += 1
             self._declare_session(sess)
             self.sessions[sess.id] = sess
             log.info("recovered session %s (%d frames)", sess.id, sess.snapshot.n_frames)

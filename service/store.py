@@ -14,8 +14,9 @@ name and renamed into place (then the parent is fsync'd), so a session exists wh
 not at all. On open, a torn or corrupt tail record (a kill -9 in the middle of an append,
 whose caller never got a reply) is cut off; everything before it is kept. A bad record
 with more data after it is not a torn tail (appends are sequential and a failed one is
-undone, below): such a log is moved aside whole, as ``.corrupt-<session_id>``, and not
-loaded, so that no acknowledged record after it is cut. An append that fails (a write,
+undone, below): a log in which a valid record follows a bad one is moved aside whole, as
+``.corrupt-<session_id>``, and not loaded, so that no acknowledged record after it is
+cut. An append that fails (a write,
 flush or fsync error, a full disk) is truncated back off the file before the error
 reaches the caller, who is told nothing changed; if even that fails the log refuses
 every later append (`LogBrokenError`), so the file never holds a record its caller saw fail
@@ -157,7 +158,7 @@ class Store:
                 continue
             records, good_end, size, tail = _read_log(d / _LOG)
             if not records or records[0].get("op") != "create" or not tail:
-                why = "a corrupt record before its end" if tail else "no readable create record"
+                why = "no readable create record" if tail else "a corrupt record before its end"
                 log.error("session %s has %s; moved aside whole (not loaded)", d.name, why)
                 os.rename(d, self.root / f".corrupt-{d.name}")
                 _fsync_dir(self.root)
@@ -176,17 +177,17 @@ class Store:
 
 def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, bool]:
     """Records up to the first torn or corrupt one, the byte offset where they end, the
-    file size, and whether what follows them (if anything) is a tail that may be cut: a
-    header or body that runs past the end of the file, or a bad last record. A bad
-    record with bytes after its end is not a tail."""
+    file size, and whether what follows them (if anything) is a tail that may be cut:
+    no valid record starts anywhere after the bad one (a torn append, a zero-filled or
+    garbage tail). A bad record followed by a valid one is damage in the middle."""
     data = path.read_bytes() if path.exists() else b""
     records: list[dict[str, Any]] = []
     off = 0
     while off + _HEADER.size <= len(data):
         n, crc = _HEADER.unpack_from(data, off)
         end = off + _HEADER.size + n
-        if end > len(data):
-            break  # torn: the file ends inside this record
+        if end > len(data):  # the file ends inside this record: torn, unless the length
+            return records, off, len(data), not _valid_record_after(data, off + 1)  # is bad
         body = data[off + _HEADER.size : end]
         rec: Any = None
         if zlib.crc32(body) == crc:
@@ -195,7 +196,28 @@ def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, bool]:
             except wire.WireError:
                 rec = None
         if not isinstance(rec, dict):
-            return records, off, len(data), end == len(data)
+            return records, off, len(data), not _valid_record_after(data, off + 1)
         records.append(rec)
         off = end
     return records, off, len(data), True
+
+
+def _valid_record_after(data: bytes, start: int) -> bool:
+    """Whether a whole, CRC-checked record whose body is a msgpack map starts anywhere at
+    or after ``start``: what tells damage in the middle of a log (acknowledged records
+    after it) from a torn or zero-filled tail (nothing valid after it)."""
+    view = memoryview(data)
+    for off in range(start, len(data) - _HEADER.size):
+        first = data[off + _HEADER.size] if off + _HEADER.size < len(data) else None
+        if first is None or not (0x80 <= first <= 0x8F or first in (0xDE, 0xDF)):
+            continue  # a record body is a msgpack map: a cheap filter before the CRC
+        n, crc = _HEADER.unpack_from(data, off)
+        end = off + _HEADER.size + n
+        if n == 0 or end > len(data) or zlib.crc32(view[off + _HEADER.size : end]) != crc:
+            continue
+        try:
+            if isinstance(wire.unpackb(bytes(view[off + _HEADER.size : end])), dict):
+                return True
+        except wire.WireError:
+            continue
+    return False

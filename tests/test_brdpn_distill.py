@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from brdpn import checkpoint
@@ -62,10 +63,15 @@ def test_distil_checkpoints_resumes_and_packages_a_loadable_model(tmp_path: Path
                   max_steps=6, every=2)  # fmt: skip
     _, meta = checkpoint.load(out / "last")
     assert meta["step"] == 6  # went on from 4
+    with pytest.raises(ValueError, match="seed 0"):  # not another run's checkpoint
+        distil("default-mixed", out, budget_min=5, seed=1, shape=shape, resume=True, max_steps=8)
     fast = BRDPN.load(path)
     teacher = BRDPN.load("default-mixed")
     assert fast.version == f"{teacher.version}-fast"
     assert fast.meta["distilled_from"] == teacher.version
+    assert "validation" not in fast.meta and "physics_training" not in fast.meta
+    assert fast.meta["teacher_belief_validation"] == teacher.meta["validation"]["belief"]
+    assert fast.meta["distill"]["steps_done"] == 6
     assert fast.physics.config.relation_encoder == (32,)
     # the belief net is the teacher's, unchanged
     for (k, a), (_, b) in zip(

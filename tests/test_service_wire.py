@@ -252,6 +252,54 @@ def test_store_moves_a_log_with_a_bad_middle_record_aside_whole(tmp_path: Path) 
     assert kept.read_bytes() == bytes(data) and len(data) == size
 
 
+def test_store_cuts_zero_filled_tails_and_sets_aside_a_bad_length_in_the_middle(
+    tmp_path: Path,
+) -> None:
+    """After a power loss the unfinished append may read as zeros: a tail, cut. A record
+    whose length field points past the end of the file, with good records after it, is
+    damage: the log is set aside, not cut back to it."""
+    sid = "cd" * 16
+    path = tmp_path / "sessions" / sid / "log.bin"
+    log = Store(tmp_path).create(sid, {"op": "create"})
+    for k in range(3):
+        log.append({"op": "observe", "k": k})
+    log.close()
+    good = path.read_bytes()
+    path.write_bytes(good + bytes(512))
+    (rec,) = list(Store(tmp_path).recover())
+    assert len(rec.records) == 4 and rec.truncated_bytes == 512
+    assert path.read_bytes() == good
+    data = bytearray(good)
+    first = int.from_bytes(data[:4], "little")
+    data[8 + first : 8 + first + 4] = (10**6).to_bytes(4, "little")  # record 1's length
+    path.write_bytes(bytes(data))
+    st = Store(tmp_path)
+    assert list(st.recover()) == [] and st.set_aside == [sid]
+
+
+def test_only_updates_behind_a_running_one_count_as_waiting() -> None:
+    """A lane task that finds its lane idle waits in the pool's own queue (counted once,
+    in `Pool.queued`), not in `Pool.waiting` too."""
+    pool = Pool(1, 3)
+    release, started = threading.Event(), threading.Event()
+
+    def block() -> None:
+        started.set()
+        release.wait(10)
+
+    pool.submit(block)  # the only worker is busy
+    assert started.wait(10)
+    a, b = Lane(pool), Lane(pool)
+    a.submit(lambda: None)
+    b.submit(lambda: None)
+    assert (pool.queued, pool.waiting) == (2, 0) and not pool.full()
+    release.set()
+    pool.shutdown()
+    with pytest.raises(RuntimeError):  # after shutdown nothing is queued, nothing leaks
+        a.submit(lambda: None)
+    assert (pool.queued, pool.waiting, a.pending()) == (0, 0, 0)
+
+
 _FAILING_APPEND = """
 import os, resource, signal, sys
 from pathlib import Path
