@@ -41,6 +41,7 @@ __all__ = [
     "hand_frames",
     "n_params",
     "path_box_distance",
+    "point_box_distance",
     "polylines",
     "prior_sample",
     "project",
@@ -232,7 +233,8 @@ def path_box_distance(paths: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
     a, b = p[:, :-1, None], p[:, 1:, None]  # (K, S, 1, 2); one point: a zero-length segment
     if p.shape[1] == 1:
         a = b = p[:, :, None]
-    ends = np.minimum(_point_box(a, lo, hi), _point_box(b, lo, hi))  # (K, S, R)
+    end_a, end_b = (point_box_distance(x[..., 0, :], lo, hi) for x in (a, b))
+    ends = np.minimum(end_a, end_b)  # (K, S, R)
     corners = np.stack([lo, np.stack([lo[:, 0], hi[:, 1]], -1), hi,
                         np.stack([hi[:, 0], lo[:, 1]], -1)], 1)  # (R, 4, 2)  # fmt: skip
     d = b - a  # (K, S, 1, 2)
@@ -241,9 +243,8 @@ def path_box_distance(paths: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
     t = np.clip((rel * d[..., None, :]).sum(-1) / dd, 0.0, 1.0)  # (K, S, R, 4)
     gap = np.linalg.norm(rel - t[..., None] * d[..., None, :], axis=-1).min(-1)  # (K, S, R)
     dist = np.minimum(ends, gap)
-    with np.errstate(
-        divide="ignore", invalid="ignore", over="ignore"
-    ):  # axis-parallel segments: +-inf
+    # axis-parallel segments divide by 0: +-inf, handled below
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t1, t2 = (lo - a) / d, (hi - a) / d  # (K, S, R, 2)
     inside = (a >= lo) & (a <= hi)  # a parallel axis meets the slab only from inside it
     t_in = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2)).max(-1)
@@ -252,9 +253,13 @@ def path_box_distance(paths: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
     return np.where(meets, 0.0, dist).min(1)
 
 
-def _point_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Distance of points to boxes, 0 inside. Shapes: p (..., 1, 2), lo/hi (R, 2) -> (..., R)."""
-    g = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+def point_box_distance(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance of points to axis-aligned boxes, 0 inside.
+
+    Shapes: p (..., 2), lo / hi (R, 2) -> (..., R).
+    """
+    q = np.asarray(p, dtype=float)[..., None, :]
+    g = np.maximum(np.maximum(lo - q, q - hi), 0.0)
     return np.sqrt((g * g).sum(-1))
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.api import Phase
+from planner.candidates import point_box_distance
 from planner.config import PushSpace
 from planner.timing import WAYPOINT_DT, JointTrajectory, chain_segments, time_cartesian_path
 from planner.ur10 import LIMITS, REST_Q, ArmLimits, fk, ik_path
@@ -208,8 +209,7 @@ def build_trajectory(
             up_at = np.flatnonzero(xyz[:i_c0, 2] >= z_top - 0.005)
             checked[: int(up_at[0]) if len(up_at) else i_c0] = False
         lo, hi = (np.asarray(b, dtype=float) for b in keep_out)
-        gap = np.maximum(np.maximum(lo - xyz[checked, None, :2], xyz[checked, None, :2] - hi), 0)
-        clear = np.sqrt((gap * gap).sum(-1))  # (S', R)
+        clear = point_box_distance(xyz[checked, :2], lo, hi)  # (S', R)
         if clear.size and not (clear >= pusher_radius).all():
             raise UnreachableError(
                 f"pusher_in_keep_out: the pusher's disc comes within {clear.min() * 1000:.1f}"
