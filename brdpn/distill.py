@@ -50,10 +50,12 @@ __all__ = ["StudentShape", "distil", "main", "make_student", "sample_pushes"]
 
 @dataclasses.dataclass(frozen=True)
 class StudentShape:
-    """Layer sizes of the student (the rest of the config is the teacher's)."""
+    """Layer sizes and edge cutoff of the student (the rest of the config is the
+    teacher's; ``cutoff`` None: the teacher's)."""
 
     relation_encoder: tuple[int, ...] = (64, 64)
     relation_propagator: tuple[int, ...] = (64, 64)
+    cutoff: float | None = None
 
 
 def make_student(teacher: PhysicsNet, shape: StudentShape, seed: int) -> PhysicsNet:
@@ -63,6 +65,7 @@ def make_student(teacher: PhysicsNet, shape: StudentShape, seed: int) -> Physics
         teacher.config,
         relation_encoder=tuple(shape.relation_encoder),
         relation_propagator=tuple(shape.relation_propagator),
+        cutoff=teacher.config.cutoff if shape.cutoff is None else float(shape.cutoff),
         dropout=0.0,
     )
     torch.manual_seed(seed)
@@ -187,19 +190,20 @@ class _Pool:
 def _outputs(
     teacher: PhysicsNet, student: PhysicsNet, s: dict[str, torch.Tensor]
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Both nets' standardised outputs on the object nodes of one state batch."""
+    """Both nets' standardised outputs on the object nodes of one state batch (each net
+    on its own edges: the student's cutoff may be smaller)."""
     B = s["pos"].shape[0]
     hand = s["hand"]
     graph, nodes = prepare_nodes(
         s["pos"], s["disp"], hand, s["d"], torch.full((B,), 0.10), s["r"], s["c"]
     )
-    obj_in, edge_in, snd, rcv = physics_features(
-        teacher, graph, nodes["diameter"], nodes["is_hand"], nodes["pos"], nodes["disp"],
-        nodes["rel"],
-    )  # fmt: skip
+    args = (graph, nodes["diameter"], nodes["is_hand"], nodes["pos"], nodes["disp"], nodes["rel"])
+    inputs = physics_features(teacher, *args)
     with torch.no_grad():
-        want = teacher(obj_in, edge_in, snd, rcv)
-    got = student(obj_in, edge_in, snd, rcv)
+        want = teacher(*inputs)
+    if student.config.cutoff != teacher.config.cutoff:
+        inputs = physics_features(student, *args)
+    got = student(*inputs)
     keep = nodes["is_hand"] == 0
     return got[keep], want[keep]
 
@@ -329,11 +333,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--encoder", default="64,64", help="student relation encoder widths")
     ap.add_argument("--propagator", default="64,64", help="student relation propagator widths")
+    ap.add_argument("--cutoff", type=float, default=None, help="student edge cutoff, m")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(a.threads)
     shape = StudentShape(
-        tuple(int(x) for x in a.encoder.split(",")), tuple(int(x) for x in a.propagator.split(","))
+        tuple(int(x) for x in a.encoder.split(",")),
+        tuple(int(x) for x in a.propagator.split(",")),
+        a.cutoff,
     )
     path = distil(
         a.teacher, a.out, a.budget_min, a.seed, shape, a.resume, max_steps=a.max_steps,

@@ -11,6 +11,7 @@ import torch
 from brdpn import checkpoint
 from brdpn.api import BRDPN
 from brdpn.distill import StudentShape, _outputs, _Pool, distil, make_student, sample_pushes
+from brdpn.system import physics_features, prepare_nodes
 
 
 def test_sample_pushes_start_behind_an_object_and_carry_one_hot_relations() -> None:
@@ -51,6 +52,23 @@ def test_the_student_is_narrower_reads_inputs_as_the_teacher_and_learns_it() -> 
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.3 * losses[0]
+
+
+def test_a_student_with_a_smaller_cutoff_reads_fewer_edges_for_the_same_nodes() -> None:
+    teacher = BRDPN.load("default-mixed").physics.eval()
+    student = make_student(teacher, StudentShape((32,), (32, 32), cutoff=0.22), seed=0)
+    assert student.config.cutoff == 0.22 < teacher.config.cutoff
+    b = _Pool(teacher, np.random.default_rng(2), size=1, frames=20).batch(2, 0.0, 0.0)
+    got, want = _outputs(teacher, student, b)
+    assert got.shape == want.shape and torch.isfinite(got).all()
+    n = b["pos"].shape[0]
+    graph, nodes = prepare_nodes(
+        b["pos"], b["disp"], b["hand"], b["d"], torch.full((n,), 0.1), b["r"], b["c"]
+    )
+    args = (graph, nodes["diameter"], nodes["is_hand"], nodes["pos"], nodes["disp"], nodes["rel"])
+    e_teacher = physics_features(teacher, *args)[2].numel()
+    e_student = physics_features(student, *args)[2].numel()
+    assert 0 < e_student < e_teacher
 
 
 def test_distil_checkpoints_resumes_and_packages_a_loadable_model(tmp_path: Path) -> None:
