@@ -284,7 +284,7 @@ def distil(
         meta["teacher_belief_validation"] = model.meta["validation"]["belief"]
     model.meta = {
         **meta,
-        "version": f"{teacher_version}-fast",
+        "version": f"{teacher_version}-fast-{_tag(student.config)}",
         "distilled_from": teacher_version,
         "note": f"physics net distilled from {teacher_version} by brdpn.distill; belief net "
         "unchanged (teacher_belief_validation); no physics validation recorded here",
@@ -295,6 +295,13 @@ def distil(
         },
     }  # fmt: skip
     return model.save(out / "model")
+
+
+def _tag(c: PhysicsConfig) -> str:
+    """The student's shape in its version string, e.g. ``e64.64-p64.64-c0.35``."""
+    enc = ".".join(map(str, c.relation_encoder))
+    prop = ".".join(map(str, c.relation_propagator))
+    return f"e{enc}-p{prop}-c{c.cutoff:g}"
 
 
 _TEACHER_PHYSICS_META = ("physics_training", "note", "validation")

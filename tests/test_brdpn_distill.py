@@ -85,7 +85,7 @@ def test_distil_checkpoints_resumes_and_packages_a_loadable_model(tmp_path: Path
         distil("default-mixed", out, budget_min=5, seed=1, shape=shape, resume=True, max_steps=8)
     fast = BRDPN.load(path)
     teacher = BRDPN.load("default-mixed")
-    assert fast.version == f"{teacher.version}-fast"
+    assert fast.version == f"{teacher.version}-fast-e32-p32.32-c0.35"
     assert fast.meta["distilled_from"] == teacher.version
     assert "validation" not in fast.meta and "physics_training" not in fast.meta
     assert fast.meta["teacher_belief_validation"] == teacher.meta["validation"]["belief"]
