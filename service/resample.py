@@ -69,12 +69,23 @@ def grid_frames_completed(
     """
     if len(t) == 0:
         return 0
+    _, next_k, k_end = _grid_span(state, t, frame_dt, restart)
+    return max(0, k_end + 1 - next_k)
+
+
+def _grid_span(
+    state: GridState, t: np.ndarray, frame_dt: float, restart: bool
+) -> tuple[float, int, int]:
+    """(t0, first grid index not yet emitted, last grid index that ``t`` completes): grid
+    frames k with t0 + k dt <= t[-1], with a small tolerance so exact multiples count.
+
+    Shapes: t (T,), T >= 1.
+    """
     if state.t0 is None or restart:
         t0, next_k = float(t[0]), 0
     else:
         t0, next_k = state.t0, state.next_k
-    k_end = math.floor((float(t[-1]) - t0) / frame_dt + 1e-9)
-    return max(0, k_end + 1 - next_k)
+    return t0, next_k, math.floor((float(t[-1]) - t0) / frame_dt + 1e-9)
 
 
 def resample_frames(
@@ -102,16 +113,13 @@ def resample_frames(
         return state, np.zeros(0), pos[:0], hand[:0]
     if state.last_t is not None and not t[0] > state.last_t:
         raise ValueError(f"t[0] = {t[0]} is not after the last frame's t = {state.last_t}")
+    t0, next_k, k_end = _grid_span(state, t, frame_dt, restart)
     if state.t0 is None or restart:
-        t0, next_k = float(t[0]), 0
         ts, ps, hs = t, pos, hand
     else:
-        t0, next_k = state.t0, state.next_k
         ts = np.concatenate([[state.last_t], t])
         ps = np.concatenate([state.last_pos[None], pos])
         hs = np.concatenate([state.last_hand[None], hand])
-    # grid frames k with t0 + k dt <= t[-1] (small tolerance so exact multiples count)
-    k_end = math.floor((float(t[-1]) - t0) / frame_dt + 1e-9)
     ks = np.arange(next_k, k_end + 1)
     grid_t = t0 + ks * frame_dt
     grid_t = np.minimum(grid_t, ts[-1])  # tolerance may put the last point a hair past t[-1]
