@@ -16,11 +16,10 @@ whose caller never got a reply) is cut off; everything before it is kept. A bad 
 with more data after it is not a torn tail (appends are sequential and a failed one is
 undone, below): a log in which a valid record follows a bad one is moved aside whole, as
 ``.corrupt-<session_id>``, and not loaded, so that no acknowledged record after it is
-cut. An append that fails (a write,
-flush or fsync error, a full disk) is truncated back off the file before the error
-reaches the caller, who is told nothing changed; if even that fails the log refuses
-every later append (`LogBrokenError`), so the file never holds a record its caller saw fail
-followed by one it saw succeed.
+cut. An append that fails (a write, flush or fsync error, a full disk) is truncated back
+off the file before the error reaches the caller, who is told nothing changed; if even
+that fails the log refuses every later append (`LogBrokenError`), so the file never
+holds a record its caller saw fail followed by one it saw succeed.
 
 Bodies are plain msgpack (numpy arrays as ndarray maps, see `service.wire`); nothing is
 ever unpickled.
@@ -184,40 +183,39 @@ def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, bool]:
     records: list[dict[str, Any]] = []
     off = 0
     while off + _HEADER.size <= len(data):
-        n, crc = _HEADER.unpack_from(data, off)
-        end = off + _HEADER.size + n
-        if end > len(data):  # the file ends inside this record: torn, unless the length
-            return records, off, len(data), not _valid_record_after(data, off + 1)  # is bad
-        body = data[off + _HEADER.size : end]
-        rec: Any = None
-        if zlib.crc32(body) == crc:
-            try:
-                rec = wire.unpackb(body)
-            except wire.WireError:
-                rec = None
-        if not isinstance(rec, dict):
+        rec, end = _record_at(data, off)
+        if rec is None:  # torn (the file ends inside it) or bad, unless more follows
             return records, off, len(data), not _valid_record_after(data, off + 1)
         records.append(rec)
         off = end
     return records, off, len(data), True
 
 
+def _record_at(data: bytes, off: int) -> tuple[dict[str, Any] | None, int]:
+    """The record whose header starts at ``off`` (None if it runs past the end of the
+    file, fails its CRC or is not a msgpack map) and the offset where it ends."""
+    n, crc = _HEADER.unpack_from(data, off)
+    end = off + _HEADER.size + n
+    if end > len(data):
+        return None, end
+    body = data[off + _HEADER.size : end]
+    if zlib.crc32(body) != crc:
+        return None, end
+    try:
+        rec = wire.unpackb(body)
+    except wire.WireError:
+        return None, end
+    return (rec if isinstance(rec, dict) else None), end
+
+
 def _valid_record_after(data: bytes, start: int) -> bool:
     """Whether a whole, CRC-checked record whose body is a msgpack map starts anywhere at
     or after ``start``: what tells damage in the middle of a log (acknowledged records
     after it) from a torn or zero-filled tail (nothing valid after it)."""
-    view = memoryview(data)
     for off in range(start, len(data) - _HEADER.size):
-        first = data[off + _HEADER.size] if off + _HEADER.size < len(data) else None
-        if first is None or not (0x80 <= first <= 0x8F or first in (0xDE, 0xDF)):
+        first = data[off + _HEADER.size]
+        if not (0x80 <= first <= 0x8F or first in (0xDE, 0xDF)):
             continue  # a record body is a msgpack map: a cheap filter before the CRC
-        n, crc = _HEADER.unpack_from(data, off)
-        end = off + _HEADER.size + n
-        if n == 0 or end > len(data) or zlib.crc32(view[off + _HEADER.size : end]) != crc:
-            continue
-        try:
-            if isinstance(wire.unpackb(bytes(view[off + _HEADER.size : end])), dict):
-                return True
-        except wire.WireError:
-            continue
+        if _record_at(data, off)[0] is not None:
+            return True
     return False
