@@ -333,6 +333,28 @@ def _finite(name: str, values: tuple[float, ...] | list[float], n: int | None = 
         raise PlanRequestError(name, f"must be finite, got {values!r}")
 
 
+def _arm_start(q: np.ndarray) -> None:
+    """Refuse a UR10 start state outside the joint limits or with the arm under the table
+    top (``q_start``); a pose of another arm (not 6 joints) is not checked."""
+    from planner.ur10 import LIMITS, NUM_JOINTS, pose_margins
+
+    if q.shape != (NUM_JOINTS,):
+        return
+    out = np.flatnonzero((q < LIMITS.q_min) | (q > LIMITS.q_max))
+    if len(out):
+        j = int(out[0])
+        raise PlanRequestError(
+            f"q_start[{j}]",
+            f"{q[j]:.4f} rad is outside the joint's limits [{LIMITS.q_min[j]:.4f},"
+            f" {LIMITS.q_max[j]:.4f}]",
+        )
+    lowest = float(pose_margins(q[None])[2][0])
+    if lowest < 0.0:
+        raise PlanRequestError(
+            "q_start", f"puts an arm joint {-lowest:.3f} m below the table top (forward kinematics)"
+        )
+
+
 def _index(name: str, i: object, n_objects: int) -> None:
     if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
         raise PlanRequestError(name, f"must be an object index (int), got {i!r}")
@@ -387,6 +409,7 @@ def validate_request(req: PlanRequest, n_objects: int, n_joints: int = 6) -> Non
         msg = f"must be one of task/explore/auto, got {req.mode!r}"
         raise PlanRequestError("mode", msg) from None
     _finite("q_start", req.q_start, n_joints)
+    _arm_start(np.asarray(req.q_start, dtype=float))
     if req.time_budget_s is None and req.sample_budget is None:
         raise PlanRequestError("time_budget_s", "set a time budget, a sample budget or both")
     if req.time_budget_s is not None and not (
@@ -419,6 +442,11 @@ def validate_request(req: PlanRequest, n_objects: int, n_joints: int = 6) -> Non
         raise PlanRequestError("speed", "must be in 0.01..0.5 m/s")
     for k, w in enumerate(req.warm_start):
         _finite(f"warm_start[{k}]", w)
+        if np.ndim(w) != 1:
+            raise PlanRequestError(f"warm_start[{k}]", f"must be a row of numbers, got {w!r}")
+        if len(w) != len(req.warm_start[0]):
+            msg = f"has {len(w)} values, warm_start[0] has {len(req.warm_start[0])}"
+            raise PlanRequestError(f"warm_start[{k}]", msg)
     if req.goal is None:
         if mode is not PlanMode.EXPLORE:
             raise PlanRequestError("goal", f"mode {mode.value!r} needs a goal")

@@ -945,7 +945,7 @@ def plan_scene(
     clock.add("other", t0)
     warm = np.asarray(req.warm_start, dtype=float) if req.warm_start else None
     n_p = cand.n_params(cfg.push)
-    if warm is not None and warm.shape[-1] != n_p:
+    if warm is not None and (warm.ndim != 2 or warm.shape[-1] != n_p):
         raise PlanRequestError("warm_start", f"rows must have {n_p} values, got {warm.shape}")
     if mode is PlanMode.AUTO:
         return _plan_auto(dynamics, scene, req, cfg, clock, rng, stage, warm, model_version)

@@ -29,7 +29,16 @@ from planner.api import Phase
 from planner.candidates import point_box_distance
 from planner.config import PushSpace
 from planner.timing import WAYPOINT_DT, JointTrajectory, chain_segments, time_cartesian_path
-from planner.ur10 import LIMITS, REST_Q, ArmLimits, fk, ik_path
+from planner.ur10 import (
+    LIMITS,
+    LINK_CLEARANCE_M,
+    REST_Q,
+    TOOL_DOWN_COS,
+    ArmLimits,
+    fk,
+    ik_path,
+    pose_margins,
+)
 
 __all__ = ["FRAME_DT", "RobotPlan", "UnreachableError", "build_trajectory", "concat_at_rest"]
 
@@ -115,6 +124,46 @@ def _distance_to_path(p: np.ndarray, path: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p[:, None] - closest, axis=-1).min(-1)
 
 
+def _check_arm(
+    t: np.ndarray,
+    down: np.ndarray,
+    lowest: np.ndarray,
+    tool_z: np.ndarray,
+    low_z: float,
+    z_top: float,
+    lifted: bool,
+) -> None:
+    """Raise `UnreachableError` where the timed trajectory takes the arm too low or tilts
+    a low tool.
+
+    Every sample keeps each joint at least `LINK_CLEARANCE_M` above the table, or no lower
+    than the start pose already had it (a start below the clearance may only rise). Every
+    sample with the tool point below ``low_z`` has the tool pointing down (`TOOL_DOWN_COS`),
+    except the lift out of a low start (``lifted``), before the tool reaches ``z_top``.
+
+    Shapes: t, down, lowest, tool_z (S,).
+    """
+    floor = min(LINK_CLEARANCE_M, float(lowest[0])) - 1e-6
+    below = np.flatnonzero(lowest < floor)
+    if len(below):
+        k = int(below[0])
+        raise UnreachableError(
+            f"arm_too_low: an arm joint comes {lowest[k]:.3f} m above the table at t ="
+            f" {t[k]:.2f} s (clearance {LINK_CLEARANCE_M:.2f} m)"
+        )
+    tilted = (tool_z < low_z) & (down < TOOL_DOWN_COS)
+    if lifted:
+        up_at = np.flatnonzero(tool_z >= z_top - 0.005)
+        tilted[: int(up_at[0]) if len(up_at) else len(t)] = False
+    if tilted.any():
+        k = int(np.flatnonzero(tilted)[0])
+        angle = np.rad2deg(np.arccos(np.clip(down[k], -1.0, 1.0)))
+        raise UnreachableError(
+            f"tool_not_down: the low tool points {angle:.0f} deg away from straight down"
+            f" at t = {t[k]:.2f} s"
+        )
+
+
 def build_trajectory(
     path_xy: np.ndarray,
     q_start: np.ndarray,
@@ -135,8 +184,10 @@ def build_trajectory(
     Raises:
         UnreachableError: an IK point fails (unreachable, joint limits, branch flip), Ruckig
             cannot time a segment, the contact phase leaves the path by more than 6 mm,
-            the approach or retreat dips low away from the push's start or end point, or
-            the low pusher overlaps a keep-out box (message starting "pusher_in_keep_out").
+            the approach or retreat dips low away from the push's start or end point, an
+            arm joint comes lower than `LINK_CLEARANCE_M` above the table (or lower than
+            in ``q_start``; "arm_too_low"), the low tool tilts ("tool_not_down"), or the
+            low pusher overlaps a keep-out box (message starting "pusher_in_keep_out").
 
     Shapes: path_xy (M, 2), q_start (D,) -> RobotPlan.
     """
@@ -154,11 +205,16 @@ def build_trajectory(
         for z in np.linspace(here[2], z_top, _DESCENT_STEPS + 1)[1:]:
             seed = _ik(here[None, :2], float(z), seed, "lift", limits)[0]
             lift.append(seed)
+    via: list[np.ndarray] = []
     try:
         q_top = _ik(start, z_top, lift[-1] if lift else q_start, "approach", limits)
     except UnreachableError:
-        q_top = _ik(start, z_top, REST_Q, "approach", limits)  # q_start far from the branch
-    down = [*lift, q_top[0]]
+        # q_start is far from the tool-down branch: go through the rest pose (tool down,
+        # high over the table) rather than swing straight across in joint space
+        q_top = _ik(start, z_top, REST_Q, "approach", limits)
+        if not lift:
+            via = [np.asarray(REST_Q, dtype=float)]
+    down = [*lift, *via, q_top[0]]
     for z in levels[1:]:
         down.append(_ik(start, float(z), down[-1], "descent", limits)[0])
     timings["ik"] += time.perf_counter() - t0
@@ -189,8 +245,10 @@ def build_trajectory(
     xy_c = path_xy
 
     t0 = time.perf_counter()
-    xyz = fk(traj.q)[:, :3, 3]
+    xyz, down, lowest = pose_margins(traj.q)
     i_c0, i_c1 = starts[1], starts[2]
+    _check_arm(traj.t, down, lowest, xyz[:, 2], space.push_z + 0.5 * space.approach_height,
+               z_top, bool(lift))  # fmt: skip
     err = _distance_to_path(xyz[i_c0 : i_c1 + 1, :2], xy_c)
     err = np.maximum(err, np.abs(xyz[i_c0 : i_c1 + 1, 2] - space.push_z))
     path_error = float(err.max())

@@ -46,6 +46,14 @@ REST_Q: np.ndarray = np.array([-1.7912, -1.3819, 1.8855, -2.0745, -np.pi / 2, 0.
 """Elbow-up seed pose: tool point 0.20 m above the table centre, pointing down."""
 REST_Q.setflags(write=False)
 
+TOOL_DOWN_COS: float = float(np.cos(np.deg2rad(5.0)))
+"""A pose has the tool pointing down when the flange z axis is within 5 degrees of -z."""
+
+LINK_CLEARANCE_M: float = 0.05
+"""Lowest height above the table top allowed for the origin of every joint's DH frame
+(joints 1-6, flange included; the tool point, which pushes at table height, is exempt).
+The links run between those origins, so each link's centre line stays this high too."""
+
 REACH_MIN: float = 0.30
 REACH_MAX: float = 1.20
 """Well-conditioned horizontal reach of the tool point at table height, tool down [m]
@@ -166,6 +174,22 @@ def frame_positions(q: np.ndarray) -> np.ndarray:
     return _frames(np.asarray(q, dtype=float).reshape(1, NUM_JOINTS))[0, :, :3, 3]
 
 
+def pose_margins(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tool point, how far the tool points down and the arm's lowest joint, per pose.
+
+    Returns ``(tool_xyz, down, lowest)``: the tool point (table frame), the cosine of the
+    angle between the flange z axis and -z (1: straight down; see `TOOL_DOWN_COS`), and
+    the lowest height of the DH frame origins of joints 1-6 (see `LINK_CLEARANCE_M`).
+
+    Shapes: q (B, D) -> tool_xyz (B, 3), down (B,), lowest (B,).
+    """
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 2 or q.shape[1] != NUM_JOINTS:
+        raise ValueError(f"q: expected shape (B, {NUM_JOINTS}), got {q.shape}")
+    F = _frames(q)
+    return F[:, -1, :3, 3], -F[:, -1, 2, 2], F[:, 1 : NUM_JOINTS + 1, 2, 3].min(1)
+
+
 @dataclass(frozen=True, eq=False)
 class IKResult:
     """Joint solutions of a Cartesian path.
@@ -243,8 +267,12 @@ def ik_path(
 
     Each point is seeded from the previous solution (the first from `q_seed`), which keeps
     the arm on the seed's branch (elbow up with `REST_Q`). A point fails if IK does not reach
-    it within `tol_m` (unreachable), a joint leaves its limits, or the solution jumps by more
-    than `max_step_rad` in a joint from the previous point (a branch flip near a singularity).
+    it within `tol_m` (unreachable), a joint leaves its limits, the solution jumps by more
+    than `max_step_rad` in a joint from the previous point (a branch flip near a
+    singularity), the tool does not point down (within 5 degrees, `TOOL_DOWN_COS`: the
+    solver constrains the tool axis up to its sign, so a seed far from the branch can land
+    on a pose with the tool pointing up) or a joint of the arm comes lower than
+    `LINK_CLEARANCE_M` above the table.
 
     Shapes: xy (M, 2), q_seed (D,) -> IKResult with q (M, D).
     """
@@ -276,6 +304,17 @@ def ik_path(
         out[k] = q
         max_err = max(max_err, e)
         q_prev = q
+    _, down, lowest = pose_margins(out)
+    bad = np.flatnonzero((down < TOOL_DOWN_COS) | (lowest < LINK_CLEARANCE_M))
+    if len(bad):
+        k = int(bad[0])
+        if down[k] < TOOL_DOWN_COS:
+            angle = np.rad2deg(np.arccos(np.clip(down[k], -1.0, 1.0)))
+            reason = f"point {k}: the tool points {angle:.0f} deg away from straight down"
+        else:
+            reason = f"point {k}: an arm joint only {lowest[k]:.3f} m above the table"
+        out[k:] = out[k - 1] if k > 0 else q_seed
+        return IKResult(q=out, ok=False, max_error_m=max_err, reason=reason)
     return IKResult(q=out, ok=True, max_error_m=max_err, reason=None)
 
 

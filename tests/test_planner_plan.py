@@ -297,6 +297,10 @@ def test_warm_start_seeds_the_search() -> None:
         ({"goal": Goal(still=(1,))}, "goal.targets"),  # a task needs a target
         ({"goal": None}, "goal"),
         ({"q_start": (0.0,) * 5}, "q_start"),
+        ({"q_start": (0.0, -1.57, 3.5, -1.57, 0.0, 0.0)}, "q_start[2]"),  # elbow past pi
+        ({"q_start": (0.0, 0.8, 0.0, 0.0, 0.0, 0.0)}, "q_start"),  # upper arm into the table
+        ({"warm_start": ((0.0,) * 6, (0.0,) * 5)}, "warm_start[1]"),
+        ({"warm_start": (0.0,) * 6}, "warm_start[0]"),  # a flat row, not a list of rows
         ({"time_budget_s": None, "sample_budget": None}, "time_budget_s"),
         ({"time_budget_s": -1.0}, "time_budget_s"),
         ({"n_hypotheses": 0}, "n_hypotheses"),

@@ -9,7 +9,15 @@ from planner import candidates as cand
 from planner.config import PushSpace
 from planner.timing import JointTrajectory
 from planner.trajectory import UnreachableError, build_trajectory, concat_at_rest
-from planner.ur10 import LIMITS, REST_Q, fk, ik_path
+from planner.ur10 import (
+    LIMITS,
+    LINK_CLEARANCE_M,
+    REST_Q,
+    TOOL_DOWN_COS,
+    fk,
+    ik_path,
+    pose_margins,
+)
 
 DT = 0.008
 SPACE = PushSpace()
@@ -75,6 +83,32 @@ def test_unreachable_push_is_rejected_with_a_reason() -> None:
     near = _path([0.0, -0.7, 0.0, 0.1, 0.0, 0.0])  # over the base itself
     with pytest.raises(UnreachableError):
         build_trajectory(near, REST_Q, 0.2, SPACE, DT)
+
+
+@pytest.mark.parametrize(
+    "q_start",
+    [
+        np.array([0.0, -np.pi / 2, 0.0, -np.pi / 2, 0.0, 0.0]),  # UR's upright home pose
+        REST_Q + np.array([0.0, 0.0, 0.0, 0.0, np.pi, 0.0]),  # wrist 2 half a turn off
+    ],
+)
+def test_a_start_off_the_branch_pushes_tool_down_with_the_arm_above_the_table(
+    q_start: np.ndarray,
+) -> None:
+    """Seeded from these starts, IK used to land on a tool-up branch with joints under the
+    table; the approach now falls back to the rest pose's branch."""
+    plan = build_trajectory(_path([0.0, -0.15, np.pi / 2, 0.2, 0.0, 0.0]), q_start, 0.2, SPACE, DT)
+    np.testing.assert_array_equal(plan.trajectory.q[0], q_start)
+    _, down, lowest = pose_margins(plan.trajectory.q)
+    assert lowest.min() >= LINK_CLEARANCE_M - 1e-6
+    low = plan.pusher_xyz[:, 2] < SPACE.push_z + 0.5 * SPACE.approach_height
+    assert low.any() and down[low].min() >= TOOL_DOWN_COS
+
+
+def test_a_start_with_a_low_tilted_tool_is_refused_with_a_reason() -> None:
+    """q = 0 holds the tool horizontal 1 cm above the table: no tool-down lift exists."""
+    with pytest.raises(UnreachableError, match="straight down"):
+        build_trajectory(_path([0.0, -0.15, np.pi / 2, 0.2, 0.0, 0.0]), np.zeros(6), 0.2, SPACE, DT)
 
 
 def test_concat_at_rest_holds_off_grid_ends_to_the_next_step() -> None:

@@ -74,6 +74,35 @@ def test_ik_path_rejects_an_unreachable_point() -> None:
     assert res.q.shape == (3, 6)
 
 
+def test_ik_path_never_returns_the_tool_pointing_up_or_the_arm_under_the_table() -> None:
+    """The solver constrains the tool axis up to its sign: a seed far from the branch can
+    converge with the tool pointing up (from q = 0 it does). Such a solution, or one with a
+    joint below the clearance, is a failure with a reason, never an ok result."""
+    res = ur10.ik_path(np.array([[0.0, 0.0]]), 0.2, np.zeros(6))
+    assert not res.ok and "straight down" in (res.reason or "")
+    rng = np.random.default_rng(0)
+    n_ok = 0
+    for _ in range(120):
+        res = ur10.ik_path(np.array([[0.1, -0.1]]), 0.2, ur10.REST_Q + rng.normal(0, 0.8, 6))
+        if not res.ok:
+            continue
+        n_ok += 1
+        _, down, lowest = ur10.pose_margins(res.q)
+        assert down.min() >= ur10.TOOL_DOWN_COS
+        assert lowest.min() >= ur10.LINK_CLEARANCE_M
+    assert n_ok > 50  # most seeds still solve
+
+
+def test_ik_path_rejects_joint_limits() -> None:
+    narrow = ur10.ArmLimits(
+        ur10.REST_Q - 0.05, ur10.REST_Q + 0.05, ur10.LIMITS.qd_max, ur10.LIMITS.qdd_max,
+        ur10.LIMITS.qddd_max,
+    )  # fmt: skip
+    res = ur10.ik_path(np.array([[0.0, 0.0], [0.0, 0.3]]), 0.005, ur10.REST_Q, limits=narrow)
+    assert not res.ok and "joint limits" in (res.reason or "")
+    assert ur10.ik_path(np.array([[0.0, 0.0]]), 0.2, ur10.REST_Q, limits=narrow).ok
+
+
 def test_ik_path_validates_shapes() -> None:
     with pytest.raises(ValueError, match="xy"):
         ur10.ik_path(np.zeros((3, 3)), 0.0, ur10.REST_Q)
