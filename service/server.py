@@ -48,6 +48,24 @@ log = logging.getLogger("brdpn.service")
 SERVICE_VERSION = "0.1.0"
 SESSION_OPS = ("observe", "belief", "predict", "plan", "explore", "close")
 GLOBAL_OPS = ("info", "health", "create", "list")
+WILDCARD_OPS = ("info", "health", "list")
+"""The operations a query with a wildcard key expression may reach (read-only and cheap);
+any other operation reached by one is refused, so that one ``get`` on ``P/session/*/close``
+cannot close every session (Zenoh hands a wildcard query to every matching queryable)."""
+
+
+def _wildcard(query: zenoh.Query) -> bool:
+    """Whether the query's key expression has a wildcard (``*``, ``**`` or ``$*``)."""
+    return "*" in str(query.key_expr)
+
+
+def _refuse_wildcard(query: zenoh.Query) -> None:
+    msg = (
+        f"wildcard key expression {str(query.key_expr)!r}: only {WILDCARD_OPS} answer one;"
+        " name the session or instance and the operation"
+    )
+    _safe(lambda: _Reply(query).err(wire.ErrorCode.INVALID_FIELD, msg, "key"))
+
 
 # Replayed logs were validated when written; do not refuse them if limits were lowered since.
 _REPLAY_LIMITS = wire.Limits(max_frames_per_call=2**62, max_coordinate_m=math.inf)
@@ -239,6 +257,10 @@ class Service:
         keys are declared (also while a closed session's keys are being undeclared: they
         answer ``not_found`` themselves).
         """
+        if _wildcard(query):  # every session's own queryable refuses it too
+            _refuse_wildcard(query)
+            query.drop()
+            return
         sid = str(query.key_expr).split("/")[-2]
         with self._lock:
             held = sid in self.sessions or sid in self._retiring
@@ -254,6 +276,9 @@ class Service:
         query.drop()  # finalise now: the caller need not wait for a timeout
 
     def _route_global(self, op: str, query: zenoh.Query) -> None:
+        if op not in WILDCARD_OPS and _wildcard(query):
+            _refuse_wildcard(query)
+            return
         if op in ("info", "health"):  # cheap: answered here so a busy pool never delays them
             self._serve(query, self._op_info if op == "info" else self._op_health, empty=True)
         elif op == "create":
@@ -263,6 +288,9 @@ class Service:
 
     def _session_handler(self, sess: Session) -> Callable[[zenoh.Query], None]:
         def handler(query: zenoh.Query) -> None:
+            if _wildcard(query):
+                _refuse_wildcard(query)
+                return
             op = str(query.key_expr).rsplit("/", 1)[-1]
             if op == "observe":
                 self._submit(
@@ -300,6 +328,16 @@ class Service:
 
     def _frames_handler(self, sess: Session) -> Callable[[zenoh.Sample], None]:
         def handler(sample: zenoh.Sample) -> None:
+            if "*" in str(sample.key_expr):  # a put on P/session/*/frames reaches every session
+                self._put_failed(
+                    sess,
+                    wire.WireError(
+                        wire.ErrorCode.INVALID_FIELD,
+                        f"frames put on the wildcard key {str(sample.key_expr)!r} ignored",
+                        "key",
+                    ),
+                )
+                return
             data = sample.payload.to_bytes()
             if self.pool.full():
                 self._put_failed(sess, wire.WireError(wire.ErrorCode.OVERLOADED, "queue full"))

@@ -450,6 +450,37 @@ def test_bad_requests_get_structured_errors_and_change_nothing(client: BrdpnClie
     assert client.health().status == "degraded"
 
 
+def test_wildcard_keys_change_no_session(client: BrdpnClient) -> None:
+    """One get on P/session/*/close reaches every session's queryable: each refuses it
+    (invalid_field on "key"), and a put on P/session/*/frames appends nothing."""
+    sids = [client.create(scene()).session.session_id for _ in range(2)]
+    for sid in sids:
+        client.observe(sid, push_frames(np.arange(5) * 0.05))
+    before = {s.session_id: s.frames_received for s in client.list_sessions()}
+    k = client.keys
+    body = wire.packb(_obs())
+    for key, payload in (
+        (k.session("*", "close"), b""),
+        (k.session("*", "observe"), body),
+        (k.session("*", "predict"), wire.packb(_pred([S]))),
+        (f"{k.prefix}/session/**", b""),
+        (f"{k.prefix}/instance/*/create", wire.packb(_create())),
+    ):
+        replies = list(client.z.get(key, payload=payload, timeout=30))
+        assert replies, f"no reply on {key}"
+        for r in replies:
+            assert r.err is not None, f"{key} was served"
+            err = wire.unpackb(r.err.payload.to_bytes())
+            assert (err["code"], err["field"]) == ("invalid_field", "key"), (key, err)
+    client.z.put(k.session("*", "frames"), body)
+    deadline = time.monotonic() + 10
+    while not all(s.put_errors for s in client.list_sessions()):
+        assert time.monotonic() < deadline, "the wildcard put was not counted"
+        time.sleep(0.05)
+    after = {s.session_id: s.frames_received for s in client.list_sessions()}
+    assert after == before  # nothing closed, nothing observed, nothing created
+
+
 def test_unknown_session_and_session_limit(client: BrdpnClient) -> None:
     with pytest.raises(ServiceError) as e:
         client.belief("0" * 32)
