@@ -40,7 +40,7 @@ from service.model import Backend, compile_physics, load_backend
 from service.resample import n_straight_frames, n_timed_frames, straight_path, timed_path
 from service.sessions import Session
 from service.settings import ServiceConfig, load_settings, settings_from_dict
-from service.store import Store
+from service.store import StateDirInUseError, StateLock, Store
 from service.zconf import zenoh_config
 
 log = logging.getLogger("brdpn.service")
@@ -109,12 +109,26 @@ class Service:
         self._stop = threading.Event()
         self._reaper: threading.Thread | None = None
         self.zsession: zenoh.Session | None = None
+        self._state_lock: StateLock | None = None
         self.started_at = time.monotonic()
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> Service:
-        """Open Zenoh, rebuild stored sessions, declare keys and the liveliness token."""
+        """Lock the state directory, open Zenoh, rebuild stored sessions, declare keys and
+        the liveliness token.
+
+        Raises:
+            StateDirInUseError: another service holds the state directory.
+        """
+        self._state_lock = StateLock(self.config.state_dir)
+        try:
+            return self._start()
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self) -> Service:
         import torch
 
         torch.set_num_threads(self.config.torch_threads)
@@ -176,6 +190,9 @@ class Service:
         if self.zsession is not None:
             self.zsession.close()
             self.zsession = None
+        if self._state_lock is not None:
+            self._state_lock.release()
+            self._state_lock = None
 
     def __enter__(self) -> Service:
         return self.start()
@@ -769,8 +786,15 @@ def main(argv: list[str] | None = None) -> int:
             log.info("zenoh router running")
             stop.wait()
         return 0
-    with Service(cfg):
+    try:
+        svc = Service(cfg).start()
+    except StateDirInUseError as e:
+        log.error("%s", e)
+        return 2
+    try:
         stop.wait()
+    finally:
+        svc.close()
     log.info("stopped")
     return 0
 

@@ -3,6 +3,7 @@
 Layout under the state directory::
 
     sessions/<session_id>/log.bin     one log per session
+    LOCK                              held (flock) by the one service using the directory
 
 A log is a sequence of records ``[u32 length][u32 crc32][msgpack body]`` (little-endian).
 Record 0 is ``{"op": "create", ...}`` (the scene and creation time), every later one
@@ -27,6 +28,7 @@ ever unpickled.
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import shutil
@@ -108,6 +110,42 @@ class SessionLog:
     def close(self) -> None:
         if self._fd >= 0:
             os.close(self._fd)
+            self._fd = -1
+
+
+class StateDirInUseError(RuntimeError):
+    """Another process (or service in this one) holds the state directory's lock."""
+
+
+class StateLock:
+    """An exclusive, non-blocking ``flock`` on ``<state_dir>/LOCK`` for one service's life.
+
+    Two instances on one directory would load the same sessions, both append to their
+    logs, and diverge; the second to start is refused instead. The lock goes with the
+    process (also on kill -9), so a crashed service never leaves a stale one. The file
+    holds the holder's pid, for the message.
+    """
+
+    def __init__(self, state_dir: Path) -> None:
+        path = Path(state_dir) / "LOCK"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(self._fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(self._fd)
+            self._fd = -1
+            raise StateDirInUseError(
+                f"state directory {Path(state_dir)} is in use by another service (pid"
+                f" {holder}); give each instance its own --state-dir"
+            ) from None
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+
+    def release(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = -1
 
 

@@ -16,6 +16,7 @@ from service.model import Backend, load_backend
 from service.resample import GridState, resample_frames, straight_path, timed_path
 from service.server import Service
 from service.settings import ServiceConfig
+from service.store import StateDirInUseError
 
 LIMITS = wire.Limits(
     max_frames_per_call=50,
@@ -479,6 +480,21 @@ def test_wildcard_keys_change_no_session(client: BrdpnClient) -> None:
         time.sleep(0.05)
     after = {s.session_id: s.frames_received for s in client.list_sessions()}
     assert after == before  # nothing closed, nothing observed, nothing created
+
+
+def test_a_second_service_on_the_same_state_directory_is_refused(
+    tmp_path: Path, svc, backend: Backend
+) -> None:
+    """Two instances on one directory would load and append to the same logs."""
+    first, _ = svc
+    with pytest.raises(StateDirInUseError, match="in use by another service"):
+        start(first.config.state_dir, backend)
+    assert first.sessions is not None and first.zsession is not None  # the first serves on
+    other, _ = start(tmp_path / "other", backend)  # its own directory is fine
+    other.close()
+    first.close()  # closing releases the lock: a restart on the directory works
+    again, _ = start(first.config.state_dir, backend)
+    again.close()
 
 
 def test_unknown_session_and_session_limit(client: BrdpnClient) -> None:
