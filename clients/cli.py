@@ -9,8 +9,10 @@
     brdpn-client predict SID --straight 0,0,0.3,0,0.15 [--straight ...] [--path path.json]
                          [--n-hypotheses 8] [--seed 0] [--plot out/pred.png]
     brdpn-client plan SID [--mode task|explore|auto] [--goal goal.json] [--q-start q0,...,q5]
-                      [--sample-budget 32 | --time-budget 2] [--seed 0] [--pushes-left K]
-                      # prints a summary
+                      [--sample-budget 32] [--time-budget 2] [--seed 0] [--pushes-left K]
+                      [--n-pushes 1] [--n-hypotheses 8] [--n-alternatives 3]
+                      [--risk-aversion 0.5] [--speed 0.2] [--full]   # prints a summary
+    brdpn-client explore SID [the same options but --mode]   # the most informative push
     brdpn-client list
     brdpn-client close SID
 
@@ -96,7 +98,7 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("list")
     c = sub.add_parser("create")
     c.add_argument("--scene", required=True, help="scene JSON file or -")
-    for name in ("observe", "belief", "predict", "plan", "close"):
+    for name in ("observe", "belief", "predict", "plan", "explore", "close"):
         s = sub.add_parser(name)
         s.add_argument("session_id")
         if name == "observe":
@@ -106,13 +108,25 @@ def _parser() -> argparse.ArgumentParser:
                 action="store_true",
                 help="these frames begin a new push (pusher out of contact since the last frame)",
             )
-        if name == "plan":
-            s.add_argument("--mode", choices=("task", "explore", "auto"), default="auto")
+        if name in ("plan", "explore"):
+            if name == "plan":
+                s.add_argument("--mode", choices=("task", "explore", "auto"), default="auto")
             s.add_argument("--goal", help="goal JSON file (object ids, metres) or -")
             s.add_argument("--q-start", help="arm joints, radians, comma-separated (default: rest)")
-            s.add_argument("--sample-budget", type=int)
-            s.add_argument("--time-budget", type=float)
+            s.add_argument(
+                "--sample-budget", type=int, help="candidates to score (with or without a time)"
+            )
+            s.add_argument(
+                "--time-budget", type=float, help="seconds (default 2 unless --sample-budget)"
+            )
             s.add_argument("--seed", type=int, default=0)
+            s.add_argument("--n-pushes", type=int, default=wire.PlanQuery.n_pushes)
+            s.add_argument("--n-hypotheses", type=int, default=wire.PlanQuery.n_hypotheses)
+            s.add_argument("--n-alternatives", type=int, default=wire.PlanQuery.n_alternatives)
+            s.add_argument("--risk-aversion", type=float, default=wire.PlanQuery.risk_aversion)
+            s.add_argument(
+                "--speed", type=float, default=wire.PlanQuery.speed, help="push speed, m/s"
+            )
             s.add_argument(
                 "--pushes-left", type=int, help="pushes still allowed for this goal (auto mode)"
             )
@@ -158,7 +172,7 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
         return c.belief(args.session_id)
     if args.cmd == "close":
         return c.close_session(args.session_id)
-    if args.cmd == "plan":
+    if args.cmd in ("plan", "explore"):
         return _plan(args, c)
     cands: list[wire.Candidate] = [_straight(s) for s in args.straight]
     for path in args.path:
@@ -189,17 +203,24 @@ def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
         from planner.ur10 import REST_Q
 
         q0 = tuple(float(x) for x in REST_Q)
-    budget = args.time_budget if args.time_budget or args.sample_budget is None else None
+    budget = args.time_budget
+    if budget is None and args.sample_budget is None:
+        budget = wire.PlanQuery.time_budget_s  # the protocol's default
     q = wire.PlanQuery(
         q_start=q0,
         goal=_read_json(args.goal) if args.goal else None,
-        mode=args.mode,
+        mode="explore" if args.cmd == "explore" else args.mode,
         time_budget_s=budget,
         sample_budget=args.sample_budget,
         seed=args.seed,
+        n_hypotheses=args.n_hypotheses,
+        n_pushes=args.n_pushes,
+        n_alternatives=args.n_alternatives,
+        risk_aversion=args.risk_aversion,
+        speed=args.speed,
         pushes_left=args.pushes_left,
     )
-    reply = c.plan(args.session_id, q)
+    reply = (c.explore if args.cmd == "explore" else c.plan)(args.session_id, q)
     if args.full:
         return reply.body
     b = reply.body

@@ -210,7 +210,16 @@ class Phase:
 
 @dataclass(frozen=True)
 class LimitsApplied:
-    """The limits the trajectory respects (joint: (D,) arrays; Cartesian push: scalars)."""
+    """The limits the trajectory respects (joint: (D,) arrays; Cartesian push: scalars).
+
+    ``push_speed``, ``push_accel`` and ``push_jerk`` bound the 1-D profile along the path
+    (Ruckig) that places the contact phase's waypoints, every `timing.WAYPOINT_DT`; the
+    joint trajectory between waypoints is Ruckig's in joint space, so the pusher's own
+    Cartesian speed and acceleration can exceed them a little (acceleration up to about
+    twice). ``contact_speed_max`` and ``contact_accel_max`` are what the returned
+    trajectory really does during contact (forward kinematics, finite differences at its
+    step; NaN without a trajectory), for a controller that checks.
+    """
 
     q_min: np.ndarray
     q_max: np.ndarray
@@ -220,6 +229,8 @@ class LimitsApplied:
     push_speed: float  # m/s along the path
     push_accel: float  # m/s^2
     push_jerk: float  # m/s^3
+    contact_speed_max: float = float("nan")  # m/s, realised
+    contact_accel_max: float = float("nan")  # m/s^2, realised
 
 
 @dataclass(frozen=True)

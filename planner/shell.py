@@ -638,11 +638,24 @@ def _requested(req: PlanRequest, belief: np.ndarray) -> tuple[PlanMode, str]:
     return PlanMode.AUTO, "auto"
 
 
-def _limits_applied(req: PlanRequest, cfg: PlannerConfig) -> LimitsApplied:
+def _limits_applied(
+    req: PlanRequest, cfg: PlannerConfig, robot: RobotPlan | None = None
+) -> LimitsApplied:
+    """The limits, and (with ``robot``) the pusher's realised contact speed/acceleration."""
     L = LIMITS
+    speed = accel = float("nan")
+    if robot is not None:
+        c = next(ph for ph in robot.phases if ph.name == "contact")
+        xyz = robot.pusher_xyz[c.i0 : c.i1 + 1]
+        dt = robot.trajectory.dt
+        if len(xyz) >= 3:
+            v = np.diff(xyz, axis=0) / dt
+            speed = float(np.linalg.norm(v, axis=1).max())
+            accel = float(np.linalg.norm(np.diff(v, axis=0) / dt, axis=1).max())
     return LimitsApplied(
-        L.q_min, L.q_max, L.qd_max, L.qdd_max, L.qddd_max, req.speed, cfg.push.accel, cfg.push.jerk
-    )
+        L.q_min, L.q_max, L.qd_max, L.qdd_max, L.qddd_max, req.speed, cfg.push.accel,
+        cfg.push.jerk, speed, accel,
+    )  # fmt: skip
 
 
 def _layout(scene: Scene, pos: np.ndarray, goal: Goal | None, mode: PlanMode) -> cand.Layout:
@@ -998,7 +1011,7 @@ def _result(
         frame="table",
         push=PushSpec(tuple(map(float, first.params)), first.path, req.speed),
         sequence=tuple(PushSpec(tuple(map(float, c.params)), c.path, req.speed) for c in choices),
-        limits=_limits_applied(req, cfg),
+        limits=_limits_applied(req, cfg, robot),
         pred_t=robot.contact_t0 + FRAME_DT * np.arange(T1),
         pred_hand=first.hand,
         pred_mean=mean,

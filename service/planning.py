@@ -9,6 +9,7 @@ Shapes: D arm joints, S trajectory samples, M path points, T frames, N objects, 
 
 from __future__ import annotations
 
+import re
 from dataclasses import fields, is_dataclass, replace
 from enum import Enum
 from typing import Any
@@ -88,10 +89,11 @@ def run(
     try:
         res = api.plan(backend.model, state, req)
     except api.PlanRequestError as e:
+        msg = str(e).partition(": ")[2] or str(e)
+        if e.field.startswith("goal"):  # the planner names objects by index
+            msg = re.sub(r"\bobject (\d+)\b", lambda m: _object_name(m, object_ids), msg)
         raise wire.WireError(
-            wire.ErrorCode.INVALID_FIELD,
-            str(e).partition(": ")[2] or str(e),
-            _wire_field(e.field, object_ids),
+            wire.ErrorCode.INVALID_FIELD, msg, _wire_field(e.field, object_ids)
         ) from None
     body = _plain(res)
     body["object_ids"] = list(object_ids)
@@ -99,5 +101,11 @@ def run(
 
 
 def _wire_field(name: str, object_ids: tuple[str, ...]) -> str:
-    # the planner names goal fields by index ("goal.targets[0].index"); ours name the object
-    return name.replace("].index", "].object")
+    # the planner names goal fields by index ("goal.targets[0].index",
+    # "goal.groups[0].indices"); the wire names the objects
+    return name.replace("].indices", "].objects").replace("].index", "].object")
+
+
+def _object_name(m: re.Match[str], object_ids: tuple[str, ...]) -> str:
+    i = int(m.group(1))
+    return f"object {object_ids[i]!r}" if i < len(object_ids) else m.group(0)

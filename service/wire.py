@@ -1364,7 +1364,9 @@ class PlanQuery:
                     "set time_budget_s, sample_budget or both",
                     "time_budget_s",
                 )
-            tb = 2.0
+            tb = min(2.0, limits.max_plan_time_s)
+        elif tb is None:  # a sample budget alone: the service's time limit still holds
+            tb = limits.max_plan_time_s
         return cls(
             tuple(float(x) for x in q),
             goal,

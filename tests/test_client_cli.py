@@ -85,6 +85,14 @@ def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.Captur
     rc, out = cli(port, "plan", sid, "--mode", "auto", "--sample-budget", "8",
                   "--pushes-left", "1", "--goal", str(goal), capsys=capsys)  # fmt: skip
     assert rc == 0 and out["mode"] == "task" and "1 push(es) left" in out["mode_reason"]
+    # the explore command, and no budget flag at all: the protocol's 2 s default
+    rc, out = cli(port, "explore", sid, "--n-hypotheses", "4", "--n-alternatives", "1",
+                  "--full", capsys=capsys)  # fmt: skip
+    assert rc == 0 and out["mode"] == "explore" and out["status"] == "success"
+    assert len(out["hypothesis_weights"]) <= 4 and len(out["alternatives"]) <= 2  # plan + 1
+    rc, out = cli(port, "plan", sid, "--goal", str(goal), "--speed", "0.1", "--full",
+                  capsys=capsys)  # fmt: skip
+    assert rc == 0 and out["status"] == "success" and out["push"]["speed"] == 0.1
     rc, out = cli(port, "list", capsys=capsys)
     assert [s["session_id"] for s in out["sessions"]] == [sid]
     rc, out = cli(port, "close", sid, capsys=capsys)

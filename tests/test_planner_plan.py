@@ -80,6 +80,12 @@ def test_task_plan_reaches_the_target_and_carries_what_a_controller_needs() -> N
     assert 0 < res.n_scored <= 120 and res.planning_time_s > 0  # within the sample budget
     assert set(res.timings) == {"sample", "model", "score", "ik", "ruckig", "other"}
     assert res.limits.qd_max.shape == (6,) and res.limits.push_speed == 0.2
+    # the realised contact speed/acceleration are reported, measured on the trajectory
+    c = res.phases[1]
+    v = np.diff(res.pusher_xyz[c.i0 : c.i1 + 1], axis=0) / res.trajectory.dt
+    assert res.limits.contact_speed_max == pytest.approx(np.linalg.norm(v, axis=1).max())
+    assert 0.9 * 0.2 < res.limits.contact_speed_max < 1.1 * 0.2
+    assert res.limits.contact_accel_max > 0
     assert 1 <= len(res.alternatives) <= 4
     assert res.alternatives[0].push.params == res.push.params
     scores = [a.score for a in res.alternatives]

@@ -74,7 +74,13 @@ def test_plan_returns_a_seeded_trajectory_and_prediction(session) -> None:
 def test_explore_needs_no_goal(session) -> None:
     c, sid = session
     r = c.explore(sid, _q(goal=None, mode="task"))
-    assert r.body["mode"] == "explore" and r.body["info_gain"] >= 0
+    assert r.status == "success", r.body["message"]
+    assert r.body["mode"] == "explore" and r.body["info_gain"] > 0  # the belief is unsure
+    with pytest.raises(ServiceError) as e:  # a bad goal is refused on explore too
+        c.explore(sid, _q(goal={"keep_out": [{"lo": [0.1, 0.1], "hi": [0.0, 0.0]}]}))
+    assert e.value.code in ("invalid_field", "out_of_range") and e.value.field.startswith(
+        "goal.keep_out[0]"
+    )
 
 
 @pytest.mark.parametrize(
@@ -91,6 +97,12 @@ def test_explore_needs_no_goal(session) -> None:
             "goal.still[0]",
         ),
         ({"q_start": [0.0, 1.0]}, "invalid_field", "q_start"),
+        ({"q_start": [0.0, -1.57, 3.5, -1.57, 0.0, 0.0]}, "invalid_field", "q_start[2]"),
+        (
+            {"goal": {"groups": [{"objects": [], "region": {"lo": [0, 0], "hi": [0.1, 0.1]}}]}},
+            "invalid_field",
+            "goal.groups[0].objects",
+        ),
         ({"speed": 3.0}, "out_of_range", "speed"),
         ({"goal": None}, "invalid_field", "goal"),  # mode task needs a goal
         ({"time_budget_s": 1e4}, "out_of_range", "time_budget_s"),
@@ -101,6 +113,14 @@ def test_bad_plan_requests_name_the_field(session, q: dict, code: str, field: st
     with pytest.raises(ServiceError) as e:
         c.plan(sid, _q(**q))
     assert (e.value.code, e.value.field) == (code, field)
+
+
+def test_plan_errors_name_objects_by_id(session) -> None:
+    c, sid = session
+    twice = [{"object": "cup", "position": [0, 0]}, {"object": "cup", "position": [0.1, 0]}]
+    with pytest.raises(ServiceError) as e:
+        c.plan(sid, _q(goal={"targets": twice}))
+    assert e.value.field.startswith("goal.targets[1]") and "'cup'" in str(e.value)
 
 
 def test_pushes_left_reaches_the_planner(session) -> None:
