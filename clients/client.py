@@ -8,9 +8,12 @@
 Every method returns a `service.wire` reply message or raises `ServiceError` carrying
 the service's error code. Retries: a query that reached no instance (zero replies: not
 delivered) is retried for every operation; a query that timed out is retried only for
-the read-only ones (info, health, belief, predict, list), since an observe or create
-that timed out may have been applied. A session key that no instance answers after the
-retries raises ``not_found``.
+the cheap read-only ones (info, health, belief, list). An observe or create that timed
+out may have been applied, and a predict, plan or explore that timed out is most likely
+still running on the service (which does not cancel it), so a retry would only run it
+again beside it: those raise ``timeout`` at once. A plan or explore waits at least its
+time budget plus 5 s, whatever ``timeout`` is. A session key that no instance answers
+after the retries raises ``not_found``.
 
 Shapes: N objects, T frames, K candidates.
 """
@@ -29,7 +32,10 @@ from service.zconf import client_config
 
 log = logging.getLogger(__name__)
 
-_READ_ONLY = frozenset({"info", "health", "belief", "predict", "list", "plan", "explore"})
+_RETRY_AFTER_TIMEOUT = frozenset({"info", "health", "belief", "list"})
+"""Operations retried after a timeout: read-only and cheap (see the module docstring)."""
+
+_PLAN_MARGIN_S = 5.0  # a plan's reply may come this long after its time budget
 
 
 class ServiceError(Exception):
@@ -93,8 +99,10 @@ class BrdpnClient:
         *,
         target: zenoh.QueryTarget | None = None,
         collect: bool = False,
+        timeout: float | None = None,
     ) -> list[dict[str, Any]]:
         payload = wire.packb(body)
+        timeout = self.timeout if timeout is None else timeout
         attempts = 1 + max(0, self.retries)
         last: ServiceError | None = None
         for attempt in range(attempts):
@@ -110,7 +118,7 @@ class BrdpnClient:
                     key,
                     payload=payload,
                     encoding=zenoh.Encoding(wire.ENCODING),
-                    timeout=self.timeout,
+                    timeout=timeout,
                     **kw,
                 )
             )
@@ -136,20 +144,24 @@ class BrdpnClient:
                     continue
                 last = ServiceError(
                     wire.ErrorCode.TIMEOUT.value,
-                    f"zenoh: {err.payload.to_string()} on {key} after {self.timeout} s",
+                    f"zenoh: {err.payload.to_string()} on {key} after {timeout} s",
                 )
             if out:
                 return out
             if first_err is not None:
                 raise first_err
             timed_out = last is not None and last.code == wire.ErrorCode.TIMEOUT.value
-            if timed_out and op not in _READ_ONLY:
+            if timed_out and op not in _RETRY_AFTER_TIMEOUT:
                 raise last
         assert last is not None
         raise last
 
-    def _one(self, key: str, op: str, msg: Any) -> dict[str, Any]:
-        return self._query(key, op, msg.to_wire())[0]
+    def _one(self, key: str, op: str, msg: Any, timeout: float | None = None) -> dict[str, Any]:
+        return self._query(key, op, msg.to_wire(), timeout=timeout)[0]
+
+    def _plan_timeout(self, query: wire.PlanQuery) -> float:
+        budget = query.time_budget_s if query.time_budget_s is not None else 30.0
+        return max(self.timeout, budget + _PLAN_MARGIN_S)
 
     def _global(self, op: str, instance: str | None) -> str:
         if instance is not None:
@@ -223,13 +235,20 @@ class BrdpnClient:
     def plan(self, session_id: str, query: wire.PlanQuery) -> wire.PlanReply:
         """Plan the next push (``query.mode``: task, explore or auto) under the belief."""
         return wire.PlanReply.from_wire(
-            self._one(self.keys.session(session_id, "plan"), "plan", query)
+            self._one(
+                self.keys.session(session_id, "plan"), "plan", query, self._plan_timeout(query)
+            )
         )
 
     def explore(self, session_id: str, query: wire.PlanQuery) -> wire.PlanReply:
         """Plan the most informative push about the joints (mode forced to explore)."""
         return wire.PlanReply.from_wire(
-            self._one(self.keys.session(session_id, "explore"), "explore", query)
+            self._one(
+                self.keys.session(session_id, "explore"),
+                "explore",
+                query,
+                self._plan_timeout(query),
+            )
         )
 
     def list_sessions(self) -> list[wire.SessionInfo]:

@@ -659,3 +659,31 @@ def test_instances_behind_a_router(tmp_path: Path, backend: Backend) -> None:
         for i in insts:
             i.close()
         router.close()
+
+
+def test_a_timed_out_predict_is_not_run_again(tmp_path: Path, backend: Backend) -> None:
+    """A predict the client gave up on still runs on the service; a retry would only run
+    it a second and third time beside it, so the client raises timeout at once."""
+    svc, port = start(tmp_path / "state", backend, limits=wire.Limits())
+    try:
+        with BrdpnClient(connect=[endpoint(port)], timeout=30) as c:
+            c.wait_ready()
+            sid = c.create(scene()).session.session_id
+            c.observe(sid, push_frames(np.arange(5) * 0.05))
+            served = svc.pool.served
+        many = [wire.StraightPush((-0.2, 0.01 * k), (0.3, 0.0), 0.1) for k in range(32)]
+        with BrdpnClient(connect=[endpoint(port)], timeout=0.001, retries=2) as quick:
+            with pytest.raises(ServiceError) as e:
+                quick.predict(sid, many, n_hypotheses=8)
+        assert e.value.code == "timeout"
+        deadline = time.monotonic() + 60
+        while svc.pool.served == served or svc.pool.running or svc.pool.queued:
+            assert time.monotonic() < deadline, "the predict never ran"
+            time.sleep(0.02)
+        time.sleep(0.3)  # every retry was sent before the client raised; let any arrive
+        while svc.pool.running or svc.pool.queued:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert svc.pool.served - served == 1  # run once, not three times
+    finally:
+        svc.close()
