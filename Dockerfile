@@ -31,7 +31,8 @@ VOLUME ["/var/lib/brdpn/state"]
 EXPOSE 7447
 
 # health: a real `health` query over Zenoh (set BRDPN_HEALTH_ARGS to
-# "--zenoh-config FILE" when the service needs credentials or TLS)
+# "--zenoh-config FILE" when the service needs credentials or TLS, and to
+# "--connect tcp/<router>:7447" when it runs in client mode behind a router)
 HEALTHCHECK --interval=30s --timeout=15s --start-period=60s --retries=3 \
     CMD brdpn-client --timeout 5 $BRDPN_HEALTH_ARGS health
 

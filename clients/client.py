@@ -48,6 +48,15 @@ class ServiceError(Exception):
         self.field = field
 
 
+def _checked(obj: Any, key: str) -> dict[str, Any]:
+    """A reply body, refused (``unsupported_schema``) unless it is a map of our schema."""
+    try:
+        wire.check_schema_version(obj)
+    except wire.WireError as e:
+        raise ServiceError(e.code.value, f"reply on {key}: {e.message}", e.field) from None
+    return obj
+
+
 class BrdpnClient:
     """A connection to the service instances reachable through one Zenoh session.
 
@@ -133,7 +142,7 @@ class BrdpnClient:
             first_err: ServiceError | None = None
             for r in replies:
                 if r.ok is not None:
-                    out.append(wire.unpackb(r.ok.payload.to_bytes()))
+                    out.append(_checked(wire.unpackb(r.ok.payload.to_bytes()), key))
                     continue
                 err = r.err
                 if str(err.encoding) == wire.ERROR_ENCODING:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -76,6 +77,28 @@ class ServiceConfig:
         for f in fields(self.limits):
             if getattr(self.limits, f.name) <= 0:
                 raise ValueError(f"limits.{f.name}: must be > 0")
+        iid = self.instance_id
+        if iid is not None and not (isinstance(iid, str) and _INSTANCE_ID.fullmatch(iid)):
+            raise ValueError(
+                f"instance_id: 1-64 letters, digits, '_' or '-' (it is a key chunk), got {iid!r}"
+            )
+
+
+_INSTANCE_ID = re.compile(r"[0-9A-Za-z_-]{1,64}")
+
+
+def _check_type(name: str, v: Any, default: Any) -> None:
+    """Raise ValueError naming ``name`` unless ``v`` has the JSON type of ``default``."""
+    if isinstance(default, bool):
+        ok, want = isinstance(v, bool), "true or false"
+    elif isinstance(default, int):
+        ok, want = isinstance(v, int) and not isinstance(v, bool), "an integer"
+    elif isinstance(default, float):
+        ok, want = isinstance(v, (int, float)) and not isinstance(v, bool), "a number"
+    else:
+        ok, want = isinstance(v, str) or v is None, "a string or null"
+    if not ok:
+        raise ValueError(f"{name}: must be {want}, got {v!r}")
 
 
 def load_settings(path: str | Path) -> ServiceConfig:
@@ -105,11 +128,17 @@ def settings_from_dict(raw: dict[str, Any], base: ServiceConfig | None = None) -
             lk = {f.name for f in fields(Limits)}
             if not isinstance(v, dict) or set(v) - lk:
                 raise ValueError(f"limits: must be a map of {sorted(lk)}")
+            for name, x in v.items():
+                _check_type(f"limits.{name}", x, getattr(base.limits, name))
             kw[k] = replace(base.limits, **v)
         elif k in ("state_dir", "zenoh_config"):
+            _check_type(k, v, "")
             kw[k] = None if v is None else Path(v)
         elif k in ("listen", "connect"):
+            if v is not None and not (isinstance(v, list) and all(isinstance(e, str) for e in v)):
+                raise ValueError(f"{k}: must be a list of endpoint strings or null, got {v!r}")
             kw[k] = None if v is None else tuple(v)
         else:
+            _check_type(k, v, getattr(base, k))
             kw[k] = v
     return replace(base, **kw)

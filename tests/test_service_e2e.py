@@ -672,9 +672,11 @@ def test_a_timed_out_predict_is_not_run_again(tmp_path: Path, backend: Backend) 
             c.observe(sid, push_frames(np.arange(5) * 0.05))
             served = svc.pool.served
         many = [wire.StraightPush((-0.2, 0.01 * k), (0.3, 0.0), 0.1) for k in range(32)]
-        with BrdpnClient(connect=[endpoint(port)], timeout=0.001, retries=2) as quick:
-            with pytest.raises(ServiceError) as e:
-                quick.predict(sid, many, n_hypotheses=8)
+        with (
+            BrdpnClient(connect=[endpoint(port)], timeout=0.001, retries=2) as quick,
+            pytest.raises(ServiceError) as e,
+        ):
+            quick.predict(sid, many, n_hypotheses=8)
         assert e.value.code == "timeout"
         deadline = time.monotonic() + 60
         while svc.pool.served == served or svc.pool.running or svc.pool.queued:
