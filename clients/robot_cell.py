@@ -1,8 +1,10 @@
 """A simulated robot cell that uses the belief service the way a real cell would.
 
 The PyBullet world (sim/) plays the robot and the camera: the UR10 executes straight
-pushes toward random objects (``policy="random"``) or the pushes the service's planner
-finds most informative (``policy="explore"``, the ``explore`` operation). Each push's
+pushes toward random objects (``policy="random"``) or runs the joint trajectory (approach,
+contact, retreat) of the push the service's planner finds most informative
+(``policy="explore"``, the ``explore`` operation), as a robot controller would; the
+contact phase is filmed. Each push's
 frames (object and pusher positions, with timestamps) are streamed to the service by
 ``put`` on the session's frames key, as a perception node would. Before
 the frames of a push are sent, the cell asks the service to predict that push (the
@@ -147,11 +149,17 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
                     seed=cfg.seed + k, n_hypotheses=cfg.n_hypotheses, speed=cfg.speed,
                 ))  # fmt: skip
                 if plan.status == "success":
-                    path = np.asarray(plan.body["push"]["path_xy"], dtype=float)
                     chosen = "explore"
                 else:
                     log.warning("explore found no push (%s); pushing at random", plan.status)
-            rec = world.execute_push(path, cfg.speed, approach="lift" if cfg.arm else "teleport")
+            if chosen == "explore":  # run the plan's joint trajectory, as a controller would
+                tr = plan.body["trajectory"]
+                c = next(ph for ph in plan.body["phases"] if ph["name"] == "contact")
+                rec = world.execute_trajectory(tr["t"], tr["q"], tr["qd"], (c["t0"], c["t1"]))
+            else:
+                rec = world.execute_push(
+                    path, cfg.speed, approach="lift" if cfg.arm else "teleport"
+                )
             t = t_clock + rec.t
             # predict this push under the belief held before it (frame 0: pusher at its start)
             pred = client.predict(sid, [wire.TimedPath(t, rec.hand)], cfg.n_hypotheses, seed=k)

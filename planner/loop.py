@@ -1,9 +1,11 @@
 """Closed-loop planning against a world: plan, execute the first push, observe, plan again.
 
-The world is anything with ``execute_push(path_xy, speed, approach=...) -> Recording``
+The world is anything with ``execute_trajectory(t, q, qd, contact) -> Recording`` (the
+plan's joint trajectory, as a robot controller would run it) or ``execute_push(path_xy,
+speed, approach=...) -> Recording`` (the push path with the world's own approach),
 whose recording has ``pos`` (T, N, 2) and ``hand`` (T, 2) (e.g. ``sim.world.World``
 after ``reset(scene)``), and optionally an ``arm`` with ``joint_positions()`` for the next
-plan's start state. The evaluation suite builds on this loop.
+plan's start state.
 
 Shapes: N objects, T frames, C joint classes.
 """
@@ -63,8 +65,14 @@ def closed_loop(
     cfg: PlannerConfig = DEFAULT_CONFIG,
     approach: str = "lift",
     push_segments: bool = True,
+    execute: str = "trajectory",
 ) -> tuple[tuple[Step, ...], object]:
     """Plan and execute up to ``max_pushes`` pushes, re-planning after each one.
+
+    ``execute``: "trajectory" runs each plan's returned joint trajectory with the world's
+    arm (``world.execute_trajectory``, recording its contact phase); "path" (and a world
+    without an arm) pushes along the plan's path with the world's own IK, timing and
+    ``approach`` (``world.execute_push``).
 
     ``push_segments``: observe each executed push as a new belief segment
     (``BRDPN.observe(..., new_push=True)``; False: one continuous history).
@@ -75,6 +83,8 @@ def closed_loop(
 
     Returns the steps and the final belief state.
     """
+    if execute not in ("trajectory", "path"):
+        raise ValueError(f"execute: 'trajectory' or 'path', got {execute!r}")
     planner = PushPlanner(model, cfg)
     steps: list[Step] = []
     for k in range(max_pushes):
@@ -87,7 +97,12 @@ def closed_loop(
             empty = np.zeros((0, len(res.pred_mean[0]), 2))
             steps.append(Step(res, empty, np.zeros((0, 2)), np.nan, False, model.belief(state)))
             break
-        rec = world.execute_push(res.push.path_xy, res.push.speed, approach=approach)
+        if execute == "trajectory" and arm is not None and res.trajectory is not None:
+            c = next(ph for ph in res.phases if ph.name == "contact")
+            tr = res.trajectory
+            rec = world.execute_trajectory(tr.t, tr.q, tr.qd, (c.t0, c.t1))
+        else:
+            rec = world.execute_push(res.push.path_xy, res.push.speed, approach=approach)
         state = model.observe(state, rec.pos, rec.hand, new_push=push_segments)
         n = min(len(rec.pos), len(res.pred_mean)) - 1
         err = float(np.linalg.norm(res.pred_mean[n] - rec.pos[n], axis=-1).mean())

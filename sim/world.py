@@ -365,6 +365,63 @@ class World:
             self._run_joint_moves(timing.chain_segments(W, ur10.LIMITS, 1.0 / PHYSICS_HZ))
         return self._run_arm(tp, frames)
 
+    def execute_trajectory(
+        self,
+        t: np.ndarray,
+        q: np.ndarray,
+        qd: np.ndarray,
+        contact: tuple[float, float],
+        start_tol_rad: float = 0.02,
+    ) -> Recording:
+        """Run a planner's joint trajectory with the arm, recording the contact phase.
+
+        This is what a robot controller does with a plan (`planner.api.PlanResult`): the
+        whole trajectory, approach, contact and retreat, is commanded (position control
+        with feed-forward velocity, linearly interpolated to the physics rate); frames
+        are recorded every `FRAME_DT` from ``contact[0]`` to ``contact[1]``, the frames
+        the plan's prediction covers (``pred_t = contact[0] + k FRAME_DT``).
+
+        Raises:
+            ValueError: no scene or arm, bad shapes, a trajectory not starting within
+                ``start_tol_rad`` of the arm's joints, or a contact window outside it.
+
+        Shapes: t (S,) s, q (S, D) rad, qd (S, D) rad/s -> Recording with T frames.
+        """
+        if self.scene is None:
+            raise ValueError("scene: call reset(scene) first")
+        if self.arm is None:
+            raise ValueError("arm: a joint trajectory needs the arm (WorldConfig(arm=True))")
+        t, q, qd = (np.asarray(a, dtype=float) for a in (t, q, qd))
+        S = len(t)
+        if t.ndim != 1 or S < 2 or q.shape != (S, ur10.NUM_JOINTS) or qd.shape != q.shape:
+            raise ValueError(f"t, q, qd: expected (S,), (S, 6), (S, 6); got {t.shape}, "
+                             f"{q.shape}, {qd.shape}")  # fmt: skip
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.diff(t) > 0)):
+            raise ValueError("t, q, qd: must be finite, with t increasing")
+        off = float(np.abs(q[0] - self.arm.joint_positions()).max())
+        if off > start_tol_rad:
+            raise ValueError(f"q: starts {off:.3f} rad from the arm's joints (max {start_tol_rad})")
+        c0, c1 = (float(x) for x in contact)
+        if not t[0] <= c0 <= c1 <= t[-1]:
+            raise ValueError(f"contact: ({c0}, {c1}) must lie within [{t[0]}, {t[-1]}]")
+        T = int(np.floor((c1 - c0) / FRAME_DT + 1e-9)) + 1
+        steps = int(np.ceil((t[-1] - t[0]) * PHYSICS_HZ))
+        rec_at = {round((c0 - t[0] + k * FRAME_DT) * PHYSICS_HZ): k for k in range(T)}
+        buf = self._new_buffers(T)
+        tau = t[0] + np.arange(steps + 1) / PHYSICS_HZ
+        qs = np.stack([np.interp(tau, t, q[:, j]) for j in range(ur10.NUM_JOINTS)], 1)
+        qds = np.stack([np.interp(tau, t, qd[:, j]) for j in range(ur10.NUM_JOINTS)], 1)
+        if 0 in rec_at:
+            self._record_frame(rec_at[0], buf)
+        for s_ in range(1, steps + 1):
+            self.arm.command(qs[s_], qds[s_])
+            p.stepSimulation(physicsClientId=self.client)
+            if s_ in rec_at:
+                self._record_frame(rec_at[s_], buf)
+        k_cmd = np.array([min(s_, steps) for s_ in sorted(rec_at)])
+        buf["hand_cmd"][:] = ur10.fk(qs[k_cmd])[:, :2, 3]
+        return self._finish(buf, T, tau, qs, 0.0)
+
     def settle(self, max_s: float = 2.0, speed_tol: float = 0.002) -> float:
         """Step the world, the pusher held where it is, until every object is slower than
         `speed_tol` m/s (checked once per frame) or `max_s` seconds pass; returns the

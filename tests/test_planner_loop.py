@@ -16,7 +16,38 @@ from sim.world import World, WorldConfig
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def test_two_rounds_with_the_simulated_arm() -> None:
+def test_the_world_runs_a_plans_joint_trajectory_and_records_its_contact() -> None:
+    """What a controller does with a plan: the arm follows the returned trajectory (the
+    pusher within a few mm of the planned one at every recorded frame) and the recording
+    covers the contact phase frame for frame, so it lines up with the prediction."""
+    from planner.candidates import contact_paths
+    from planner.config import PushSpace
+    from planner.trajectory import build_trajectory
+
+    space = PushSpace()
+    path = contact_paths(np.asarray([[0.0, -0.15, np.pi / 2, 0.2, 0.0, 0.0]]), space)[0][0]
+    plan = build_trajectory(path, REST_Q, 0.2, space, 0.008)
+    c = plan.phases[1]
+    scene = Scene(diameters=np.array([0.1]), positions=np.array([[0.0, 0.0]]), joints=())
+    with World(WorldConfig(arm=True)) as world:
+        world.reset(scene)
+        world.arm.reset(REST_Q)
+        tr = plan.trajectory
+        rec = world.execute_trajectory(tr.t, tr.q, tr.qd, (c.t0, c.t1))
+        end_q = world.arm.joint_positions()
+        with pytest.raises(ValueError, match="starts"):  # the arm is no longer at q[0]
+            world.execute_trajectory(tr.t, tr.q, tr.qd, (c.t0, c.t1))
+    T = int(np.floor((c.t1 - c.t0) / 0.05 + 1e-9)) + 1
+    assert rec.pos.shape == (T, 1, 2) and len(rec.hand) == T
+    want = np.array([np.interp(c.t0 + 0.05 * np.arange(T), tr.t, plan.pusher_xyz[:, i])
+                     for i in range(2)]).T  # fmt: skip
+    assert np.abs(rec.hand - want).max() < 0.005  # the arm tracks the plan
+    assert np.linalg.norm(rec.pos[-1, 0] - rec.pos[0, 0]) > 0.05  # and pushed the object
+    np.testing.assert_allclose(end_q, tr.q[-1], atol=0.02)  # it ran the retreat too
+
+
+@pytest.mark.parametrize("execute", ["trajectory", "path"])
+def test_two_rounds_with_the_simulated_arm(execute: str) -> None:
     pos = np.array([[0.0, 0.0], [0.11, 0.0], [-0.2, 0.12]])
     d = np.array([0.1, 0.1, 0.1])
     joint = JointSpec(0, 1, JointType.FIXED, pivot=pos[:2].mean(0), axis=np.zeros(2))
@@ -34,7 +65,7 @@ def test_two_rounds_with_the_simulated_arm() -> None:
     )
     with World(WorldConfig(arm=True)) as world:
         world.reset(scene)
-        steps, final = closed_loop(model, world, state, req, max_pushes=2)
+        steps, final = closed_loop(model, world, state, req, max_pushes=2, execute=execute)
         q_after = world.arm.joint_positions()
     assert 1 <= len(steps) <= 2
     for k, s in enumerate(steps):
