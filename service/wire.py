@@ -1282,6 +1282,9 @@ class PlanQuery:
         mode: "task" | "explore" | "auto" (``explore`` forces "explore").
         pushes_left: pushes the caller may still execute for this goal, this one
             included (auto mode never explores with fewer than 3 left); None: unknown.
+        warm_start: (W, P) push parameter rows (``push.params`` / ``sequence[k].params``
+            of an earlier reply) the optimiser starts from, e.g. the rest of the last
+            plan's sequence after executing its first push; () for none.
         the rest: as in `planner.api.PlanRequest`.
     """
 
@@ -1297,12 +1300,13 @@ class PlanQuery:
     risk_aversion: float = _PlannerRequest.risk_aversion
     speed: float = _PlannerRequest.speed
     pushes_left: int | None = None
+    warm_start: tuple[tuple[float, ...], ...] = ()
 
     def to_wire(self) -> dict[str, Any]:
-        return {
-            "schema_version": SCHEMA_VERSION,
-            **{f.name: getattr(self, f.name) for f in fields(self)},
-        }
+        out = {"schema_version": SCHEMA_VERSION}
+        out.update({f.name: getattr(self, f.name) for f in fields(self)})
+        out["warm_start"] = [list(map(float, row)) for row in self.warm_start]
+        return out
 
     @classmethod
     def from_wire(cls, obj: object, object_ids: Sequence[str], limits: Limits) -> PlanQuery:
@@ -1380,7 +1384,21 @@ class PlanQuery:
             f.float("risk_aversion", 0.0, 100.0, default=_PlannerRequest.risk_aversion),
             f.float("speed", 0.01, 0.5, default=_PlannerRequest.speed),
             f.int("pushes_left", 1, 10_000) if f.has("pushes_left") else None,
+            _warm_start(f),
         )
+
+
+def _warm_start(f: Fields) -> tuple[tuple[float, ...], ...]:
+    """``warm_start``: at most 32 rows of at most 16 finite numbers, all rows one length."""
+    if not f.has("warm_start"):
+        return ()
+    raw = f.raw("warm_start")
+    if isinstance(raw, (list, tuple)) and len(raw) == 0:
+        return ()
+    rows = f.array("warm_start", (None, None), max_abs=100.0, max_len=32)
+    if rows.shape[1] > 16:
+        raise WireError(ErrorCode.TOO_LARGE, "at most 16 values per row", "warm_start")
+    return tuple(tuple(float(x) for x in row) for row in rows)
 
 
 @dataclass(frozen=True)

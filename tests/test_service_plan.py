@@ -115,6 +115,20 @@ def test_bad_plan_requests_name_the_field(session, q: dict, code: str, field: st
     assert (e.value.code, e.value.field) == (code, field)
 
 
+def test_a_replan_is_warm_started_from_the_last_sequence(session) -> None:
+    """What a controller does after executing a plan's first push: hand the rest of the
+    sequence back as warm_start (the service keeps no optimiser state per session)."""
+    c, sid = session
+    first = c.plan(sid, _q(n_pushes=2))
+    assert first.status == "success" and len(first.body["sequence"]) == 2
+    rest = tuple(tuple(p["params"]) for p in first.body["sequence"][1:])
+    again = c.plan(sid, _q(warm_start=rest, seed=4))
+    assert again.status == "success", again.body["message"]
+    with pytest.raises(ServiceError) as e:
+        c.plan(sid, _q(warm_start=((0.0,) * 3,)))  # not a push of this planner
+    assert (e.value.code, e.value.field) == ("invalid_field", "warm_start")
+
+
 def test_plan_errors_name_objects_by_id(session) -> None:
     c, sid = session
     twice = [{"object": "cup", "position": [0, 0]}, {"object": "cup", "position": [0.1, 0]}]
