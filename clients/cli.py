@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from dataclasses import asdict, is_dataclass
@@ -40,12 +41,16 @@ from service import wire
 
 
 def _jsonable(x: Any) -> Any:
+    """Plain JSON values; NaN and infinities (e.g. ``goal_probability`` without a goal)
+    become null, so that strict JSON readers (jq) accept the output."""
     if is_dataclass(x) and not isinstance(x, type):
         return {k: _jsonable(v) for k, v in asdict(x).items()}
     if isinstance(x, np.ndarray):
-        return x.tolist()
+        return _jsonable(x.tolist()) if x.dtype.kind == "f" else x.tolist()
     if isinstance(x, np.generic):
-        return x.item()
+        return _jsonable(x.item())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -268,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         msg = f"{type(e).__name__}: {e}"
         print(json.dumps({"error": {"code": "bad_input", "message": msg, "field": ""}}))
         return 2
-    print(json.dumps(_jsonable(out), indent=1))
+    print(json.dumps(_jsonable(out), indent=1, allow_nan=False))
     if args.cmd == "health" and getattr(out, "status", "") not in ("ok", "degraded"):
         return 1
     return 0

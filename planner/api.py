@@ -282,10 +282,11 @@ class PlanResult:
         pred_hand: (T+1, 2) pusher positions fed to the model.
         pred_mean, pred_std: (T+1, N, 2) predicted object positions (frame 0: now) and
             their spread across the belief's hypotheses.
-        expected_cost, cost_std: task cost under the belief and its spread (0 in pure
-            exploration without a goal).
+        expected_cost, cost_std: task cost under the belief and its spread (without a
+            goal only the effort term is left: 0.02 per metre of push).
         info_gain: expected information about the joints from this push, nats.
-        goal_probability: share of the hypotheses' weight under which the goal is met.
+        goal_probability: share of the hypotheses' weight under which the goal is met
+            (NaN when the goal has no target or there is no goal).
         hypotheses, hypothesis_weights: (H, N, N) joint classes and (H,) weights scored.
         alternatives: ranked alternatives, best first (the plan itself first).
         planning_time_s: wall-clock time of the call; ``timings`` splits it (s) into

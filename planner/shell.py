@@ -638,6 +638,10 @@ def _requested(req: PlanRequest, belief: np.ndarray) -> tuple[PlanMode, str]:
     return PlanMode.AUTO, "auto"
 
 
+def _has_target(req: PlanRequest) -> bool:
+    return req.goal is not None and req.goal.has_target
+
+
 def _limits_applied(
     req: PlanRequest, cfg: PlannerConfig, robot: RobotPlan | None = None
 ) -> LimitsApplied:
@@ -719,7 +723,9 @@ def _empty_result(
         expected_cost=float("nan"),
         cost_std=float("nan"),
         info_gain=0.0,
-        goal_probability=float(goal_met_now(scene.pos, req.goal)),
+        goal_probability=float(goal_met_now(scene.pos, req.goal))
+        if _has_target(req)
+        else float("nan"),
         hypotheses=np.zeros((0, N, N), dtype=np.int64),
         hypothesis_weights=np.zeros(0),
         alternatives=(),
@@ -998,6 +1004,12 @@ def _result(
     T1 = len(first.hand)
     clock.add("other", t0)
     msg = f"{len(choices)} push(es) planned; first push {robot.trajectory.duration:.2f} s"
+    spent = time.perf_counter() - clock.start
+    if req.time_budget_s is not None and spent > 1.25 * req.time_budget_s:
+        msg += (
+            f"; planning took {spent:.2f} s, over the {req.time_budget_s:g} s time budget"
+            " (the budget is soft: at least one population is scored and one push verified)"
+        )
     return PlanResult(
         status=PlanStatus.SUCCESS,
         message=msg,
@@ -1019,7 +1031,7 @@ def _result(
         expected_cost=first.values["cost"],
         cost_std=first.values["cost_std"],
         info_gain=info,
-        goal_probability=first.values["goal_p"],
+        goal_probability=first.values["goal_p"] if _has_target(req) else float("nan"),
         hypotheses=hyps,
         hypothesis_weights=weights,
         alternatives=first.alternatives,

@@ -89,6 +89,7 @@ def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.Captur
     rc, out = cli(port, "explore", sid, "--n-hypotheses", "4", "--n-alternatives", "1",
                   "--full", capsys=capsys)  # fmt: skip
     assert rc == 0 and out["mode"] == "explore" and out["status"] == "success"
+    assert out["goal_probability"] is None  # NaN (no goal) printed as null: strict JSON
     assert len(out["hypothesis_weights"]) <= 4 and len(out["alternatives"]) <= 2  # plan + 1
     rc, out = cli(port, "plan", sid, "--goal", str(goal), "--speed", "0.1", "--full",
                   capsys=capsys)  # fmt: skip

@@ -126,6 +126,7 @@ def test_explore_picks_the_push_that_separates_the_hypotheses() -> None:
     res = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(mode=PlanMode.EXPLORE, goal=None))
     assert res.ok and res.mode is PlanMode.EXPLORE
     assert res.info_gain == pytest.approx(np.log(2), rel=0.02)
+    assert np.isnan(res.goal_probability)  # no goal: nothing to meet
     # the push moves object 0 or 1: whether the other follows tells the joint
     moved = np.linalg.norm(res.pred_mean[-1] - POS, axis=-1)
     assert moved[:2].max() > 0.01 and moved[2] < 1e-9
@@ -445,3 +446,13 @@ def test_explore_keeps_a_goals_still_object_still_under_every_hypothesis() -> No
     goal = Goal(still=(1,))
     res = plan_scene(DYN, scene, _req(mode=PlanMode.EXPLORE, goal=goal))
     assert res.ok and worst_motion(res, 1) <= goal.still_tolerance + 0.005
+
+
+def test_a_plan_over_its_time_budget_says_so() -> None:
+    """The budget is soft at the low end (one population, one verified push): a plan that
+    overran it says by how much, and stays a success."""
+    res = plan_scene(DYN, _scene(), _req(time_budget_s=1e-3, sample_budget=None))
+    assert res.ok, res.message
+    assert res.planning_time_s > 1e-3 and "over the 0.001 s time budget" in res.message
+    roomy = plan_scene(DYN, _scene(), _req(time_budget_s=30.0, sample_budget=40))
+    assert roomy.ok and "over the" not in roomy.message
