@@ -4,7 +4,8 @@ The PyBullet world (sim/) plays the robot and the camera: the UR10 executes stra
 pushes toward random objects (``policy="random"``) or runs the joint trajectory (approach,
 contact, retreat) of the push the service's planner finds most informative
 (``policy="explore"``, the ``explore`` operation), as a robot controller would; the
-contact phase is filmed. Each push's
+contact phase is filmed. ``policy="task"`` pushes a random object to a target with the
+service's ``plan`` (auto mode), closed loop until the goal is met. Each push's
 frames (object and pusher positions, with timestamps) are streamed to the service by
 ``put`` on the session's frames key, as a perception node would. Before
 the frames of a push are sent, the cell asks the service to predict that push (the
@@ -48,9 +49,12 @@ class CellConfig:
         arm: push with the simulated UR10 (else a kinematic pusher, faster).
         chunk: frames per ``put`` (a camera delivering a few frames at a time).
         n_hypotheses: joint hypotheses per prediction.
-        policy: "random" (a straight push toward a random object) or "explore" (the
-            service's ``explore`` operation picks the most informative push).
-        plan_samples: candidate pushes the planner scores per push (policy "explore").
+        policy: "random" (a straight push toward a random object), "explore" (the
+            service's ``explore`` operation picks the most informative push) or "task"
+            (push a random object to a target ``target_distance`` away: the service's
+            ``plan`` in auto mode, re-planned after every push until the goal is met).
+        plan_samples: candidate pushes the planner scores per push (explore and task).
+        target_distance, tolerance: the task's goal (m).
         plot: where to save the figure (None: no figure).
     """
 
@@ -65,7 +69,13 @@ class CellConfig:
     n_hypotheses: int = 8
     policy: str = "random"
     plan_samples: int = 32
+    target_distance: float = 0.12
+    tolerance: float = 0.03
     plot: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.policy not in ("random", "explore", "task"):
+            raise ValueError(f"policy: random, explore or task, got {self.policy!r}")
 
 
 @dataclass(frozen=True)
@@ -81,7 +91,8 @@ class PushRow:
     accuracy: float  # fraction of object pairs whose most likely joint is the true one
     p_true: float  # mean probability of the true joint type over pairs
     entropy_bits: float  # mean entropy over pairs
-    chosen_by: str = ""  # "random" or "explore" (the push itself; "" for row 0)
+    chosen_by: str = ""  # "random", "explore" or "task" (the push itself; "" for row 0)
+    goal_dist: float = float("nan")  # task policy: goal object to its target after the push
 
 
 @dataclass(frozen=True)
@@ -92,6 +103,8 @@ class CellReport:
     model: wire.ModelInfo
     rows: tuple[PushRow, ...] = field(default_factory=tuple)
     plot: Path | None = None
+    goal: dict | None = None  # the task policy's goal (wire form)
+    goal_met: bool = False
 
 
 def _belief_scores(b: wire.BeliefReply, truth: np.ndarray) -> tuple[float, float, float]:
@@ -137,11 +150,33 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
             PushRow(0, 0, 0, float("nan"), float("nan"), float("nan"), *_belief_scores(b, truth))
         )
         t_clock, sent = 0.0, 0
+        goal, g_obj, target = None, -1, np.zeros(2)
+        if cfg.policy == "task":
+            g_obj, target = _task_target(rng, scene.positions, cfg.target_distance)
+            goal = {"targets": [{"object": ids[g_obj], "position": target.tolist(),
+                                 "tolerance": cfg.tolerance}]}  # fmt: skip
+        met = False
         for k in range(1, cfg.n_pushes + 1):
             xyz, _, _ = world.object_states()
             now = Scene(scene.diameters, xyz[:, :2], scene.joints, scene.physics)
             path = straight_push(now, rng, cfg.push_length)
             chosen = "random"
+            plan = None
+            if goal is not None and world.arm is not None:
+                q0 = tuple(float(x) for x in world.arm.joint_positions())
+                plan = client.plan(sid, wire.PlanQuery(
+                    q_start=q0, goal=goal, mode="auto", time_budget_s=None,
+                    sample_budget=cfg.plan_samples, seed=cfg.seed + k,
+                    n_hypotheses=cfg.n_hypotheses, speed=cfg.speed,
+                    pushes_left=cfg.n_pushes - k + 1,
+                ))  # fmt: skip
+                if plan.status == "goal_already_met":
+                    met = True
+                    break
+                if plan.status == "success":
+                    chosen = "task" if plan.body["mode"] == "task" else "explore"
+                else:
+                    log.warning("plan found no push (%s); pushing at random", plan.status)
             if cfg.policy == "explore" and world.arm is not None:
                 q0 = tuple(float(x) for x in world.arm.joint_positions())
                 plan = client.explore(sid, wire.PlanQuery(
@@ -152,7 +187,7 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
                     chosen = "explore"
                 else:
                     log.warning("explore found no push (%s); pushing at random", plan.status)
-            if chosen == "explore":  # run the plan's joint trajectory, as a controller would
+            if chosen != "random":  # run the plan's joint trajectory, as a controller would
                 tr = plan.body["trajectory"]
                 c = next(ph for ph in plan.body["phases"] if ph["name"] == "contact")
                 rec = world.execute_trajectory(tr["t"], tr["q"], tr["qd"], (c["t0"], c["t1"]))
@@ -187,12 +222,32 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
                     static_final,
                     *_belief_scores(b, truth),
                     chosen,
+                    float(np.linalg.norm(rec.pos[-1, g_obj] - target)) if goal else float("nan"),
                 )
             )
+            if goal is not None and rows[-1].goal_dist <= cfg.tolerance:
+                met = True
+                break
             log.debug("push %d: %s", k, rows[-1])
             t_clock = float(t[-1]) + 0.05
     plot = _plot(rows, last_pred, scene.diameters, model, cfg.plot) if cfg.plot else None
-    return CellReport(sid, model, tuple(rows), plot)
+    return CellReport(sid, model, tuple(rows), plot, goal, met)
+
+
+def _task_target(
+    rng: np.random.Generator, pos: np.ndarray, distance: float, disc: float = 0.4
+) -> tuple[int, np.ndarray]:
+    """A random object and a target ``distance`` away, inside the table's ``disc`` (m).
+
+    Shapes: pos (N, 2) -> (index, (2,) target).
+    """
+    for _ in range(100):
+        i = int(rng.integers(len(pos)))
+        a = rng.uniform(-np.pi, np.pi)
+        target = pos[i] + distance * np.array([np.cos(a), np.sin(a)])
+        if np.linalg.norm(target) <= disc:
+            return i, target
+    return 0, pos[0] * (1 - distance / max(np.linalg.norm(pos[0]), distance))
 
 
 def format_table(report: CellReport) -> str:
@@ -203,16 +258,25 @@ def format_table(report: CellReport) -> str:
         "push  by       frames  moved  pred_final_cm  pred_mean_cm  static_cm  belief_acc  p_true  "
         "entropy_bits",
     ]
+    if report.goal is not None:
+        lines[1] += "  goal_cm"
+
+    def cm(x: float) -> str:
+        return "    -" if np.isnan(x) else f"{100 * x:5.1f}"
+
     for r in report.rows:
-
-        def cm(x: float) -> str:
-            return "    -" if np.isnan(x) else f"{100 * x:5.1f}"
-
         lines.append(
             f"{r.push:4d}  {r.chosen_by or '-':7s}  {r.frames:6d}  {r.moved:5d}  "
             f"{cm(r.pred_final_err):>13}  "
             f"{cm(r.pred_mean_err):>12}  {cm(r.static_final_err):>9}  {r.accuracy:10.2f}  "
             f"{r.p_true:6.2f}  {r.entropy_bits:12.2f}"
+            + (f"  {cm(r.goal_dist):>7}" if report.goal is not None else "")
+        )
+    if report.goal is not None:
+        t = report.goal["targets"][0]
+        lines.append(
+            f"goal: {t['object']} to {np.round(t['position'], 3).tolist()} within "
+            f"{100 * t['tolerance']:.0f} cm: {'met' if report.goal_met else 'not met'}"
         )
     return "\n".join(lines)
 
@@ -280,9 +344,10 @@ def add_cell_options(p: argparse.ArgumentParser, objects: int, pushes: int) -> N
     p.add_argument("--no-arm", action="store_true", help="kinematic pusher instead of the UR10")
     p.add_argument(
         "--policy",
-        choices=("random", "explore"),
+        choices=("random", "explore", "task"),
         default="random",
-        help="how pushes are chosen (explore: the service's planner)",
+        help="how pushes are chosen (explore: the service's most informative push; task: "
+        "the service's plans that push a random object to a target 12 cm away)",
     )
 
 

@@ -54,3 +54,25 @@ def test_cell_can_let_the_service_choose_informative_pushes(tmp_path: Path) -> N
         )
         assert svc.sessions[report.session_id].snapshot.frames_received == report.rows[1].frames
     assert report.rows[1].chosen_by == "explore" and report.rows[1].frames > 5
+
+
+def test_cell_pushes_an_object_to_a_goal_with_the_services_plans(tmp_path: Path) -> None:
+    """The task policy: the service plans (auto mode) and the arm runs each plan's
+    trajectory, re-planned after every push, until the goal is met or pushes run out."""
+    port = free_port()
+    cfg = ServiceConfig(state_dir=tmp_path / "state", model="untrained", listen=(endpoint(port),))
+    with (
+        Service(cfg, load_backend("untrained")),
+        BrdpnClient(connect=[endpoint(port)], timeout=120) as c,
+    ):
+        report = run_cell(
+            c, CellConfig(n_objects=3, n_pushes=2, policy="task", plan_samples=8, seed=3)
+        )
+    assert report.goal is not None and len(report.rows) >= 2
+    for r in report.rows[1:]:
+        assert r.chosen_by in ("task", "explore") and r.frames > 5
+        assert np.isfinite(r.goal_dist)
+    tol = report.goal["targets"][0]["tolerance"]
+    assert report.goal_met == (report.rows[-1].goal_dist <= tol)
+    table = format_table(report)
+    assert "goal_cm" in table.splitlines()[1] and table.splitlines()[-1].startswith("goal: o")
