@@ -159,3 +159,57 @@ def test_a_log_damaged_before_its_end_is_set_aside_and_counted(tmp_path: Path) -
         assert kept.read_bytes() == bytes(data)
     finally:
         svc.close()
+
+
+def _grid_scene(n: int = 24) -> wire.Scene:
+    xy = np.stack(np.meshgrid(np.linspace(-0.4, 0.4, 6), np.linspace(-0.3, 0.3, 4)), -1)
+    return wire.Scene(tuple(f"o{i}" for i in range(n)), np.full(n, 0.08), xy.reshape(-1, 2), 0.1)
+
+
+def _sweep(t: np.ndarray) -> wire.Frames:
+    """The pusher sweeps along y = -0.45 past the grid's 24 objects (at rest)."""
+    pos = np.repeat(_grid_scene().positions[None], len(t), 0)
+    hand = np.stack([-0.5 + 0.01 * t, np.full(len(t), -0.45)], 1)
+    return wire.Frames(t, pos, hand)
+
+
+def test_kill9_in_the_middle_of_a_long_observe_loses_only_that_call(tmp_path: Path) -> None:
+    """The kill lands while a long observe (24 objects, 1,500 grid frames: seconds of
+    belief updates) is being computed, seen in flight by ``health``: its caller sees it
+    fail, and the restarted service has the belief from before it, not a torn one."""
+    state, port = tmp_path / "state", free_port()
+    proc = spawn_service(state, port, log_path=tmp_path / "svc.log")
+    try:
+        wait_health(port, proc=proc)
+        first, long = _sweep(np.arange(10) / 20), _sweep(np.arange(10, 1510) / 20)
+        with BrdpnClient(connect=[endpoint(port)], timeout=60, retries=0) as c:
+            sid = c.create(_grid_scene()).session.session_id
+            before = c.observe(sid, first)
+            outcome: list[object] = []
+
+            def long_observe() -> None:
+                try:
+                    outcome.append(c.observe(sid, long))
+                except ServiceError as e:
+                    outcome.append(e)
+
+            th = threading.Thread(target=long_observe)
+            th.start()
+            deadline = time.monotonic() + 30
+            while c.health().in_flight < 1:  # health is answered while the observe runs
+                assert time.monotonic() < deadline and th.is_alive(), "never seen in flight"
+            time.sleep(0.3)
+            kill9(proc)
+            th.join(timeout=90)
+        assert isinstance(outcome[0], ServiceError), "the observe finished before the kill"
+        port2 = free_port()
+        proc = spawn_service(state, port2, log_path=tmp_path / "svc2.log")
+        wait_health(port2, proc=proc)
+        with BrdpnClient(connect=[endpoint(port2)], timeout=20) as c:
+            after = c.belief(sid)
+            assert (after.n_frames, after.frames_received) == (before.n_frames, len(first.t))
+            np.testing.assert_array_equal(after.probabilities, before.probabilities)
+            again = c.observe(sid, _sweep(np.arange(10, 20) / 20))  # and it goes on
+            assert again.frames_received == 20
+    finally:
+        stop(proc)
