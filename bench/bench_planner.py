@@ -122,7 +122,7 @@ def closed_loop_table(release_dir: Path, scenes: int, budget_s: float) -> list[d
                           time_budget_s=budget_s, seed=seed)  # fmt: skip
         with World(WorldConfig(arm=True)) as world:
             world.reset(sc)
-            steps, _ = closed_loop(m, world, state, req, max_pushes=3)
+            steps, _ = closed_loop(m, world, state, req, max_pushes=3, execute="path")
         done = [s for s in steps if s.result.ok]
         rows.append({
             "scene": seed,
@@ -166,7 +166,7 @@ def explore_table(release_dir: Path, scenes: int) -> dict[str, dict[str, float]]
             req = PlanRequest(q_start=tuple(REST_Q), mode=PlanMode.EXPLORE, seed=seed, **kw)
             with World(WorldConfig(arm=True)) as world:
                 world.reset(sc)
-                _, final = closed_loop(m, world, state, req, max_pushes=2)
+                _, final = closed_loop(m, world, state, req, max_pushes=2, execute="path")
             b = m.belief(final)
             ent.append(pair_entropy(b)[iu].sum())
             acc.append((b.argmax(-1) == truth)[iu].mean())
@@ -379,7 +379,7 @@ def auto_still_table(model: BRDPN, scenes: int, budget: int = 48) -> dict[str, o
                               sample_budget=budget, n_alternatives=0, seed=7)  # fmt: skip
             with World(WorldConfig(arm=True)) as world:
                 world.reset(sc)
-                steps, _ = closed_loop(model, world, state, req, max_pushes=5)
+                steps, _ = closed_loop(model, world, state, req, max_pushes=5, execute="path")
             done = [st for st in steps if st.result.ok]
             moved = max((float(np.linalg.norm(st.pos[:, j] - sc.positions[j], axis=-1).max())
                          for st in done), default=0.0)  # fmt: skip

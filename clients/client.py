@@ -12,7 +12,8 @@ the cheap read-only ones (info, health, belief, list). An observe or create that
 out may have been applied, and a predict, plan or explore that timed out is most likely
 still running on the service (which does not cancel it), so a retry would only run it
 again beside it: those raise ``timeout`` at once. A plan or explore waits at least its
-time budget plus 5 s, whatever ``timeout`` is. A session key that no instance answers
+time budget plus 5 s, whatever ``timeout`` is (with a sample budget alone, 0.1 s per
+sample plus 5 s). A session key that no instance answers
 after the retries raises ``not_found``.
 
 Shapes: N objects, T frames, K candidates.
@@ -36,6 +37,7 @@ _RETRY_AFTER_TIMEOUT = frozenset({"info", "health", "belief", "list"})
 """Operations retried after a timeout: read-only and cheap (see the module docstring)."""
 
 _PLAN_MARGIN_S = 5.0  # a plan's reply may come this long after its time budget
+_PLAN_S_PER_SAMPLE = 0.1  # explore plans score about 28 candidates/s on 2 cores, tasks 100
 
 
 class ServiceError(Exception):
@@ -48,9 +50,11 @@ class ServiceError(Exception):
         self.field = field
 
 
-def _checked(obj: Any, key: str) -> dict[str, Any]:
-    """A reply body, refused (``unsupported_schema``) unless it is a map of our schema."""
+def _checked(data: bytes, key: str) -> dict[str, Any]:
+    """A reply body decoded, refused (``bad_request`` / ``unsupported_schema``) unless it
+    is msgpack of a map of our schema."""
     try:
+        obj = wire.unpackb(data)
         wire.check_schema_version(obj)
     except wire.WireError as e:
         raise ServiceError(e.code.value, f"reply on {key}: {e.message}", e.field) from None
@@ -142,12 +146,23 @@ class BrdpnClient:
             first_err: ServiceError | None = None
             for r in replies:
                 if r.ok is not None:
-                    out.append(_checked(wire.unpackb(r.ok.payload.to_bytes()), key))
+                    try:
+                        out.append(_checked(r.ok.payload.to_bytes(), key))
+                    except ServiceError as bad:
+                        if not collect:
+                            raise
+                        log.warning("%s; that instance's reply is left out", bad)
                     continue
                 err = r.err
                 if str(err.encoding) == wire.ERROR_ENCODING:
-                    e = wire.ErrorReply.from_wire(wire.unpackb(err.payload.to_bytes()))
-                    first_err = first_err or ServiceError(e.code, e.message, e.field)
+                    try:
+                        e = wire.ErrorReply.from_wire(_checked(err.payload.to_bytes(), key))
+                        got = ServiceError(e.code, e.message, e.field)
+                    except (ServiceError, wire.WireError) as bad:
+                        got = ServiceError(
+                            wire.ErrorCode.BAD_REQUEST.value, f"bad error reply: {bad}"
+                        )
+                    first_err = first_err or got
                     if not collect:
                         raise first_err
                     continue
@@ -169,7 +184,12 @@ class BrdpnClient:
         return self._query(key, op, msg.to_wire(), timeout=timeout)[0]
 
     def _plan_timeout(self, query: wire.PlanQuery) -> float:
-        budget = query.time_budget_s if query.time_budget_s is not None else 30.0
+        """Seconds to wait for a plan: its time budget, or for a sample budget alone
+        (which the clock does not stop) ``_PLAN_S_PER_SAMPLE`` per sample, + 5 s."""
+        if query.time_budget_s is not None:
+            budget = query.time_budget_s
+        else:
+            budget = _PLAN_S_PER_SAMPLE * (query.sample_budget or 0)
         return max(self.timeout, budget + _PLAN_MARGIN_S)
 
     def _global(self, op: str, instance: str | None) -> str:

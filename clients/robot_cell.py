@@ -76,6 +76,10 @@ class CellConfig:
     def __post_init__(self) -> None:
         if self.policy not in ("random", "explore", "task"):
             raise ValueError(f"policy: random, explore or task, got {self.policy!r}")
+        if self.policy != "random" and not self.arm:
+            raise ValueError(
+                f"policy {self.policy!r} runs the planner's arm trajectories: needs arm"
+            )
 
 
 @dataclass(frozen=True)
@@ -162,7 +166,7 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
             path = straight_push(now, rng, cfg.push_length)
             chosen = "random"
             plan = None
-            if goal is not None and world.arm is not None:
+            if goal is not None:
                 q0 = tuple(float(x) for x in world.arm.joint_positions())
                 plan = client.plan(sid, wire.PlanQuery(
                     q_start=q0, goal=goal, mode="auto", time_budget_s=None,
@@ -177,7 +181,7 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
                     chosen = "task" if plan.body["mode"] == "task" else "explore"
                 else:
                     log.warning("plan found no push (%s); pushing at random", plan.status)
-            if cfg.policy == "explore" and world.arm is not None:
+            if cfg.policy == "explore":
                 q0 = tuple(float(x) for x in world.arm.joint_positions())
                 plan = client.explore(sid, wire.PlanQuery(
                     q_start=q0, time_budget_s=None, sample_budget=cfg.plan_samples,
@@ -190,7 +194,9 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
             if chosen != "random":  # run the plan's joint trajectory, as a controller would
                 tr = plan.body["trajectory"]
                 c = next(ph for ph in plan.body["phases"] if ph["name"] == "contact")
-                rec = world.execute_trajectory(tr["t"], tr["q"], tr["qd"], (c["t0"], c["t1"]))
+                rec = world.execute_trajectory(
+                    tr["t"], tr["q"], tr["qd"], (c["t0"], c["t1"]), len(plan.body["pred_t"])
+                )
             else:
                 rec = world.execute_push(
                     path, cfg.speed, approach="lift" if cfg.arm else "teleport"

@@ -100,7 +100,7 @@ def closed_loop(
         if execute == "trajectory" and arm is not None and res.trajectory is not None:
             c = next(ph for ph in res.phases if ph.name == "contact")
             tr = res.trajectory
-            rec = world.execute_trajectory(tr.t, tr.q, tr.qd, (c.t0, c.t1))
+            rec = world.execute_trajectory(tr.t, tr.q, tr.qd, (c.t0, c.t1), len(res.pred_t))
         else:
             rec = world.execute_push(res.push.path_xy, res.push.speed, approach=approach)
         state = model.observe(state, rec.pos, rec.hand, new_push=push_segments)

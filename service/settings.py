@@ -95,8 +95,10 @@ def _check_type(name: str, v: Any, default: Any) -> None:
         ok, want = isinstance(v, int) and not isinstance(v, bool), "an integer"
     elif isinstance(default, float):
         ok, want = isinstance(v, (int, float)) and not isinstance(v, bool), "a number"
-    else:
+    elif default is None:
         ok, want = isinstance(v, str) or v is None, "a string or null"
+    else:
+        ok, want = isinstance(v, str), "a string"
     if not ok:
         raise ValueError(f"{name}: must be {want}, got {v!r}")
 
@@ -132,7 +134,7 @@ def settings_from_dict(raw: dict[str, Any], base: ServiceConfig | None = None) -
                 _check_type(f"limits.{name}", x, getattr(base.limits, name))
             kw[k] = replace(base.limits, **v)
         elif k in ("state_dir", "zenoh_config"):
-            _check_type(k, v, "")
+            _check_type(k, v, None if k == "zenoh_config" else "")
             kw[k] = None if v is None else Path(v)
         elif k in ("listen", "connect"):
             if v is not None and not (isinstance(v, list) and all(isinstance(e, str) for e in v)):

@@ -443,6 +443,8 @@ class Limits:
         max_coordinate_m: bound on |x| and |y| of every position, metres.
         max_queued: queries waiting for a worker before new ones get OVERLOADED.
         max_plan_time_s: largest ``time_budget_s`` of a plan or explore query.
+        max_plan_samples: largest ``sample_budget`` (a plan with a sample budget and no
+            time budget is reproducible and not stopped by the clock, so this bounds it).
         max_predict_work: bound on K x (H + 1) x T model steps of one predict (the
             rollouts are K candidates x up to H + 1 distinct hypotheses x T frames).
     """
@@ -459,6 +461,7 @@ class Limits:
     max_queued: int = 256
     max_plan_time_s: float = 30.0
     max_predict_work: int = 1 << 20
+    max_plan_samples: int = 4096
 
     def to_wire(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -1360,7 +1363,7 @@ class PlanQuery:
             if f.has("time_budget_s")
             else None
         )
-        sb = f.int("sample_budget", 1, 100_000) if f.has("sample_budget") else None
+        sb = f.int("sample_budget", 1, limits.max_plan_samples) if f.has("sample_budget") else None
         if tb is None and sb is None:
             if "time_budget_s" in f.obj:  # explicitly nil, no sample budget
                 raise WireError(
@@ -1369,8 +1372,6 @@ class PlanQuery:
                     "time_budget_s",
                 )
             tb = min(2.0, limits.max_plan_time_s)
-        elif tb is None:  # a sample budget alone: the service's time limit still holds
-            tb = limits.max_plan_time_s
         return cls(
             tuple(float(x) for x in q),
             goal,

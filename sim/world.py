@@ -371,15 +371,20 @@ class World:
         q: np.ndarray,
         qd: np.ndarray,
         contact: tuple[float, float],
+        frames: int | None = None,
         start_tol_rad: float = 0.02,
     ) -> Recording:
-        """Run a planner's joint trajectory with the arm, recording the contact phase.
+        """Run a planner's joint trajectory with the arm, recording from its contact phase.
 
         This is what a robot controller does with a plan (`planner.api.PlanResult`): the
         whole trajectory, approach, contact and retreat, is commanded (position control
-        with feed-forward velocity, linearly interpolated to the physics rate); frames
-        are recorded every `FRAME_DT` from ``contact[0]`` to ``contact[1]``, the frames
-        the plan's prediction covers (``pred_t = contact[0] + k FRAME_DT``).
+        with feed-forward velocity, linearly interpolated to the physics rate). Frames are
+        recorded every `FRAME_DT` from ``contact[0]``, on the clock of the plan's
+        prediction (``pred_t = contact[0] + k FRAME_DT``): ``frames`` of them (pass
+        ``len(pred_t)`` to cover the whole prediction, which runs on a few frames after
+        the contact ends; the arm holds its last pose if they outlast the trajectory),
+        by default those up to ``contact[1]``. The recording's ``arm_t`` is on its ``t``
+        clock (negative during the approach).
 
         Raises:
             ValueError: no scene or arm, bad shapes, a trajectory not starting within
@@ -404,13 +409,16 @@ class World:
         c0, c1 = (float(x) for x in contact)
         if not t[0] <= c0 <= c1 <= t[-1]:
             raise ValueError(f"contact: ({c0}, {c1}) must lie within [{t[0]}, {t[-1]}]")
-        T = int(np.floor((c1 - c0) / FRAME_DT + 1e-9)) + 1
-        steps = int(np.ceil((t[-1] - t[0]) * PHYSICS_HZ))
+        if frames is not None and frames < 1:
+            raise ValueError(f"frames: must be >= 1, got {frames}")
+        T = int(np.floor((c1 - c0) / FRAME_DT + 1e-9)) + 1 if frames is None else int(frames)
         rec_at = {round((c0 - t[0] + k * FRAME_DT) * PHYSICS_HZ): k for k in range(T)}
+        steps = max(int(np.ceil((t[-1] - t[0]) * PHYSICS_HZ)), max(rec_at))
         buf = self._new_buffers(T)
         tau = t[0] + np.arange(steps + 1) / PHYSICS_HZ
         qs = np.stack([np.interp(tau, t, q[:, j]) for j in range(ur10.NUM_JOINTS)], 1)
         qds = np.stack([np.interp(tau, t, qd[:, j]) for j in range(ur10.NUM_JOINTS)], 1)
+        qds[tau > t[-1]] = 0.0  # held at the last pose
         if 0 in rec_at:
             self._record_frame(rec_at[0], buf)
         for s_ in range(1, steps + 1):
@@ -420,7 +428,7 @@ class World:
                 self._record_frame(rec_at[s_], buf)
         k_cmd = np.array([min(s_, steps) for s_ in sorted(rec_at)])
         buf["hand_cmd"][:] = ur10.fk(qs[k_cmd])[:, :2, 3]
-        return self._finish(buf, T, tau, qs, 0.0)
+        return self._finish(buf, T, tau - c0, qs, 0.0)
 
     def settle(self, max_s: float = 2.0, speed_tol: float = 0.002) -> float:
         """Step the world, the pusher held where it is, until every object is slower than

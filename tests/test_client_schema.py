@@ -12,13 +12,18 @@ from service.local import endpoint, free_port
 from service.zconf import zenoh_config
 
 
-@pytest.mark.parametrize("body", [{"schema_version": 2, "service_version": "9"}, [1, 2]])
+@pytest.mark.parametrize(
+    "body", [{"schema_version": 2, "service_version": "9"}, [1, 2], b"\xc1 not msgpack"]
+)
 def test_a_reply_of_another_schema_raises(body: object) -> None:
     port = free_port()
     with zenoh.open(zenoh_config(None, listen=(endpoint(port),))) as peer:
         keys = wire.Keys(wire.PROTOCOL)
         q = peer.declare_queryable(
-            keys.info(), lambda query: query.reply(query.key_expr, wire.packb(body))
+            keys.info(),
+            lambda query: query.reply(
+                query.key_expr, body if isinstance(body, bytes) else wire.packb(body)
+            ),
         )
         try:
             with (

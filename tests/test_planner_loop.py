@@ -35,6 +35,8 @@ def test_the_world_runs_a_plans_joint_trajectory_and_records_its_contact() -> No
         tr = plan.trajectory
         rec = world.execute_trajectory(tr.t, tr.q, tr.qd, (c.t0, c.t1))
         end_q = world.arm.joint_positions()
+        world.arm.reset(REST_Q)
+        longer = world.execute_trajectory(tr.t, tr.q, tr.qd, (c.t0, c.t1), frames=200)
         with pytest.raises(ValueError, match="starts"):  # the arm is no longer at q[0]
             world.execute_trajectory(tr.t, tr.q, tr.qd, (c.t0, c.t1))
     T = int(np.floor((c.t1 - c.t0) / 0.05 + 1e-9)) + 1
@@ -44,6 +46,10 @@ def test_the_world_runs_a_plans_joint_trajectory_and_records_its_contact() -> No
     assert np.abs(rec.hand - want).max() < 0.005  # the arm tracks the plan
     assert np.linalg.norm(rec.pos[-1, 0] - rec.pos[0, 0]) > 0.05  # and pushed the object
     np.testing.assert_allclose(end_q, tr.q[-1], atol=0.02)  # it ran the retreat too
+    assert rec.arm_t[0] == pytest.approx(tr.t[0] - c.t0)  # arm_t on the frames' clock
+    # frames past the trajectory's end: the arm holds its last pose while they are taken
+    assert len(longer.t) == 200 and longer.t[-1] > tr.t[-1] - c.t0
+    np.testing.assert_allclose(longer.hand[-1], plan.pusher_xyz[-1, :2], atol=0.005)
 
 
 @pytest.mark.parametrize("execute", ["trajectory", "path"])

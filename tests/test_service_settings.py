@@ -22,6 +22,8 @@ from service.settings import ServiceConfig, load_settings, settings_from_dict
         ({"limits": {"max_plan_time_s": None}}, "limits.max_plan_time_s"),
         ({"listen": "tcp/127.0.0.1:7447"}, "listen"),
         ({"state_dir": 5}, "state_dir"),
+        ({"state_dir": None}, "state_dir"),
+        ({"model": None}, "model"),
         ({"instance_id": "*"}, "instance_id"),
         ({"instance_id": "a/b"}, "instance_id"),
         ({"instance_id": ""}, "instance_id"),
@@ -39,6 +41,8 @@ def test_good_settings_load(tmp_path: Path) -> None:
         "limits": {"max_plan_time_s": 5},
         "instance_id": "cell-3_a",
         "listen": ["tcp/127.0.0.1:7447"],
+        "zenoh_config": None,
+        "mode": None,
     }
     f.write_text(json.dumps(good))
     cfg = load_settings(f)

@@ -402,14 +402,18 @@ def test_field_errors_name_the_field() -> None:
     assert e.value.code is wire.ErrorCode.UNSUPPORTED_SCHEMA
 
 
-def test_plan_query_budgets_default_and_stay_under_the_time_limit() -> None:
+def test_plan_query_budgets_default_and_stay_under_the_limits() -> None:
     q0 = [0.0] * 6
     short = wire.Limits(max_plan_time_s=0.5)
     neither = wire.PlanQuery.from_wire({"schema_version": 1, "q_start": q0}, ("a",), short)
     assert neither.time_budget_s == 0.5 and neither.sample_budget is None  # min(2 s, limit)
     samples = {"schema_version": 1, "q_start": q0, "sample_budget": 100}
     only = wire.PlanQuery.from_wire(samples, ("a",), short)
-    assert only.sample_budget == 100 and only.time_budget_s == 0.5  # the limit still holds
+    assert only.sample_budget == 100 and only.time_budget_s is None  # reproducible
+    few = wire.Limits(max_plan_samples=50)
+    with pytest.raises(wire.WireError) as e:  # bounded by max_plan_samples instead
+        wire.PlanQuery.from_wire(samples, ("a",), few)
+    assert (e.value.code, e.value.field) == (wire.ErrorCode.OUT_OF_RANGE, "sample_budget")
     full = wire.PlanQuery.from_wire({"schema_version": 1, "q_start": q0}, ("a",), wire.Limits())
     assert full.time_budget_s == 2.0
     with pytest.raises(wire.WireError) as e:
