@@ -70,6 +70,8 @@ class OptimiserConfig:
     # hypotheses differ (information, coverage), which two of them show poorly (8: the
     # default n_hypotheses, so all of them; docs/PLANNER.md, "Session 10")
     rescore: int = 4  # best distinct candidates re-scored under all hypotheses at the end
+    explore_focus: float = 0.0  # exploring searches: share of the candidate draws' object
+    # weights given by each object's summed pair entropy (0: every object alike)
 
     def __post_init__(self) -> None:
         for name in (
@@ -80,6 +82,8 @@ class OptimiserConfig:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.fresh_fraction <= 1.0:
             raise ValueError(f"fresh_fraction: must be in [0, 1], got {self.fresh_fraction}")
+        if not 0.0 <= self.explore_focus <= 1.0:
+            raise ValueError(f"explore_focus: must be in [0, 1], got {self.explore_focus}")
         for name in ("init_std", "min_std"):
             v = getattr(self, name)
             if len(v) != 5 or min(v) <= 0:

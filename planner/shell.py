@@ -662,6 +662,16 @@ def _limits_applied(
     )  # fmt: skip
 
 
+def _entropy_focus(layout: cand.Layout, belief: np.ndarray, share: float) -> cand.Layout:
+    """The layout with ``share`` of each object's draw weight moved to its summed pair
+    entropy (objects in no uncertain pair are pushed less often when exploring)."""
+    ent = pair_entropy(belief).sum(1)  # (N,)
+    if not ent.sum() > 0:
+        return layout
+    f = layout.focus / layout.focus.sum()
+    return replace(layout, focus=(1 - share) * f + share * ent / ent.sum())
+
+
 def _layout(scene: Scene, pos: np.ndarray, goal: Goal | None, mode: PlanMode) -> cand.Layout:
     N = len(scene.diameters)
     targets = np.full((N, 2), np.nan)
@@ -796,6 +806,8 @@ def _plan_sequence(
         if sample_total is not None:
             sample_budget = max(int(sample_total * shares[p]), 1)
         layout = _layout(scene, stage.pos0[0], req.goal, mode)
+        if mode is not PlanMode.TASK and cfg.opt.explore_focus > 0:
+            layout = _entropy_focus(layout, scene.belief, cfg.opt.explore_focus)
         stage_warm = None if warm is None or p >= len(warm) else warm[p:]
         cache: Cache = {}
         search = _search_push(

@@ -456,3 +456,21 @@ def test_a_plan_over_its_time_budget_says_so() -> None:
     assert res.planning_time_s > 1e-3 and "over the 0.001 s time budget" in res.message
     roomy = plan_scene(DYN, _scene(), _req(time_budget_s=30.0, sample_budget=40))
     assert roomy.ok and "over the" not in roomy.message
+
+
+def test_explore_focus_moves_draw_weight_to_objects_in_uncertain_pairs() -> None:
+    from planner.shell import _entropy_focus, _layout
+
+    b = np.zeros((3, 3, 4))
+    b[..., 0] = 1.0
+    b[0, 1] = b[1, 0] = [0.5, 0.5, 0, 0]  # only the pair (0, 1) is uncertain
+    layout = _layout(_scene(), POS, None, PlanMode.EXPLORE)
+    focused = _entropy_focus(layout, b, 0.5)
+    np.testing.assert_allclose(focused.focus, [0.5 / 3 + 0.25, 0.5 / 3 + 0.25, 0.5 / 3])
+    assert _entropy_focus(layout, _certain(), 1.0) is layout  # no entropy: unchanged
+
+
+def _certain() -> np.ndarray:
+    b = np.zeros((3, 3, 4))
+    b[..., 0] = 1.0
+    return b
