@@ -54,6 +54,24 @@ def _local(calls: list[wire.Frames], new_push: tuple[int, ...] = ()) -> np.ndarr
     return be.belief(state)
 
 
+def _observe_in_thread(
+    c: BrdpnClient, sid: str, frames: wire.Frames
+) -> tuple[threading.Thread, list[object]]:
+    """Start ``c.observe(sid, frames)`` on a thread; its reply or `ServiceError` lands in
+    the returned list."""
+    outcome: list[object] = []
+
+    def run() -> None:
+        try:
+            outcome.append(c.observe(sid, frames))
+        except ServiceError as e:
+            outcome.append(e)
+
+    th = threading.Thread(target=run)
+    th.start()
+    return th, outcome
+
+
 def test_kill9_and_restart_give_the_same_belief(tmp_path: Path) -> None:
     state, port = tmp_path / "state", free_port()
     proc = spawn_service(state, port, log_path=tmp_path / "svc1.log")
@@ -72,16 +90,7 @@ def test_kill9_and_restart_give_the_same_belief(tmp_path: Path) -> None:
             for k, f in enumerate(calls):
                 c.observe(sid, f, new_push=k == 2)
             before = c.belief(sid)
-            outcome: list[object] = []
-
-            def last_observe() -> None:
-                try:
-                    outcome.append(c.observe(sid, inflight))
-                except ServiceError as e:
-                    outcome.append(e)
-
-            th = threading.Thread(target=last_observe)
-            th.start()
+            th, outcome = _observe_in_thread(c, sid, inflight)
             time.sleep(0.02)
             kill9(proc)  # in the middle of (or just after) that observe
             th.join(timeout=60)
@@ -185,16 +194,7 @@ def test_kill9_in_the_middle_of_a_long_observe_loses_only_that_call(tmp_path: Pa
         with BrdpnClient(connect=[endpoint(port)], timeout=60, retries=0) as c:
             sid = c.create(_grid_scene()).session.session_id
             before = c.observe(sid, first)
-            outcome: list[object] = []
-
-            def long_observe() -> None:
-                try:
-                    outcome.append(c.observe(sid, long))
-                except ServiceError as e:
-                    outcome.append(e)
-
-            th = threading.Thread(target=long_observe)
-            th.start()
+            th, outcome = _observe_in_thread(c, sid, long)
             deadline = time.monotonic() + 30
             while c.health().in_flight < 1:  # health is answered while the observe runs
                 assert time.monotonic() < deadline and th.is_alive(), "never seen in flight"
