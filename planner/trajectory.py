@@ -125,23 +125,17 @@ def _distance_to_path(p: np.ndarray, path: np.ndarray) -> np.ndarray:
 
 
 def _check_arm(
-    t: np.ndarray,
-    down: np.ndarray,
-    lowest: np.ndarray,
-    tool_z: np.ndarray,
-    low_z: float,
-    z_top: float,
-    lifted: bool,
+    t: np.ndarray, down: np.ndarray, lowest: np.ndarray, low: np.ndarray, lift_end: int
 ) -> None:
     """Raise `UnreachableError` where the timed trajectory takes the arm too low or tilts
     a low tool.
 
     Every sample keeps each joint at least `LINK_CLEARANCE_M` above the table, or no lower
     than the start pose already had it (a start below the clearance may only rise). Every
-    sample with the tool point below ``low_z`` has the tool pointing down (`TOOL_DOWN_COS`),
-    except the lift out of a low start (``lifted``), before the tool reaches ``z_top``.
+    ``low`` sample (tool point below half the approach height) has the tool pointing down
+    (`TOOL_DOWN_COS`), except the lift out of a low start (the samples before ``lift_end``).
 
-    Shapes: t, down, lowest, tool_z (S,).
+    Shapes: t, down, lowest, low (S,).
     """
     floor = min(LINK_CLEARANCE_M, float(lowest[0])) - 1e-6
     below = np.flatnonzero(lowest < floor)
@@ -151,10 +145,8 @@ def _check_arm(
             f"arm_too_low: an arm joint comes {lowest[k]:.3f} m above the table at t ="
             f" {t[k]:.2f} s (clearance {LINK_CLEARANCE_M:.2f} m)"
         )
-    tilted = (tool_z < low_z) & (down < TOOL_DOWN_COS)
-    if lifted:
-        up_at = np.flatnonzero(tool_z >= z_top - 0.005)
-        tilted[: int(up_at[0]) if len(up_at) else len(t)] = False
+    tilted = low & (down < TOOL_DOWN_COS)
+    tilted[:lift_end] = False
     if tilted.any():
         k = int(np.flatnonzero(tilted)[0])
         angle = np.rad2deg(np.arccos(np.clip(down[k], -1.0, 1.0)))
@@ -245,16 +237,19 @@ def build_trajectory(
     xy_c = path_xy
 
     t0 = time.perf_counter()
-    xyz, down, lowest = pose_margins(traj.q)
+    xyz, down_cos, lowest = pose_margins(traj.q)
     i_c0, i_c1 = starts[1], starts[2]
-    _check_arm(traj.t, down, lowest, xyz[:, 2], space.push_z + 0.5 * space.approach_height,
-               z_top, bool(lift))  # fmt: skip
+    low = xyz[:, 2] < space.push_z + 0.5 * space.approach_height
+    lift_end = 0  # the lift out of a low start: the samples before the pusher is up
+    if lift:
+        up_at = np.flatnonzero(xyz[:i_c0, 2] >= z_top - 0.005)
+        lift_end = int(up_at[0]) if len(up_at) else i_c0
+    _check_arm(traj.t, down_cos, lowest, low, lift_end)
     err = _distance_to_path(xyz[i_c0 : i_c1 + 1, :2], xy_c)
     err = np.maximum(err, np.abs(xyz[i_c0 : i_c1 + 1, 2] - space.push_z))
     path_error = float(err.max())
     if path_error > _MAX_PATH_ERROR_M:
         raise UnreachableError(f"contact: pusher leaves the path by {path_error * 1000:.1f} mm")
-    low = xyz[:, 2] < space.push_z + 0.5 * space.approach_height
     near = np.linalg.norm(xyz[:, None, :2] - np.stack([xy_c[0], xy_c[-1], here[:2]]), axis=-1)
     near = near.min(-1)  # distance to the push's start, its end or where the pusher was
     outside = low & (near > _NEAR_M)
@@ -263,9 +258,7 @@ def build_trajectory(
         raise UnreachableError("approach/retreat: the pusher dips low away from the push")
     if keep_out is not None and len(keep_out[0]):
         checked = low.copy()
-        if lift:  # the lift out of a low start: every sample before the pusher is up
-            up_at = np.flatnonzero(xyz[:i_c0, 2] >= z_top - 0.005)
-            checked[: int(up_at[0]) if len(up_at) else i_c0] = False
+        checked[:lift_end] = False
         lo, hi = (np.asarray(b, dtype=float) for b in keep_out)
         clear = point_box_distance(xyz[checked, :2], lo, hi)  # (S', R)
         if clear.size and not (clear >= pusher_radius).all():
