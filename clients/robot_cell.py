@@ -165,32 +165,15 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
             now = Scene(scene.diameters, xyz[:, :2], scene.joints, scene.physics)
             path = straight_push(now, rng, cfg.push_length)
             chosen = "random"
-            plan = None
-            if goal is not None:
-                q0 = tuple(float(x) for x in world.arm.joint_positions())
-                plan = client.plan(sid, wire.PlanQuery(
-                    q_start=q0, goal=goal, mode="auto", time_budget_s=None,
-                    sample_budget=cfg.plan_samples, seed=cfg.seed + k,
-                    n_hypotheses=cfg.n_hypotheses, speed=cfg.speed,
-                    pushes_left=cfg.n_pushes - k + 1,
-                ))  # fmt: skip
+            if cfg.policy != "random":
+                plan = _ask_plan(client, sid, cfg, k, goal, world.arm.joint_positions())
                 if plan.status == "goal_already_met":
                     met = True
                     break
                 if plan.status == "success":
                     chosen = "task" if plan.body["mode"] == "task" else "explore"
                 else:
-                    log.warning("plan found no push (%s); pushing at random", plan.status)
-            if cfg.policy == "explore":
-                q0 = tuple(float(x) for x in world.arm.joint_positions())
-                plan = client.explore(sid, wire.PlanQuery(
-                    q_start=q0, time_budget_s=None, sample_budget=cfg.plan_samples,
-                    seed=cfg.seed + k, n_hypotheses=cfg.n_hypotheses, speed=cfg.speed,
-                ))  # fmt: skip
-                if plan.status == "success":
-                    chosen = "explore"
-                else:
-                    log.warning("explore found no push (%s); pushing at random", plan.status)
+                    log.warning("%s found no push (%s); pushing at random", cfg.policy, plan.status)
             if chosen != "random":  # run the plan's joint trajectory, as a controller would
                 tr = plan.body["trajectory"]
                 c = next(ph for ph in plan.body["phases"] if ph["name"] == "contact")
@@ -238,6 +221,19 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
             t_clock = float(t[-1]) + 0.05
     plot = _plot(rows, last_pred, scene.diameters, model, cfg.plot) if cfg.plot else None
     return CellReport(sid, model, tuple(rows), plot, goal, met)
+
+
+def _ask_plan(
+    client: BrdpnClient, sid: str, cfg: CellConfig, k: int, goal: dict | None, q: np.ndarray
+) -> wire.PlanReply:
+    """Push ``k``'s plan from the arm's joints ``q``: with a goal, ``plan`` in auto mode
+    (``pushes_left`` counted down); without one, ``explore``."""
+    query = wire.PlanQuery(
+        q_start=tuple(float(x) for x in q), goal=goal, time_budget_s=None,
+        sample_budget=cfg.plan_samples, seed=cfg.seed + k, n_hypotheses=cfg.n_hypotheses,
+        speed=cfg.speed, pushes_left=None if goal is None else cfg.n_pushes - k + 1,
+    )  # fmt: skip
+    return client.explore(sid, query) if goal is None else client.plan(sid, query)
 
 
 def _task_target(
