@@ -426,8 +426,7 @@ class World:
             p.stepSimulation(physicsClientId=self.client)
             if s_ in rec_at:
                 self._record_frame(rec_at[s_], buf)
-        k_cmd = np.array([min(s_, steps) for s_ in sorted(rec_at)])
-        buf["hand_cmd"][:] = ur10.fk(qs[k_cmd])[:, :2, 3]
+        buf["hand_cmd"][:] = ur10.fk(qs[sorted(rec_at)])[:, :2, 3]  # steps >= every key
         return self._finish(buf, T, tau - c0, qs, 0.0)
 
     def settle(self, max_s: float = 2.0, speed_tol: float = 0.002) -> float:
