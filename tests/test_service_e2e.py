@@ -670,7 +670,11 @@ def test_a_timed_out_predict_is_not_run_again(tmp_path: Path, backend: Backend) 
             c.wait_ready()
             sid = c.create(scene()).session.session_id
             c.observe(sid, push_frames(np.arange(5) * 0.05))
-            served = svc.pool.served
+        deadline = time.monotonic() + 60
+        while svc.pool.running or svc.pool.queued:  # a task counts as served after its reply
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        served = svc.pool.served
         many = [wire.StraightPush((-0.2, 0.01 * k), (0.3, 0.0), 0.1) for k in range(32)]
         with (
             BrdpnClient(connect=[endpoint(port)], timeout=0.001, retries=2) as quick,
