@@ -72,14 +72,23 @@ _REPLAY_LIMITS = wire.Limits(max_frames_per_call=2**62, max_coordinate_m=math.in
 
 
 class _Reply:
-    """Answers one query exactly once (ok or err) and finalises it."""
+    """Answers one query exactly once (ok or err) and finalises it.
 
-    def __init__(self, query: zenoh.Query) -> None:
+    A successful reply carries ``key`` (the concrete key of the operation that answered,
+    which intersects the query's) when given, else the query's own key expression: so the
+    replies to one wildcard query (``P/*``, ``P/instance/*/info``) say which operation and
+    instance each came from.
+    """
+
+    def __init__(self, query: zenoh.Query, key: str | None = None) -> None:
         self.query = query
+        self.key = key
 
     def ok(self, msg: Any) -> None:
         self.query.reply(
-            self.query.key_expr, wire.packb(msg.to_wire()), encoding=zenoh.Encoding(wire.ENCODING)
+            self.key or self.query.key_expr,
+            wire.packb(msg.to_wire()),
+            encoding=zenoh.Encoding(wire.ENCODING),
         )
 
     def err(self, code: wire.ErrorCode, message: str, field: str = "") -> None:
@@ -151,7 +160,9 @@ class Service:
             (k.create(), "create"),
             (k.list(), "list"),
         ):
-            self._declared.append(z.declare_queryable(key, self._global_handler(op), complete=True))
+            self._declared.append(
+                z.declare_queryable(key, self._global_handler(op, key), complete=True)
+            )
         self._declared.append(
             z.declare_queryable(
                 f"{k.prefix}/instance/{self.instance_id}/*", self._on_instance_query, complete=True
@@ -248,11 +259,21 @@ class Service:
 
     # ------------------------------------------------------------------ routing (zenoh threads)
 
-    def _global_handler(self, op: str) -> Callable[[zenoh.Query], None]:
-        return lambda q: self._route_global(op, q)
+    def _global_handler(self, op: str, key: str) -> Callable[[zenoh.Query], None]:
+        return lambda q: self._route_global(op, q, key)
 
     def _on_instance_query(self, query: zenoh.Query) -> None:
         op = str(query.key_expr).rsplit("/", 1)[-1]
+        if "*" in op:  # P/instance/<iid>/*, P/**: one query object for all four operations
+            _safe(
+                lambda: _Reply(query).err(
+                    wire.ErrorCode.INVALID_FIELD,
+                    f"wildcard operation in {str(query.key_expr)!r}: name one of {GLOBAL_OPS}"
+                    f" (P/instance/*/info reaches every instance's info)",
+                    "key",
+                )
+            )
+            return
         if op not in GLOBAL_OPS:
             _safe(
                 lambda: _Reply(query).err(
@@ -262,7 +283,7 @@ class Service:
                 )
             )
             return
-        self._route_global(op, query)
+        self._route_global(op, query, f"{self.keys.prefix}/instance/{self.instance_id}/{op}")
 
     def _on_unknown_session(self, query: zenoh.Query) -> None:
         """Answer ``not_found`` for a session key this instance does not hold.
@@ -292,16 +313,18 @@ class Service:
             )
         query.drop()  # finalise now: the caller need not wait for a timeout
 
-    def _route_global(self, op: str, query: zenoh.Query) -> None:
+    def _route_global(self, op: str, query: zenoh.Query, key: str) -> None:
+        """Serve a global operation; ``key``: the concrete key its reply carries."""
         if op not in WILDCARD_OPS and _wildcard(query):
             _refuse_wildcard(query)
             return
         if op in ("info", "health"):  # cheap: answered here so a busy pool never delays them
-            self._serve(query, self._op_info if op == "info" else self._op_health, empty=True)
+            fn = self._op_info if op == "info" else self._op_health
+            self._serve(query, fn, empty=True, key=key)
         elif op == "create":
-            self._submit(query, lambda: self._serve(query, self._op_create))
+            self._submit(query, lambda: self._serve(query, self._op_create, key=key))
         else:
-            self._submit(query, lambda: self._serve(query, self._op_list, empty=True))
+            self._submit(query, lambda: self._serve(query, self._op_list, empty=True, key=key))
 
     def _session_handler(self, sess: Session) -> Callable[[zenoh.Query], None]:
         def handler(query: zenoh.Query) -> None:
@@ -379,10 +402,15 @@ class Service:
     # ------------------------------------------------------------------ serving (workers)
 
     def _serve(
-        self, query: zenoh.Query, fn: Callable[[dict[str, Any]], Any], empty: bool = False
+        self,
+        query: zenoh.Query,
+        fn: Callable[[dict[str, Any]], Any],
+        empty: bool = False,
+        key: str | None = None,
     ) -> None:
-        """Decode, run ``fn``, reply; every failure becomes a structured ``reply_err``."""
-        r = _Reply(query)
+        """Decode, run ``fn``, reply (on ``key``, default the query's key expression);
+        every failure becomes a structured ``reply_err``."""
+        r = _Reply(query, key)
         try:
             with query:
                 try:

@@ -413,9 +413,8 @@ def check_schema_version(obj: object) -> None:
         raise WireError(ErrorCode.BAD_REQUEST, f"body must be a map, got {type(obj).__name__}")
     v = obj.get("schema_version")
     if not _is_int(v):
-        raise WireError(
-            ErrorCode.UNSUPPORTED_SCHEMA, "missing integer schema_version", "schema_version"
-        )
+        what = "missing" if v is None else f"must be an integer, got {type(v).__name__} {v!r:.40}"
+        raise WireError(ErrorCode.UNSUPPORTED_SCHEMA, f"schema_version {what}", "schema_version")
     if v != SCHEMA_VERSION:
         raise WireError(
             ErrorCode.UNSUPPORTED_SCHEMA,

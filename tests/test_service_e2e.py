@@ -466,6 +466,7 @@ def test_wildcard_keys_change_no_session(client: BrdpnClient) -> None:
         (k.session("*", "predict"), wire.packb(_pred([S]))),
         (f"{k.prefix}/session/**", b""),
         (f"{k.prefix}/instance/*/create", wire.packb(_create())),
+        (f"{k.prefix}/instance/*/*", wire.packb(_create())),
     ):
         replies = list(client.z.get(key, payload=payload, timeout=30))
         assert replies, f"no reply on {key}"
@@ -480,6 +481,23 @@ def test_wildcard_keys_change_no_session(client: BrdpnClient) -> None:
         time.sleep(0.05)
     after = {s.session_id: s.frames_received for s in client.list_sessions()}
     assert after == before  # nothing closed, nothing observed, nothing created
+
+
+def test_wildcard_discovery_replies_name_their_key(client: BrdpnClient, svc) -> None:
+    """info, health and list answer a wildcard query, each reply on its own concrete key
+    (so a client can tell them and their instances apart); the instance keys' operation
+    chunk must be named."""
+    iid, k = svc[0].instance_id, client.keys
+    got = {}
+    for r in client.z.get(f"{k.prefix}/**", timeout=30):
+        if r.ok is not None:
+            got[str(r.ok.key_expr)] = wire.unpackb(r.ok.payload.to_bytes())
+    assert set(got) == {k.info(), k.health(), k.list()}
+    assert got[k.info()]["instance_id"] == iid and "limits" in got[k.info()]
+    assert got[k.health()]["status"] == "degraded"
+    assert got[k.list()]["sessions"] == []
+    replies = list(client.z.get(f"{k.prefix}/instance/*/info", timeout=30))
+    assert [str(r.ok.key_expr) for r in replies] == [f"{k.prefix}/instance/{iid}/info"]
 
 
 def test_a_second_service_on_the_same_state_directory_is_refused(
