@@ -19,11 +19,26 @@ FORMAT_VERSION = 1
 
 
 def stem_of(path: str | os.PathLike) -> Path:
-    """Strip a ``.json`` or ``.safetensors`` suffix: the checkpoint's common stem."""
+    """Strip a ``.json`` or ``.safetensors`` suffix: the checkpoint's common stem.
+
+    Any other dot in the name is part of the stem (``model-alpha0.25``)."""
     p = Path(path)
-    if p.suffix in (".json", ".safetensors"):
-        return p.with_suffix("")
+    for ext in (".json", ".safetensors"):
+        if p.name.endswith(ext) and len(p.name) > len(ext):
+            return p.with_name(p.name[: -len(ext)])
     return p
+
+
+def weights_path(stem: str | os.PathLike) -> Path:
+    """``stem.safetensors`` (appended, so a dotted stem keeps all of its name)."""
+    s = stem_of(stem)
+    return s.with_name(s.name + ".safetensors")
+
+
+def meta_path(stem: str | os.PathLike) -> Path:
+    """``stem.json`` (appended, so a dotted stem keeps all of its name)."""
+    s = stem_of(stem)
+    return s.with_name(s.name + ".json")
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -46,9 +61,9 @@ def save(
     flat = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     tmp = stem.with_name(stem.name + ".safetensors.tmp")
     save_file(flat, str(tmp))
-    os.replace(tmp, stem.with_suffix(".safetensors"))
+    os.replace(tmp, weights_path(stem))
     meta = {"format_version": FORMAT_VERSION, **meta}
-    _atomic_write_text(stem.with_suffix(".json"), json.dumps(meta, indent=1, sort_keys=True))
+    _atomic_write_text(meta_path(stem), json.dumps(meta, indent=1, sort_keys=True))
     return stem
 
 
@@ -60,13 +75,13 @@ def load(stem: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, An
         ValueError: if the JSON is not a checkpoint of a known format version.
     """
     stem = stem_of(stem)
-    weights, meta_path = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
-    for p in (weights, meta_path):
+    weights, mpath = weights_path(stem), meta_path(stem)
+    for p in (weights, mpath):
         if not p.is_file():
             raise FileNotFoundError(f"checkpoint file missing: {p}")
-    meta = json.loads(meta_path.read_text())
+    meta = json.loads(mpath.read_text())
     if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{meta_path}: format_version must be {FORMAT_VERSION}")
+        raise ValueError(f"{mpath}: format_version must be {FORMAT_VERSION}")
     return load_file(str(weights)), meta
 
 

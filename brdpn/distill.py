@@ -237,7 +237,7 @@ def distil(
     step = 0
     rng = np.random.default_rng(seed)
     last = out / "last"
-    if resume and last.with_suffix(".json").exists():
+    if resume and checkpoint.meta_path(last).exists():
         tensors, meta = checkpoint.load(last)
         if (meta.get("teacher"), meta.get("seed")) != (model.version, seed):
             raise ValueError(

@@ -615,7 +615,7 @@ def train(
     last_stem = out / "last"
     history: list[dict[str, Any]] = []
     step, best_score, best_metrics = 0, math.inf, {}
-    if resume and last_stem.with_suffix(".json").is_file():
+    if resume and checkpoint.meta_path(last_stem).is_file():
         tensors, meta = checkpoint.load(last_stem)
         old = TrainConfig.from_dict(meta["train_config"])
         if (old.net, old.joints, old.arch) != (tc.net, tc.joints, tc.arch):

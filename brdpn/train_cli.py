@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from brdpn import checkpoint
 from brdpn.api import BRDPN, loss_weighting_prior, prior_correction_factor
 from brdpn.belief_net import BeliefNet
 from brdpn.data import TrajectorySet, load_dataset
@@ -217,8 +218,8 @@ def _evaluate(args: argparse.Namespace) -> int:
             m = import_release(root / f"PN_{j}.hdf5", root / f"TPN_{j}.hdf5", root / "scalers.json")
             nets: list[Any] = [m.physics, m.belief_net]
             bmeta = m.meta
-        elif Path(stem).with_suffix(".json").is_file() and "physics_config" in json.loads(
-            Path(stem).with_suffix(".json").read_text()
+        elif checkpoint.meta_path(stem).is_file() and "physics_config" in json.loads(
+            checkpoint.meta_path(stem).read_text()
         ):
             m = BRDPN.load(stem)
             nets = [m.physics, m.belief_net]

@@ -288,6 +288,20 @@ def test_save_writes_the_prior_correction_set_now(model: BRDPN, tmp_path: Path) 
     assert "prior_correction" not in json.loads((tmp_path / "none.json").read_text())
 
 
+def test_dotted_checkpoint_names_keep_their_whole_name(model: BRDPN, tmp_path: Path) -> None:
+    """``m-alpha0.25`` and ``m-alpha0.5`` are two checkpoints, not one ``m-alpha0``."""
+    m = _weighted(model, prior_correction=1.0)
+    for value in (0.25, 0.5):
+        m.prior_correction = value
+        m.save(tmp_path / f"m-alpha{value}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "m-alpha0.25.json", "m-alpha0.25.safetensors", "m-alpha0.5.json", "m-alpha0.5.safetensors",
+    ]  # fmt: skip
+    assert BRDPN.load(tmp_path / "m-alpha0.25").prior_correction == 0.25
+    assert BRDPN.load(tmp_path / "m-alpha0.5.json").prior_correction == 0.5
+    assert BRDPN.load(tmp_path / "m-alpha0.5.safetensors").prior_correction == 0.5
+
+
 def test_a_new_push_restarts_the_history_velocity_and_rescoring_window(model: BRDPN) -> None:
     d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
     a = model.observe(model.new_belief(d), pos_a, hand_a)
