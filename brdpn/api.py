@@ -231,6 +231,21 @@ def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndar
     return a
 
 
+def _check_relations(r: np.ndarray) -> None:
+    """Refuse relations that are not a symmetric distribution over the classes per pair.
+
+    Shapes: r (K, N, N, C); the diagonal (an object with itself) is not checked.
+    """
+    if np.any(r < -_PROB_TOL):
+        raise ValueError("relations: probabilities must be >= 0")
+    N = r.shape[1]
+    off = ~np.eye(N, dtype=bool)
+    if N > 1 and np.any(np.abs(r[:, off].sum(-1) - 1.0) > 1e-4):
+        raise ValueError("relations: each pair's class probabilities must sum to 1")
+    if np.any(np.abs(r - r.transpose(0, 2, 1, 3)) > 1e-4):
+        raise ValueError("relations must be symmetric: relations[:, i, j] == relations[:, j, i]")
+
+
 def loss_weighting_prior(meta: dict[str, Any], n_classes: int) -> np.ndarray | None:
     """The class frequencies a model's belief net's loss was weighted by, from its
     metadata (``TrainConfig.class_weighting``: w_c = 1 / sqrt(prior_c), floored at 1e-3 as
@@ -473,7 +488,7 @@ class BRDPN:
             a = np.asarray(allowed)
             if a.shape != (N, N, NUM_JOINT_CLASSES) or a.dtype != np.bool_:
                 raise ValueError(
-                    f"allowed must be a bool array of shape {(N, N, 4)}, got {a.shape}"
+                    f"allowed must be a bool array of shape {(N, N, 4)}, got {a.dtype} {a.shape}"
                 )
             mask &= a & a.transpose(1, 0, 2)
         off = ~np.eye(N, dtype=bool)
@@ -752,8 +767,15 @@ class BRDPN:
         d = _as_float_array("diameters", diameters, (N,))
         r = _as_float_array("relations", relations, (None, N, N, NUM_JOINT_CLASSES))
         K = hp.shape[0]
+        if K < 1 or hp.shape[1] < 1:
+            raise ValueError(f"hand_paths: need at least one path of one point, got {hp.shape}")
+        if np.any(d <= 0):
+            raise ValueError("diameters must be positive (metres)")
+        if not (np.isfinite(hand_diameter) and hand_diameter > 0):
+            raise ValueError(f"hand_diameter must be positive, got {hand_diameter!r}")
         if r.shape[0] not in (1, K):
             raise ValueError(f"relations must have 1 or K={K} rows, got {r.shape[0]}")
+        _check_relations(r)
         return self._rollout(
             p0, v0 * self.frame_dt, hp, d, self._relations_to_model(r), hand_diameter
         )
@@ -813,7 +835,11 @@ class BRDPN:
         """
         if state.last_pos is None:
             raise ValueError("state: observe at least one frame before predicting")
-        if not isinstance(n_hypotheses, (int, np.integer)) or n_hypotheses < 1:
+        if (
+            isinstance(n_hypotheses, (bool, np.bool_))
+            or not isinstance(n_hypotheses, (int, np.integer))
+            or n_hypotheses < 1
+        ):
             raise ValueError(f"n_hypotheses must be a positive integer, got {n_hypotheses!r}")
         N = state.n_objects
         hp = _as_float_array("hand_paths", hand_paths, (None, None, 2))

@@ -106,6 +106,38 @@ def test_rollout_shapes_and_shared_relations(model: BRDPN) -> None:
         model.rollout(pos[-1], np.zeros((N, 2)), paths, d, np.repeat(none, 2, 0))
 
 
+def test_rollout_refuses_bad_sizes_and_relations_that_are_not_distributions(
+    model: BRDPN,
+) -> None:
+    """Each of these used to roll out into NaN or silently wrong positions."""
+    d, pos, hand = _scene()
+    paths = np.linspace(hand[-1], hand[-1] + [0.1, 0.0], 6)[None]
+    none = np.zeros((1, N, N, 4))
+    none[..., JointType.NONE] = 1.0
+    v0 = np.zeros((N, 2))
+    for hd in (float("nan"), -0.1, 0.0):
+        with pytest.raises(ValueError, match="hand_diameter"):
+            model.rollout(pos[-1], v0, paths, d, none, hand_diameter=hd)
+    with pytest.raises(ValueError, match="diameters"):
+        model.rollout(pos[-1], v0, paths, np.where(np.arange(N) == 0, -0.05, d), none)
+    with pytest.raises(ValueError, match="hand_paths"):
+        model.rollout(pos[-1], v0, np.zeros((0, 6, 2)), d, none)
+    asym = none.copy()
+    asym[0, 0, 1] = [0.0, 1.0, 0.0, 0.0]  # fixed one way, none the other
+    for bad, match in (
+        (np.zeros_like(none), "sum to 1"),
+        (none * 50.0, "sum to 1"),
+        (none - 0.5 * (none == 0), ">= 0"),
+        (asym, "symmetric"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            model.rollout(pos[-1], v0, paths, d, bad)
+    with pytest.raises(ValueError, match="n_hypotheses"):
+        model.predict(
+            model.observe(model.new_belief(d), pos, hand), paths, True, np.random.default_rng(0)
+        )
+
+
 def test_predict_shapes_weights_and_determinism(model: BRDPN) -> None:
     d, pos, hand = _scene()
     s = model.observe(model.new_belief(d), pos, hand)
