@@ -678,13 +678,20 @@ def train(
     running = None
 
     def evaluate_and_save(final: bool) -> None:
+        """Validate, keep the best, save ``last``. A final evaluation between the
+        ``eval_every`` grid points (a budget stop) still validates and may save ``best``,
+        but saves ``last`` with the scheduler, history and best score as they were before
+        it, so a resumed run continues exactly as an uninterrupted one."""
         nonlocal best_score, best_metrics
+        off_grid = final and step % tc.eval_every != 0
+        kept = (sched.state_dict(), list(history), best_score, best_metrics)
         if tc.net == "physics":
             metrics = evaluate_physics(net, val_set, tc.val_horizon, tc.val_max_traj)
         else:
             metrics = evaluate_belief(net, val_set, tc.val_max_traj)
         score = _selection(tc, metrics)
-        sched.step(score)
+        if not off_grid:
+            sched.step(score)
         entry = {
             "step": step,
             "elapsed_s": round(time.monotonic() - t_start, 1),
@@ -702,11 +709,14 @@ def train(
             _save_run(
                 out / "best", net, tc, {"recipe": recipe, "metrics": best_metrics, "step": step}
             )
+        sched_state, hist, best_s, best_m = (
+            kept if off_grid else (sched.state_dict(), history, best_score, best_metrics)
+        )
         _save_run(
             last_stem, net, tc,
             {
-                "recipe": recipe, "step": step, "history": history, "best_score": best_score,
-                "best_metrics": best_metrics, "scheduler": sched.state_dict(),
+                "recipe": recipe, "step": step, "history": hist, "best_score": best_s,
+                "best_metrics": best_m, "scheduler": sched_state,
                 "numpy_rng": rng.bit_generator.state,
             },
             opt, {"rng.torch": torch.get_rng_state()},

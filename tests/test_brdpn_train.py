@@ -97,6 +97,28 @@ def test_resume_continues_exactly(toy: tuple, tmp_path: Path) -> None:
         )
 
 
+def test_resume_after_a_stop_between_evaluations_continues_exactly(
+    toy: tuple, tmp_path: Path
+) -> None:
+    """A budget stop ends between the eval_every grid points; its final evaluation must
+    not step the LR scheduler or enter the history the resumed run continues from."""
+    tr, va = toy
+    kw = dict(
+        net="physics", joints="fixed", eval_every=10, batch_size=8, val_horizon=10,
+        lr_patience=1,
+    )  # fmt: skip
+    train(TrainConfig(**kw, max_steps=40), tr, va, tmp_path / "a", progress=False)
+    train(TrainConfig(**kw, max_steps=15), tr, va, tmp_path / "b", progress=False)
+    train(TrainConfig(**kw, max_steps=40), tr, va, tmp_path / "b", resume=True, progress=False)
+    ta, ma = checkpoint.load(tmp_path / "a" / "last")
+    tb, mb = checkpoint.load(tmp_path / "b" / "last")
+    assert [e["step"] for e in mb["history"]] == [e["step"] for e in ma["history"]]
+    assert [e["lr"] for e in mb["history"]] == [e["lr"] for e in ma["history"]]
+    for k in ta:
+        if k.startswith("net."):
+            assert torch.equal(ta[k], tb[k]), k
+
+
 def test_cli_trains_and_packages_a_loadable_model(tmp_path: Path) -> None:
     common = ["--joints", "fixed", "--toy", "6", "--max-steps", "20", "--budget-min", "2"]
     small = ["--set", "eval_every=10", "val_horizon=10", "window=15", "loss_from=2", "batch_size=4"]
