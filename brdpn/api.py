@@ -16,6 +16,7 @@ C joint classes (4).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import os
@@ -136,6 +137,8 @@ class BeliefState:
     distance: np.ndarray | None = field(default=None, repr=False)
     distance_lo: np.ndarray | None = field(default=None, repr=False)
     distance_hi: np.ndarray | None = field(default=None, repr=False)
+    belief_net_id: str = field(default="", repr=False)  # the belief net that made it
+    # (`BRDPN.belief_net_id`; "" unknown): its LSTM state means nothing to another net
 
     @property
     def distance_span(self) -> np.ndarray | None:
@@ -231,6 +234,15 @@ def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndar
     return a
 
 
+def _net_id(net: torch.nn.Module) -> str:
+    """16 hex digits of SHA-256 over a net's parameter names, shapes and float32 bytes."""
+    h = hashlib.sha256()
+    for name, t in net.state_dict().items():
+        h.update(f"{name}{tuple(t.shape)}".encode())
+        h.update(t.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def _check_relations(r: np.ndarray) -> None:
     """Refuse relations that are not a symmetric distribution over the classes per pair.
 
@@ -312,6 +324,8 @@ class BRDPN:
         veto = self.meta.get("fixed_veto_m", FIXED_VETO_M)
         self.fixed_veto_m = math.inf if veto is None else float(veto)
         self._loss_prior = loss_weighting_prior(self.meta, self.model_classes)
+        self.belief_net_id: str = _net_id(self.belief_net)
+        """A digest of the belief net's classes and weights: the beliefs it made carry it."""
         alpha = self.meta.get("prior_correction")  # absent or null: the default
         self.prior_correction = float(PRIOR_CORRECTION if alpha is None else alpha)
 
@@ -501,6 +515,7 @@ class BRDPN:
             hand_diameter=float(hand_diameter),
             allowed=_readonly(mask),
             last_disp=_readonly(np.zeros((N, 2))),
+            belief_net_id=self.belief_net_id,
         )
 
     @torch.inference_mode()
@@ -528,7 +543,11 @@ class BRDPN:
 
         Shapes:
             pos (T, N, 2) m, hand (T, 2) m -> BeliefState
+
+        Raises:
+            ValueError: bad frames, or a state another belief net made.
         """
+        self._check_state(state)
         N = state.n_objects
         p = _as_float_array("pos", pos, (None, N, 2))
         h = _as_float_array("hand", hand, (p.shape[0], 2))
@@ -582,6 +601,7 @@ class BRDPN:
             distance=dist,
             distance_lo=lo,
             distance_hi=hi,
+            belief_net_id=self.belief_net_id,
         )
 
     def _run_belief(
@@ -644,6 +664,19 @@ class BRDPN:
         total[informative] += ev[informative]
         return _readonly(total)
 
+    def _check_state(self, state: BeliefState) -> None:
+        """Refuse a state made by another belief net (or for classes this model lacks)."""
+        if state.belief_net_id and state.belief_net_id != self.belief_net_id:
+            raise ValueError(
+                f"state: made by another belief net ({state.belief_net_id}, this model's is "
+                f"{self.belief_net_id}); start it with this model's new_belief"
+            )
+        if np.any(state.allowed[..., self.model_classes :]):
+            raise ValueError(
+                f"state: allows classes {self.joint_classes[self.model_classes :]} that this "
+                f"{self.joints}-joint model does not support"
+            )
+
     def belief(self, state: BeliefState) -> np.ndarray:
         """Joint-class probabilities per object pair, prior (``allowed``) applied.
 
@@ -652,6 +685,7 @@ class BRDPN:
         Shapes:
             -> (N, N, C)
         """
+        self._check_state(state)
         N = state.n_objects
         raw = state.raw if state.raw is not None else np.broadcast_to(self.class_prior, (N, N, 4))
         if state.evidence is not None:  # closed push segments (see ``observe``'s new_push)

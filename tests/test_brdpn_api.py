@@ -90,6 +90,24 @@ def test_bad_inputs_raise_value_errors_naming_the_field(model: BRDPN) -> None:
         model.predict(s, np.zeros((1, 5, 2)), 4, np.random.default_rng(0))
 
 
+def test_a_belief_state_is_refused_by_another_belief_net() -> None:
+    """A fixed model's state fed to the mixed model (whose LSTM has the same size) used to
+    continue silently, giving prismatic/revolute mass to a fixed-only scene."""
+    mixed, fixed = BRDPN.load("default-mixed"), BRDPN.load("default-fixed")
+    d, pos, hand = _scene()
+    s = fixed.observe(fixed.new_belief(d), pos, hand)
+    for use in (lambda: mixed.belief(s), lambda: mixed.observe(s, pos + 0.01, hand)):
+        with pytest.raises(ValueError, match="another belief net"):
+            use()
+    with pytest.raises(ValueError, match="another belief net"):
+        fixed.predict(
+            mixed.observe(mixed.new_belief(d), pos, hand), np.zeros((1, 3, 2)) + hand[-1], 2,
+            np.random.default_rng(0),
+        )  # fmt: skip
+    same = BRDPN(fixed.physics, fixed.belief_net, {"version": "a copy"})
+    assert same.belief(s).shape == (N, N, 4)  # the same net under other metadata: accepted
+
+
 def test_rollout_shapes_and_shared_relations(model: BRDPN) -> None:
     d, pos, hand = _scene()
     K, T = 3, 6
