@@ -100,6 +100,27 @@ OBSERVED_MOVE: float = 0.01
 """PropNet_obs: an object has been seen moving once it is this far from its start [m]."""
 
 
+def variant_id(name: str) -> str:
+    """The variant id of ``name``: an id (``propnet_gt``) or its label (``PropNet_gt``,
+    ``1-step BRDPN``), case, spaces, hyphens and underscores aside.
+
+    Raises:
+        ValueError: no such variant.
+    """
+
+    def squash(text: str) -> str:
+        return "".join(ch for ch in text.lower() if ch.isalnum())
+
+    key = squash(str(name))
+    for v, label in VARIANT_LABELS.items():
+        if key in (squash(v), squash(label)):
+            return v
+    raise ValueError(
+        f"variants: unknown variant {name!r}; expected one of {VARIANTS} or their labels "
+        f"{tuple(VARIANT_LABELS.values())}"
+    )
+
+
 # --------------------------------------------------------------------------- metrics
 def euclidean_errors(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Euclidean distance per frame and object.
@@ -843,6 +864,7 @@ def variant_relations(
     Shapes:
         belief (n, n, C) the belief after frames 0..t -> {variant: (n, n, C)}
     """
+    variants = tuple(variant_id(v) for v in variants)
     n = int(data.counts[m])
     Cm = model.model_classes
     out: dict[str, np.ndarray] = {}
@@ -904,8 +926,10 @@ def evaluate_set(
             variant is asked for; None: the default).
 
     Raises:
-        ValueError: if the data holds joints the model cannot represent.
+        ValueError: if the data holds joints the model cannot represent, or an unknown
+            variant (ids or labels, `variant_id`).
     """
+    variants = tuple(variant_id(v) for v in variants)
     idx = np.arange(len(data)) if trajectories is None else np.asarray(trajectories, dtype=int)
     if idx.size == 0:
         raise ValueError("trajectories: nothing to evaluate")

@@ -263,3 +263,20 @@ def test_fixed_model_refuses_mixed_relations_and_data() -> None:
         ev.evaluate_set(model, TrajectorySet.from_trajectories([rec]), ev.PROTOCOLS["dense"])
     with pytest.raises(ValueError, match="horizon"):
         ev.Protocol("sparse", 0)
+
+
+def test_baselines_run_by_their_paper_names() -> None:
+    """The paper's names (PropNet_gt, PropNet_f, PropNet_n, 1-step BRDPN) select the same
+    relations as the ids; an unknown name is refused."""
+    model = BRDPN.untrained("fixed", seed=0)
+    data = _two_scenes()
+    belief = np.full((3, 3, 4), 0.0)
+    belief[..., 0] = 1.0
+    names = ("PropNet_gt", "propnet-f", "PROPNET N", "1-step BRDPN", "brdpn_1step")
+    by_name = ev.variant_relations(model, data, 0, 2, belief, names)
+    assert set(by_name) == {"propnet_gt", "propnet_f", "propnet_n", "brdpn_1step"}
+    by_id = ev.variant_relations(model, data, 0, 2, belief, tuple(by_name))
+    for v in by_id:
+        np.testing.assert_array_equal(by_name[v], by_id[v])
+    with pytest.raises(ValueError, match="unknown variant"):
+        ev.variant_id("PropNet_x")
