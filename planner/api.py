@@ -119,7 +119,9 @@ class Goal:
             the planned path and the executed trajectory; the lift out of a low start
             is exempt) and object centres should not enter (a cost:
             `ScoreConfig.keep_out_weight`).
-        still: objects that must not move (more than ``still_tolerance`` metres).
+        still: objects that must not move (more than ``still_tolerance`` metres). The
+            pusher never comes within 1 cm of one (a hard limit, `candidates.feasible`);
+            their predicted motion, through other objects or joints, is a cost.
         still_tolerance: allowed displacement of a ``still`` object, metres.
     """
 

@@ -41,6 +41,7 @@ __all__ = [
     "hand_frames",
     "n_params",
     "path_box_distance",
+    "path_point_distance",
     "point_box_distance",
     "polylines",
     "prior_sample",
@@ -52,7 +53,10 @@ X0, Y0, HEADING, LENGTH = 0, 1, 2, 3
 VIA = slice(4, None)
 
 FEASIBLE = 0
-REASONS = ("ok", "off_table", "out_of_reach", "start_in_object", "pusher_in_keep_out")
+REASONS = (
+    "ok", "off_table", "out_of_reach", "start_in_object", "pusher_in_keep_out",
+    "pusher_touches_still",
+)  # fmt: skip
 
 KEEP_OUT_MARGIN_M: float = 0.01
 """Clearance `feasible` keeps between the pusher's disc and a keep-out box beyond the
@@ -74,6 +78,7 @@ class Layout:
     Shapes: centres (N, 2), radii (N,); focus (N,) sampling weights of the objects to push;
     targets (N, 2) per-object target (NaN where the object has none). base_xy: UR10 base.
     keep_lo, keep_hi (R, 2): corners of the keep-out boxes the pusher must not enter.
+    still (S,) int: objects (a goal's "still" ones) the pusher must not touch.
     """
 
     centres: np.ndarray
@@ -84,6 +89,7 @@ class Layout:
     base_xy: tuple[float, float]
     keep_lo: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     keep_hi: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    still: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
 
 def prior_sample(rng: np.random.Generator, n: int, layout: Layout, space: PushSpace) -> np.ndarray:
@@ -198,8 +204,9 @@ def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
 
     Off the workspace disc, out of the arm's planar reach annulus, a descent onto an
     object, or (looked for last, on the pushes that pass the others) a path that brings
-    the pusher's disc within `KEEP_OUT_MARGIN_M` of a keep-out box: such a push is never
-    scored. A push failing several of the first three gets the last one's reason.
+    the pusher's disc within `KEEP_OUT_MARGIN_M` of a keep-out box or of a "still"
+    object's disc where it stands now: such a push is never scored. A push failing
+    several of the first three gets the last one's reason.
     Shapes: paths (K, M, 2) -> (K,) int.
     """
     reason = np.zeros(len(paths), dtype=int)
@@ -217,7 +224,28 @@ def feasible(paths: np.ndarray, layout: Layout, space: PushSpace) -> np.ndarray:
         clear = path_box_distance(paths[rest], layout.keep_lo, layout.keep_hi).min(-1)
         near = ~(clear >= layout.hand_radius + KEEP_OUT_MARGIN_M)  # a NaN path is near
         reason[rest[near]] = REASONS.index("pusher_in_keep_out")
+        rest = rest[~near]
+    if len(layout.still) and len(rest):
+        s = np.asarray(layout.still, dtype=int)
+        gap = path_point_distance(paths[rest], layout.centres[s]) - layout.radii[s]  # (K', S)
+        near = ~(gap.min(-1) >= layout.hand_radius + KEEP_OUT_MARGIN_M)
+        reason[rest[near]] = REASONS.index("pusher_touches_still")
     return reason
+
+
+def path_point_distance(paths: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Shortest distance from each polyline to each point (exact, per segment).
+
+    Shapes: paths (K, M, 2), points (S, 2) -> (K, S).
+    """
+    p = np.asarray(paths, dtype=float)
+    q = np.asarray(points, dtype=float)[None, None]  # (1, 1, S, 2)
+    if p.shape[1] == 1:
+        return np.linalg.norm(p[:, 0, None] - q[:, 0], axis=-1)
+    a, d = p[:, :-1, None], np.diff(p, axis=1)[:, :, None]  # (K, M-1, 1, 2)
+    dd = (d * d).sum(-1)
+    u = np.clip(((q - a) * d).sum(-1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)  # (K, M-1, S)
+    return np.linalg.norm(a + u[..., None] * d - q, axis=-1).min(1)
 
 
 def path_box_distance(paths: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

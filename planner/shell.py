@@ -697,6 +697,7 @@ def _layout(scene: Scene, pos: np.ndarray, goal: Goal | None, mode: PlanMode) ->
         pos, scene.diameters / 2, scene.hand_diameter / 2, focus, targets, BASE_XY,
         keep_lo=np.array([r.lo for r in boxes], dtype=float).reshape(-1, 2),
         keep_hi=np.array([r.hi for r in boxes], dtype=float).reshape(-1, 2),
+        still=np.array(goal.still if goal is not None else (), dtype=int),
     )  # fmt: skip
 
 

@@ -443,6 +443,40 @@ def test_a_push_whose_pusher_disc_comes_near_a_keep_out_box_is_infeasible() -> N
     assert reason((-0.001, -0.0601), (0.001, -0.0599)) == "pusher_in_keep_out"  # a sliver
 
 
+def test_a_push_whose_pusher_disc_comes_near_a_still_object_is_infeasible() -> None:
+    """The same path; object 1 (radius 5 cm) is still. Its centre 10.5 cm beside the path
+    is within both discs plus the 1 cm margin; at 11.5 cm it is not; not still, it is ok."""
+    space = PushSpace()
+    paths = cand.contact_paths(np.array([[0.0, -0.11, np.pi / 2, 0.1, 0, 0]]), space)[0]
+
+    def reason(centre: tuple[float, float], still: tuple[int, ...] = (1,)) -> str:
+        lay = replace(
+            _layout(), centres=np.array([[0.0, 0.04], centre]), still=np.array(still, dtype=int)
+        )
+        return cand.REASONS[cand.feasible(paths, lay, space)[0]]
+
+    assert reason((0.105, -0.05)) == "pusher_touches_still"
+    assert reason((0.115, -0.05)) == "ok"
+    assert reason((0.105, -0.05), still=()) == "ok"
+
+
+def test_path_point_distance_matches_dense_sampling() -> None:
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        paths = rng.uniform(-1, 1, (3, 1 + trial % 4, 2))
+        pts = rng.uniform(-1, 1, (5, 2))
+        got = cand.path_point_distance(paths, pts)
+        s = np.linspace(0.0, 1.0, 4001)[:, None]
+        for k in range(3):
+            p = paths[k]
+            dense = p if len(p) == 1 else np.concatenate(
+                [a + s * (b - a) for a, b in itertools.pairwise(p)]
+            )  # fmt: skip
+            want = np.linalg.norm(dense[:, None] - pts[None], axis=-1).min(0)
+            np.testing.assert_allclose(got[k], want, atol=1e-3)
+            assert (got[k] <= want + 1e-12).all()
+
+
 def test_path_box_distance_matches_dense_sampling() -> None:
     rng = np.random.default_rng(3)
     for trial in range(40):

@@ -448,6 +448,37 @@ def test_explore_keeps_a_goals_still_object_still_under_every_hypothesis() -> No
     assert res.ok and worst_motion(res, 1) <= goal.still_tolerance + 0.005
 
 
+def test_no_pusher_path_touches_a_still_object() -> None:
+    """A goal's "still" objects are a hard limit for the pusher itself: in every mode,
+    the plan and its alternatives keep the pusher's disc off the still object's disc
+    (beyond the 1 cm margin), though pushing it would be cheaper (here: unconstrained
+    explore pushes it)."""
+    scene = _scene([0.5, 0.5, 0, 0])
+    free = plan_scene(DYN, scene, _req(mode=PlanMode.EXPLORE, goal=None, n_alternatives=5))
+
+    def clearance(res: object, i: int) -> float:
+        paths = [a.push.path_xy for a in res.alternatives]
+        return (
+            min(float(np.linalg.norm(np.asarray(p) - POS[i], axis=-1).min()) for p in paths)
+            - D[i] / 2
+            - 0.05
+        )
+
+    assert free.ok and clearance(free, 1) < 0.01  # the explorer's pushes touch object 1
+    for mode, goal in (
+        (PlanMode.EXPLORE, Goal(still=(1,))),
+        (PlanMode.TASK, Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), still=(1,))),
+        (PlanMode.AUTO, Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), still=(1, 2))),
+    ):
+        res = plan_scene(DYN, scene, _req(mode=mode, goal=goal, n_alternatives=5))
+        assert res.ok, res.message
+        for i in goal.still:
+            assert clearance(res, i) >= 0.01 - 1e-9, (mode, i)
+    boxed = Goal(targets=(ObjectTarget(0, (0.0, 0.15), 0.02),), still=(0,))
+    with pytest.raises(PlanRequestError):  # a target that must also stay still
+        plan_scene(DYN, scene, _req(goal=boxed))
+
+
 def test_a_plan_over_its_time_budget_says_so() -> None:
     """The budget is soft at the low end (one population, one verified push): a plan that
     overran it says by how much, and stays a success."""
