@@ -17,8 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from clients.client import BrdpnClient
-from clients.robot_cell import CellConfig, add_cell_options, format_table, run_cell
+from clients.client import BrdpnClient, ServiceError
+from clients.robot_cell import CellConfig, CellReport, add_cell_options, format_table, run_cell
 from service.local import endpoint, free_port, spawn_service, stop, wait_health
 
 log = logging.getLogger("brdpn.demo")
@@ -27,18 +27,50 @@ log = logging.getLogger("brdpn.demo")
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``brdpn-demo``."""
     p = argparse.ArgumentParser(prog="brdpn-demo", description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="default-mixed")
+    p.add_argument(
+        "--model", default="default-mixed",
+        help="model the service serves: a shipped name (default-mixed, default-fixed) or a "
+        "checkpoint path stem",
+    )  # fmt: skip
     add_cell_options(p, objects=5, pushes=6)
     p.add_argument("--out", default="out", help="folder for the plot and the service log")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(message)s")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        cfg = CellConfig(
+            n_objects=args.objects,
+            seed=args.seed,
+            n_pushes=args.pushes,
+            arm=not args.no_arm,
+            policy=args.policy,
+            plot=out / "demo_robot_cell.png",
+        )
+    except (OSError, ValueError) as e:
+        p.error(str(e))
+    try:
+        report = _run(args.model, out, cfg)
+    except (TimeoutError, ServiceError) as e:
+        log.error("%s; the service log is %s", e, out / "demo-service.log")
+        return 2
+    except KeyboardInterrupt:
+        log.error("interrupted (the service was stopped)")
+        return 130
+    print(format_table(report))
+    print(f"plot saved to {report.plot}; service log in {out / 'demo-service.log'}")
+    return 0
+
+
+def _run(model_name: str, out: Path, cfg: CellConfig) -> CellReport:
+    """Start the service, run the cell on it, stop the service."""
     t_start = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="brdpn-demo-") as state:
         port = free_port()
-        log.info("starting brdpn-service (model %s) on %s", args.model, endpoint(port))
-        proc = spawn_service(Path(state), port, model=args.model, log_path=out / "demo-service.log")
+        log.info("starting brdpn-service (model %s) on %s", model_name, endpoint(port))
+        log_path = out / "demo-service.log"
+        log_path.unlink(missing_ok=True)  # this run's service only
+        proc = spawn_service(Path(state), port, model=model_name, log_path=log_path)
         try:
             wait_health(port, timeout=120, proc=proc)
             with BrdpnClient(connect=[endpoint(port)], timeout=60) as c:
@@ -47,26 +79,17 @@ def main(argv: list[str] | None = None) -> int:
                     log.info("service ready: model %s (%s)", model.name, model.version)
                 else:
                     log.warning(
-                        "NO TRAINED DEFAULT WEIGHTS: the service fell back to an "
-                        "UNTRAINED model (%s); beliefs and predictions below are "
-                        "meaningless until the shipped weights exist",
+                        "NO TRAINED WEIGHTS: the shipped model %r could not be loaded (the "
+                        "service log says why), so the service fell back to an UNTRAINED "
+                        "model (%s); beliefs and predictions below are meaningless",
+                        model_name,
                         model.version,
                     )
-                cfg = CellConfig(
-                    n_objects=args.objects,
-                    seed=args.seed,
-                    n_pushes=args.pushes,
-                    arm=not args.no_arm,
-                    policy=args.policy,
-                    plot=out / "demo_robot_cell.png",
-                )
                 report = run_cell(c, cfg)
         finally:
             stop(proc)
-    print(format_table(report))
-    print(f"plot saved to {report.plot}; service log in {out / 'demo-service.log'}")
-    print(f"demo took {time.monotonic() - t_start:.1f} s")
-    return 0
+    log.info("demo took %.1f s", time.monotonic() - t_start)
+    return report
 
 
 if __name__ == "__main__":

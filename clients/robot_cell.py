@@ -33,10 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.client import BrdpnClient
+from clients.client import BrdpnClient, ServiceError
 from service import wire
 
 log = logging.getLogger(__name__)
+
+MAX_CELL_OBJECTS: int = 12
+"""The most objects a cell scene holds (a sparse scene places up to 12 in its disc)."""
 
 
 @dataclass(frozen=True)
@@ -72,13 +75,22 @@ class CellConfig:
     target_distance: float = 0.12
     tolerance: float = 0.03
     plot: Path | None = None
+    close_session: bool = True  # close the belief session when the run ends
 
     def __post_init__(self) -> None:
+        if not 1 <= self.n_objects <= MAX_CELL_OBJECTS:
+            raise ValueError(f"objects: 1 to {MAX_CELL_OBJECTS}, got {self.n_objects}")
+        if self.n_pushes < 1:
+            raise ValueError(f"pushes: at least 1, got {self.n_pushes}")
+        if not 0.0 < self.push_length <= 0.6:
+            raise ValueError(f"length: metres in (0, 0.6], got {self.push_length}")
+        if not 0.0 < self.speed <= 0.5:
+            raise ValueError(f"speed: m/s in (0, 0.5], got {self.speed}")
         if self.policy not in ("random", "explore", "task"):
             raise ValueError(f"policy: random, explore or task, got {self.policy!r}")
         if self.policy != "random" and not self.arm:
             raise ValueError(
-                f"policy {self.policy!r} runs the planner's arm trajectories: needs arm"
+                f"policy {self.policy!r} runs the planner's arm trajectories: drop --no-arm"
             )
 
 
@@ -219,6 +231,8 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
                 break
             log.debug("push %d: %s", k, rows[-1])
             t_clock = float(t[-1]) + 0.05
+    if cfg.close_session:  # a cell run leaves nothing behind on the service
+        client.close_session(sid)
     plot = _plot(rows, last_pred, scene.diameters, model, cfg.plot) if cfg.plot else None
     return CellReport(sid, model, tuple(rows), plot, goal, met)
 
@@ -329,20 +343,39 @@ def _parser() -> argparse.ArgumentParser:
         "--connect", action="append", help="service endpoint (default tcp/127.0.0.1:7447)"
     )
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config of this client")
-    p.add_argument("--prefix", default=wire.PROTOCOL)
+    p.add_argument("--prefix", default=wire.PROTOCOL, help="the service's key prefix")
     add_cell_options(p, objects=CellConfig.n_objects, pushes=CellConfig.n_pushes)
-    p.add_argument("--variant", default=CellConfig.variant, choices=("fixed", "mixed"))
-    p.add_argument("--length", type=float, default=CellConfig.push_length)
-    p.add_argument("--speed", type=float, default=CellConfig.speed)
-    p.add_argument("--plot", default="out/robot_cell.png")
+    p.add_argument(
+        "--variant", default=CellConfig.variant, choices=("fixed", "mixed"),
+        help="joint types of the scene (fixed: fixed joints only)",
+    )  # fmt: skip
+    p.add_argument(
+        "--length", type=float, default=CellConfig.push_length,
+        help=f"random pushes' length, metres (default {CellConfig.push_length})",
+    )  # fmt: skip
+    p.add_argument(
+        "--speed", type=float, default=CellConfig.speed,
+        help=f"push speed, m/s (default {CellConfig.speed})",
+    )  # fmt: skip
+    p.add_argument("--plot", default="out/robot_cell.png", help="PNG to save ('' for none)")
+    p.add_argument(
+        "--keep-session", action="store_true",
+        help="leave the belief session on the service (default: closed at the end)",
+    )  # fmt: skip
     return p
 
 
 def add_cell_options(p: argparse.ArgumentParser, objects: int, pushes: int) -> None:
     """The options ``brdpn-cell`` and ``brdpn-demo`` share: size, pushes, seed, arm, policy."""
-    p.add_argument("--objects", type=int, default=objects)
-    p.add_argument("--pushes", type=int, default=pushes)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--objects", type=int, default=objects,
+        help=f"objects on the table, 1 to {MAX_CELL_OBJECTS} (default {objects}; a sparse "
+        "scene with N - 3 random joints)",
+    )  # fmt: skip
+    p.add_argument(
+        "--pushes", type=int, default=pushes, help=f"pushes to execute (default {pushes})"
+    )
+    p.add_argument("--seed", type=int, default=0, help="scene, pushes and plans (default 0)")
     p.add_argument("--no-arm", action="store_true", help="kinematic pusher instead of the UR10")
     p.add_argument(
         "--policy",
@@ -355,22 +388,38 @@ def add_cell_options(p: argparse.ArgumentParser, objects: int, pushes: int) -> N
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``brdpn-cell``: run against a running service, print the table."""
-    args = _parser().parse_args(argv)
+    p = _parser()
+    args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
-    cfg = CellConfig(
-        n_objects=args.objects,
-        variant=args.variant,
-        seed=args.seed,
-        n_pushes=args.pushes,
-        push_length=args.length,
-        speed=args.speed,
-        arm=not args.no_arm,
-        policy=args.policy,
-        plot=Path(args.plot) if args.plot else None,
-    )
-    with BrdpnClient(connect=args.connect, zenoh_config=args.zenoh_config, prefix=args.prefix) as c:
-        c.wait_ready()
-        report = run_cell(c, cfg)
+    try:
+        cfg = CellConfig(
+            n_objects=args.objects,
+            variant=args.variant,
+            seed=args.seed,
+            n_pushes=args.pushes,
+            push_length=args.length,
+            speed=args.speed,
+            arm=not args.no_arm,
+            policy=args.policy,
+            plot=Path(args.plot) if args.plot else None,
+            close_session=not args.keep_session,
+        )
+    except ValueError as e:
+        p.error(str(e))
+    where = ", ".join(args.connect or ["tcp/127.0.0.1:7447"])
+    try:
+        with BrdpnClient(
+            connect=args.connect, zenoh_config=args.zenoh_config, prefix=args.prefix
+        ) as c:
+            print(f"waiting for the service at {where} ...", file=sys.stderr, flush=True)
+            c.wait_ready()
+            report = run_cell(c, cfg)
+    except ServiceError as e:
+        print(f"brdpn-cell: {e} (service at {where})", file=sys.stderr)
+        return 3 if e.code in ("unavailable", "timeout") else 2
+    except KeyboardInterrupt:
+        print("brdpn-cell: interrupted", file=sys.stderr)
+        return 130
     print(format_table(report))
     if report.plot:
         print(f"plot saved to {report.plot}")

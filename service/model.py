@@ -120,15 +120,22 @@ class Backend:
         )
 
 
+SHIPPED_MODELS: tuple[str, ...] = ("default-mixed", "default-fixed")
+"""The names whose missing weights may fall back to an untrained model (a checkout whose
+default weights are being trained); any other name that cannot be loaded is an error."""
+
+
 def load_backend(name: str, *, allow_untrained: bool = True, seed: int = 0) -> Backend:
     """Load model ``name`` (a shipped name or a path) or ``"untrained[:joints]"``.
 
-    When ``name`` cannot be loaded and ``allow_untrained`` is set, an untrained model
-    (same joint set) is served instead and a warning is logged; `Backend.trained` and
-    ``info``/``health`` say so.
+    When a shipped model (`SHIPPED_MODELS`) cannot be loaded and ``allow_untrained`` is
+    set, an untrained model (same joint set) is served instead and a warning is logged;
+    `Backend.trained` and ``info``/``health`` say so. Any other name must load: a typo
+    never serves an untrained model.
 
     Raises:
-        ValueError: (field ``model``) when the model cannot be loaded and no fallback is allowed.
+        ValueError: (field ``model``) when the model cannot be loaded and no fallback is
+            allowed (``allow_untrained`` off, or not a shipped name).
     """
     from brdpn.api import BRDPN
 
@@ -138,7 +145,7 @@ def load_backend(name: str, *, allow_untrained: bool = True, seed: int = 0) -> B
     try:
         return Backend(BRDPN.load(name), name, trained=True)
     except Exception as e:
-        if not allow_untrained:
+        if not allow_untrained or name not in SHIPPED_MODELS:
             raise ValueError(f"model: cannot load {name!r}: {e}") from e
         joints = "fixed" if "fixed" in name else "mixed"
         log.warning(

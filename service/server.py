@@ -799,6 +799,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.check:
         d = asdict(cfg)
+        if not args.router_only:  # the model the service would serve, loaded as it would
+            try:
+                backend = load_backend(cfg.model, allow_untrained=cfg.allow_untrained_fallback)
+            except ValueError as e:
+                log.error("%s", e)
+                return 2
+            d["model_loaded"] = {"name": backend.name, "trained": backend.trained}
         print(json.dumps(d, default=str, indent=2))
         return 0
     stop = threading.Event()
@@ -816,8 +823,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         svc = Service(cfg).start()
-    except StateDirInUseError as e:
+    except (StateDirInUseError, ValueError) as e:  # the state dir is taken; a bad model
         log.error("%s", e)
+        return 2
+    except zenoh.ZError as e:  # e.g. the listen port is taken
+        log.error(
+            "cannot open the Zenoh session (listen %s, connect %s): %s; choose another "
+            "endpoint with --listen / --connect or fix --zenoh-config",
+            list(cfg.listen or ()), list(cfg.connect or ()), e,
+        )  # fmt: skip
         return 2
     try:
         stop.wait()

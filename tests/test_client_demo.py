@@ -20,3 +20,19 @@ def test_demo_runs_end_to_end_and_saves_its_plot(
     assert [ln.split()[0] for ln in lines[2:5]] == ["0", "1", "2"]
     assert (tmp_path / "demo_robot_cell.png").read_bytes()[:4] == b"\x89PNG"
     assert "brdpn-service ready" in (tmp_path / "demo-service.log").read_text()
+
+
+def test_demo_refuses_bad_options_before_starting_anything(tmp_path: Path) -> None:
+    for bad in (["--objects", "0"], ["--objects", "40"], ["--policy", "explore", "--no-arm"]):
+        with pytest.raises(SystemExit) as e:
+            main([*bad, "--out", str(tmp_path / "o")])
+        assert e.value.code == 2
+    assert not (tmp_path / "o" / "demo-service.log").exists()
+
+
+def test_demo_with_a_model_that_does_not_load_fails_naming_it(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    assert main(["--model", "default-mixd", "--pushes", "1", "--out", str(tmp_path)]) == 2
+    assert "cannot load 'default-mixd'" in (tmp_path / "demo-service.log").read_text()
+    assert "service exited with 2" in caplog.text

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from clients.client import BrdpnClient
 from clients.robot_cell import CellConfig, format_table, run_cell
@@ -22,7 +23,15 @@ def test_cell_streams_every_frame_and_reports_each_push(tmp_path: Path) -> None:
         BrdpnClient(connect=[endpoint(port)], timeout=60) as c,
     ):
         report = run_cell(
-            c, CellConfig(n_objects=4, n_pushes=2, arm=True, seed=1, plot=tmp_path / "cell.png")
+            c,
+            CellConfig(
+                n_objects=4,
+                n_pushes=2,
+                arm=True,
+                seed=1,
+                plot=tmp_path / "cell.png",
+                close_session=False,
+            ),
         )
         sess = svc.sessions[report.session_id]
         n_sent = sum(r.frames for r in report.rows)
@@ -50,7 +59,15 @@ def test_cell_can_let_the_service_choose_informative_pushes(tmp_path: Path) -> N
         BrdpnClient(connect=[endpoint(port)], timeout=120) as c,
     ):
         report = run_cell(
-            c, CellConfig(n_objects=3, n_pushes=1, policy="explore", plan_samples=8, seed=2)
+            c,
+            CellConfig(
+                n_objects=3,
+                n_pushes=1,
+                policy="explore",
+                plan_samples=8,
+                seed=2,
+                close_session=False,
+            ),
         )
         assert svc.sessions[report.session_id].snapshot.frames_received == report.rows[1].frames
     assert report.rows[1].chosen_by == "explore" and report.rows[1].frames > 5
@@ -68,6 +85,7 @@ def test_cell_pushes_an_object_to_a_goal_with_the_services_plans(tmp_path: Path)
         report = run_cell(
             c, CellConfig(n_objects=3, n_pushes=2, policy="task", plan_samples=8, seed=3)
         )
+        assert c.list_sessions() == []  # the run closed its session
     assert report.goal is not None and len(report.rows) >= 2
     for r in report.rows[1:]:
         assert r.chosen_by in ("task", "explore") and r.frames > 5
@@ -76,3 +94,13 @@ def test_cell_pushes_an_object_to_a_goal_with_the_services_plans(tmp_path: Path)
     assert report.goal_met == (report.rows[-1].goal_dist <= tol)
     table = format_table(report)
     assert "goal_cm" in table.splitlines()[1] and table.splitlines()[-1].startswith("goal: o")
+
+
+def test_cell_options_out_of_range_are_refused_naming_them() -> None:
+    for kw, field in (
+        ({"n_objects": 0}, "objects"), ({"n_objects": 40}, "objects"), ({"n_pushes": 0}, "pushes"),
+        ({"push_length": -0.1}, "length"), ({"speed": 0.0}, "speed"),
+        ({"policy": "explore", "arm": False}, "no-arm"),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match=field):
+            CellConfig(**kw)

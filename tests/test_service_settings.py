@@ -7,7 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from service.server import main
+from service.local import endpoint, free_port
+from service.model import load_backend
+from service.server import Service, main
 from service.settings import ServiceConfig, load_settings, settings_from_dict
 
 
@@ -52,3 +54,34 @@ def test_good_settings_load(tmp_path: Path) -> None:
 
 def test_service_check_exits_2_on_a_bad_instance_id(capsys: pytest.CaptureFixture) -> None:
     assert main(["--check", "--instance-id", "*", "--model", "untrained"]) == 2
+
+
+def test_a_model_name_that_does_not_load_is_an_error_not_an_untrained_model(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Only the shipped names may fall back to an untrained model; a typo fails, in the
+    loader, in ``--check`` (which now loads the model) and at start."""
+    with pytest.raises(ValueError, match="model: cannot load 'default-mixd'"):
+        load_backend("default-mixd")
+    assert main(["--check", "--model", "default-mixd"]) == 2
+    assert "cannot load 'default-mixd'" in caplog.text
+    state = ["--state-dir", str(tmp_path / "s"), "--listen", endpoint(free_port())]
+    assert main(["--model", "default-mixd", *state]) == 2
+    assert load_backend("untrained:fixed").trained is False  # asked for by name: allowed
+
+
+def test_check_reports_the_model_it_would_serve(capsys: pytest.CaptureFixture) -> None:
+    assert main(["--check", "--model", "untrained:fixed"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["model_loaded"] == {"name": "untrained:fixed", "trained": False}
+
+
+def test_a_taken_listen_port_is_a_one_line_error(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    port = free_port()
+    first = ServiceConfig(state_dir=tmp_path / "a", model="untrained", listen=(endpoint(port),))
+    with Service(first, load_backend("untrained")):
+        args = ["--model", "untrained", "--state-dir", str(tmp_path / "b")]
+        assert main([*args, "--listen", endpoint(port)]) == 2
+    assert "cannot open the Zenoh session" in caplog.text and str(port) in caplog.text
