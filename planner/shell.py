@@ -43,7 +43,7 @@ from planner.api import (
     PushSpec,
     validate_request,
 )
-from planner.config import PlannerConfig
+from planner.config import PlannerConfig, PushSpace
 from planner.hypotheses import (
     one_hot,
     pair_entropy,
@@ -953,6 +953,7 @@ def plan_scene(
     """
     start = time.perf_counter()
     validate_request(req, len(scene.diameters), len(JOINT_NAMES))
+    _check_reach(req.goal, scene, cfg.push)
     budget = req.time_budget_s
     clock = _Clock(start, start + (budget if budget is not None else np.inf))
     rng = np.random.default_rng(req.seed)
@@ -993,6 +994,40 @@ def plan_scene(
     if not choices:
         return _empty_result(status, message, mode, reason, req, cfg, scene, clock, model_version)
     return _result(choices, mode, reason, req, cfg, scene, clock, model_version, stage)
+
+
+def _check_reach(goal: Goal | None, scene: Scene, space: PushSpace) -> None:
+    """Refuse targets and regions no push can bring an object to (`PlanRequestError`).
+
+    The pusher stays within ``space.workspace_radius`` of the table centre, so an object
+    it pushes gets its centre at most that plus the pusher's and the object's radii away,
+    plus one more object's diameter when it is pushed through another (the bound takes
+    the largest): beyond, a plan could only report a hopeless success.
+    """
+    if goal is None:
+        return
+    d = np.asarray(scene.diameters, dtype=float)
+    reach = space.workspace_radius + scene.hand_diameter / 2 + float(d.max())
+
+    def refuse(field: str, dist: float, limit: float) -> None:
+        raise PlanRequestError(
+            field,
+            f"{dist:.2f} m from the table centre: no push reaches it (the pusher stays "
+            f"within {space.workspace_radius:.2f} m of the centre, so a pushed object's "
+            f"centre gets at most about {limit:.2f} m from it)",
+        )
+
+    for k, t in enumerate(goal.targets):
+        limit = reach + d[t.index] / 2
+        dist = float(np.linalg.norm(t.position)) - t.tolerance
+        if dist > limit:
+            refuse(f"goal.targets[{k}].position", dist, limit)
+    for k, g in enumerate(goal.groups):
+        lo, hi = np.asarray(g.region.lo, dtype=float), np.asarray(g.region.hi, dtype=float)
+        nearest = float(np.linalg.norm(np.clip(np.zeros(2), lo, hi)))  # of the box to the centre
+        limit = reach + float(d[list(g.indices)].max()) / 2
+        if nearest > limit:
+            refuse(f"goal.groups[{k}].region", nearest, limit)
 
 
 def _result(

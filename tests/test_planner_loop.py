@@ -95,7 +95,7 @@ def test_the_loop_stops_with_the_failed_plan_when_nothing_is_reachable() -> None
     state = observe_at_rest(model, model.new_belief(d, 0.1), pos)
     req = PlanRequest(
         q_start=tuple(REST_Q),
-        goal=Goal(targets=(ObjectTarget(0, (0.0, 0.7), 0.03),)),
+        goal=Goal(targets=(ObjectTarget(0, (0.0, 0.65), 0.03),)),
         mode=PlanMode.TASK,
         time_budget_s=None,
         sample_budget=12,

@@ -264,7 +264,7 @@ def test_goal_already_met_plans_nothing() -> None:
 
 def test_objects_out_of_reach_give_no_reachable_candidate() -> None:
     far = np.array([[0.0, 0.6], [0.3, 0.6], [-0.3, 0.6]])  # beyond the workspace
-    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.7), 0.02),))
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.62), 0.02),))
     res = plan_scene(DYN, _scene(pos=far), _req(goal=goal, sample_budget=60))
     assert res.status is PlanStatus.NO_REACHABLE_CANDIDATE and res.trajectory is None
     assert "feasible" in res.message
@@ -302,6 +302,12 @@ def test_warm_start_seeds_the_search() -> None:
             "goal.still[0]",
         ),
         ({"goal": Goal(still=(1,))}, "goal.targets"),  # a task needs a target
+        # beyond what any push reaches (the pusher stays within 0.45 m of the centre)
+        ({"goal": Goal(targets=(ObjectTarget(0, (3.0, 0.5)),))}, "goal.targets[0].position"),
+        (
+            {"goal": Goal(groups=(GroupTarget((0,), Region((0.8, 0.8), (1.0, 1.0))),))},
+            "goal.groups[0].region",
+        ),
         ({"goal": None}, "goal"),
         ({"q_start": (0.0,) * 5}, "q_start"),
         ({"q_start": (0.0, -1.57, 3.5, -1.57, 0.0, 0.0)}, "q_start[2]"),  # elbow past pi
