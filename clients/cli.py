@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from clients.client import BrdpnClient, ServiceError
 from service import wire
@@ -58,22 +59,86 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-def _read_json(path: str) -> Any:
-    text = sys.stdin.read() if path == "-" else Path(path).read_text()
-    return json.loads(text)
+class BadInputError(ValueError):
+    """This side's input (an option, a file) is wrong: printed as ``bad_input`` naming
+    ``field`` (the option), exit 2; the service was not asked."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+        self.message = message
 
 
-def _scene(obj: dict[str, Any]) -> wire.Scene:
-    priors = tuple(
-        wire.Prior(p["a"], p["b"], p.get("known"), tuple(p.get("forbidden", ())))
-        for p in obj.get("priors", ())
-    )
+def _read_json(path: str, option: str, fields: tuple[str, ...] | None = None) -> Any:
+    """The JSON object in file ``path`` (``-``: standard input) given to ``option``;
+    with ``fields``, an object with no other keys."""
+    name = "standard input" if path == "-" else path
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text()
+    except OSError as e:
+        raise BadInputError(option, f"cannot read {name}: {e.strerror or e}") from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise BadInputError(option, f"{name} is not JSON: {e}") from None
+    if fields is not None:
+        if not isinstance(obj, dict):
+            raise BadInputError(option, f"{name}: expected a JSON object, got {type(obj).__name__}")
+        unknown = sorted(set(obj) - set(fields))
+        if unknown:
+            raise BadInputError(option, f"{name}: unknown fields {unknown} (known: {list(fields)})")
+    return obj
+
+
+def _array(obj: dict[str, Any], key: str, option: str, ndim: int) -> np.ndarray:
+    """``obj[key]`` as a float array of ``ndim`` dimensions (nested lists of numbers)."""
+    if key not in obj:
+        raise BadInputError(option, f"missing field {key!r}")
+    try:
+        a = np.asarray(obj[key], dtype=float)
+    except (TypeError, ValueError):
+        raise BadInputError(option, f"{key}: expected nested lists of numbers") from None
+    if a.ndim != ndim:
+        raise BadInputError(option, f"{key}: expected {ndim} dimension(s), got shape {a.shape}")
+    return a
+
+
+def _strings(v: Any, what: str, option: str) -> tuple[str, ...]:
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        raise BadInputError(option, f"{what}: expected a list of strings, got {json.dumps(v)[:60]}")
+    return tuple(v)
+
+
+SCENE_FIELDS = ("object_ids", "diameters", "positions", "pusher_diameter", "priors")
+PRIOR_FIELDS = ("a", "b", "known", "forbidden")
+FRAME_FIELDS = ("t", "positions", "pusher", "new_push")
+PATH_FIELDS = ("t", "xy")
+
+
+def _scene(obj: dict[str, Any], option: str = "--scene") -> wire.Scene:
+    """A scene file's object (`SCENE_FIELDS`) as a `wire.Scene`."""
+    priors = []
+    raw = obj.get("priors", [])
+    if not isinstance(raw, list):
+        raise BadInputError(option, "priors: expected a list of objects")
+    for k, pr in enumerate(raw):
+        if not isinstance(pr, dict) or set(pr) - set(PRIOR_FIELDS):
+            msg = f"priors[{k}]: expected an object with {list(PRIOR_FIELDS)}"
+            raise BadInputError(option, msg)
+        known = pr.get("known")
+        if known is not None and not isinstance(known, str):
+            raise BadInputError(option, f"priors[{k}].known: expected a joint type name")
+        forbidden = _strings(pr.get("forbidden", []), f"priors[{k}].forbidden", option)
+        priors.append(wire.Prior(str(pr.get("a", "")), str(pr.get("b", "")), known, forbidden))
+    pusher = obj.get("pusher_diameter", 0.10)
+    if isinstance(pusher, bool) or not isinstance(pusher, (int, float)):
+        raise BadInputError(option, "pusher_diameter: expected a number (metres)")
     return wire.Scene(
-        tuple(obj["object_ids"]),
-        np.asarray(obj["diameters"], float),
-        np.asarray(obj["positions"], float),
-        float(obj.get("pusher_diameter", 0.10)),
-        priors,
+        _strings(obj.get("object_ids"), "object_ids", option),
+        _array(obj, "diameters", option, 1),
+        _array(obj, "positions", option, 2),
+        float(pusher),
+        tuple(priors),
     )
 
 
@@ -81,33 +146,67 @@ def _straight(spec: str) -> wire.StraightPush:
     try:
         x0, y0, x1, y1, v = (float(s) for s in spec.split(","))
     except ValueError:
-        raise SystemExit(f"--straight: expected x0,y0,x1,y1,speed, got {spec!r}") from None
+        raise BadInputError(
+            "--straight", f"expected x0,y0,x1,y1,speed (m, m, m, m, m/s), got {spec!r}"
+        ) from None
     return wire.StraightPush((x0, y0), (x1, y1), v)
 
 
+SESSION_OPS = ("observe", "belief", "predict", "plan", "explore", "close")
+GOAL_FIELDS = ("targets", "groups", "keep_out", "still", "still_tolerance")
+_HELP = {
+    "info": "service and protocol version, models, limits, load",
+    "health": "status of one instance (exit 3 when none answers)",
+    "instances": "ids of the live instances (liveliness tokens)",
+    "list": "every session of every instance",
+    "create": "create a belief session for a scene; prints its session_id",
+    "observe": "append observed frames; prints the belief",
+    "belief": "per pair: joint-type probabilities, entropy, most likely type",
+    "predict": "predicted object tracks for candidate pusher paths, with their spread",
+    "plan": "plan the next push(es) toward a goal: a UR10 joint trajectory",
+    "explore": "the most informative push (resolves uncertain joints)",
+    "close": "close a session (its stored log is removed)",
+}
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="brdpn-client", description="BRDPN belief service client")
-    p.add_argument("--connect", action="append", help="endpoint (default tcp/127.0.0.1:7447)")
+    p = argparse.ArgumentParser(
+        prog="brdpn-client",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--connect", action="append",
+        help="Zenoh endpoint of the service, <proto>/<address> (default tcp/127.0.0.1:7447)",
+    )  # fmt: skip
     p.add_argument(
         "--zenoh-config",
         default=os.environ.get("BRDPN_CLIENT_ZENOH_CONFIG"),
         help="Zenoh JSON5 config file of this client (env BRDPN_CLIENT_ZENOH_CONFIG)",
     )
-    p.add_argument("--prefix", default=wire.PROTOCOL)
+    p.add_argument("--prefix", default=wire.PROTOCOL, help="the service's key prefix")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per query")
     p.add_argument("--instance", help="address one instance (info, health, create)")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    sub.add_parser("info")
-    sub.add_parser("health")
-    sub.add_parser("instances")
-    sub.add_parser("list")
-    c = sub.add_parser("create")
-    c.add_argument("--scene", required=True, help="scene JSON file or -")
-    for name in ("observe", "belief", "predict", "plan", "explore", "close"):
-        s = sub.add_parser(name)
-        s.add_argument("session_id")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="command")
+    for name in ("info", "health", "instances", "list"):
+        sub.add_parser(name, help=_HELP[name], description=_HELP[name])
+    c = sub.add_parser("create", help=_HELP["create"], description=_HELP["create"])
+    c.add_argument(
+        "--scene", required=True,
+        help='scene JSON file or - : {"object_ids": [str], "diameters": [m], "positions": '
+        '[[x, y], ...] (m, table frame), "pusher_diameter": m (default 0.10), "priors": '
+        '[{"a": id, "b": id, "known": type} | {"a", "b", "forbidden": [type, ...]}]}',
+    )  # fmt: skip
+    for name in SESSION_OPS:
+        s = sub.add_parser(name, help=_HELP[name], description=_HELP[name])
+        s.add_argument("session_id", help="32 hex digits, as create printed")
         if name == "observe":
-            s.add_argument("--frames", required=True, help="frames JSON file or -")
+            s.add_argument(
+                "--frames", required=True,
+                help='frames JSON file or - : {"t": [s], "positions": [[[x, y] per object] per '
+                'frame] (m, the scene\'s object order), "pusher": [[x, y] per frame], '
+                '"new_push": bool (optional)}',
+            )  # fmt: skip
             s.add_argument(
                 "--new-push",
                 action="store_true",
@@ -115,8 +214,18 @@ def _parser() -> argparse.ArgumentParser:
             )
         if name in ("plan", "explore"):
             if name == "plan":
-                s.add_argument("--mode", choices=("task", "explore", "auto"), default="auto")
-            s.add_argument("--goal", help="goal JSON file (object ids, metres) or -")
+                s.add_argument(
+                    "--mode", choices=("task", "explore", "auto"), default="auto",
+                    help="task and auto need --goal (default auto: explores only when the "
+                    "uncertainty matters for the goal)",
+                )  # fmt: skip
+            s.add_argument(
+                "--goal",
+                help='goal JSON file or - : {"targets": [{"object": id, "position": [x, y], '
+                '"tolerance": m}], "groups": [{"objects": [id], "region": {"lo": [x, y], '
+                '"hi": [x, y]}}], "keep_out": [{"lo", "hi"}], "still": [id], '
+                '"still_tolerance": m} (docs/PROTOCOL.md, PlanQuery)',
+            )
             s.add_argument("--q-start", help="arm joints, radians, comma-separated (default: rest)")
             s.add_argument(
                 "--sample-budget", type=int, help="candidates to score (with or without a time)"
@@ -124,11 +233,23 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument(
                 "--time-budget", type=float, help="seconds (default 2 unless --sample-budget)"
             )
-            s.add_argument("--seed", type=int, default=0)
-            s.add_argument("--n-pushes", type=int, default=wire.PlanQuery.n_pushes)
-            s.add_argument("--n-hypotheses", type=int, default=wire.PlanQuery.n_hypotheses)
-            s.add_argument("--n-alternatives", type=int, default=wire.PlanQuery.n_alternatives)
-            s.add_argument("--risk-aversion", type=float, default=wire.PlanQuery.risk_aversion)
+            s.add_argument("--seed", type=int, default=0, help="the planner's seed (default 0)")
+            s.add_argument(
+                "--n-pushes", type=int, default=wire.PlanQuery.n_pushes,
+                help="pushes planned ahead, 1-8 (default 1)",
+            )  # fmt: skip
+            s.add_argument(
+                "--n-hypotheses", type=int, default=wire.PlanQuery.n_hypotheses,
+                help="joint hypotheses drawn from the belief (default 8)",
+            )  # fmt: skip
+            s.add_argument(
+                "--n-alternatives", type=int, default=wire.PlanQuery.n_alternatives,
+                help="ranked alternatives returned besides the plan, 0-32 (default 3)",
+            )  # fmt: skip
+            s.add_argument(
+                "--risk-aversion", type=float, default=wire.PlanQuery.risk_aversion,
+                help="score = mean cost + this x its spread across hypotheses (default 0.5)",
+            )  # fmt: skip
             s.add_argument(
                 "--speed", type=float, default=wire.PlanQuery.speed, help="push speed, m/s"
             )
@@ -137,12 +258,20 @@ def _parser() -> argparse.ArgumentParser:
             )
             s.add_argument("--full", action="store_true", help="print the whole result")
         if name == "predict":
-            s.add_argument("--straight", action="append", default=[], help="x0,y0,x1,y1,speed")
             s.add_argument(
-                "--path", action="append", default=[], help='JSON {"t": [...], "xy": [...]}'
-            )
-            s.add_argument("--n-hypotheses", type=int, default=8)
-            s.add_argument("--seed", type=int, default=0)
+                "--straight", action="append", default=[],
+                help="a straight push x0,y0,x1,y1,speed (m, m/s; repeatable; write "
+                "--straight=-0.2,... when the first number is negative)",
+            )  # fmt: skip
+            s.add_argument(
+                "--path", action="append", default=[],
+                help='a timed path JSON file: {"t": [s], "xy": [[x, y], ...]} (repeatable)',
+            )  # fmt: skip
+            s.add_argument(
+                "--n-hypotheses", type=int, default=8,
+                help="joint hypotheses drawn from the belief (default 8)",
+            )  # fmt: skip
+            s.add_argument("--seed", type=int, default=0, help="the hypotheses' seed")
             s.add_argument("--plot", help="save a PNG of the prediction here")
             s.add_argument(
                 "--summary", action="store_true", help="print final positions only, not every frame"
@@ -161,17 +290,20 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
     if args.cmd == "list":
         return {"sessions": c.list_sessions()}
     if args.cmd == "create":
-        return c.create(_scene(_read_json(args.scene)), args.instance)
+        return c.create(_scene(_read_json(args.scene, "--scene", SCENE_FIELDS)), args.instance)
     if args.cmd == "observe":
-        f = _read_json(args.frames)
+        f = _read_json(args.frames, "--frames", FRAME_FIELDS)
+        new_push = f.get("new_push", False)
+        if not isinstance(new_push, bool):
+            raise BadInputError("--frames", "new_push: expected true or false")
         return c.observe(
             args.session_id,
             wire.Frames(
-                np.asarray(f["t"], float),
-                np.asarray(f["positions"], float),
-                np.asarray(f["pusher"], float),
+                _array(f, "t", "--frames", 1),
+                _array(f, "positions", "--frames", 3),
+                _array(f, "pusher", "--frames", 2),
             ),
-            new_push=args.new_push,
+            new_push=args.new_push or new_push,
         )
     if args.cmd == "belief":
         return c.belief(args.session_id)
@@ -181,29 +313,34 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
         return _plan(args, c)
     cands: list[wire.Candidate] = [_straight(s) for s in args.straight]
     for path in args.path:
-        d = _read_json(path)
-        cands.append(wire.TimedPath(np.asarray(d["t"], float), np.asarray(d["xy"], float)))
+        d = _read_json(path, "--path", PATH_FIELDS)
+        cands.append(wire.TimedPath(_array(d, "t", "--path", 1), _array(d, "xy", "--path", 2)))
     if not cands:
-        raise SystemExit("predict: give at least one --straight or --path")
+        raise BadInputError("--straight", "predict: give at least one --straight or --path")
     reply = c.predict(args.session_id, cands, args.n_hypotheses, args.seed)
+    plot = None
     if args.plot:
         from clients.plotting import plot_prediction
 
-        plot_prediction(reply, args.plot, title=args.session_id[:8])
+        plot = str(plot_prediction(reply, args.plot, title=args.session_id[:8]))
     if args.summary:
         return {
             "session_id": reply.session_id,
             "object_ids": reply.object_ids,
             "final_mean": [cp.mean[-1] for cp in reply.candidates],
             "final_std": [cp.std[-1] for cp in reply.candidates],
-            "plot": args.plot,
+            "plot": plot,
         }
     return reply
 
 
 def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
     if args.q_start:
-        q0 = tuple(float(x) for x in args.q_start.split(","))
+        try:
+            q0 = tuple(float(x) for x in args.q_start.split(","))
+        except ValueError:
+            msg = f"expected radians, comma-separated, got {args.q_start!r}"
+            raise BadInputError("--q-start", msg) from None
     else:
         from planner.ur10 import REST_Q
 
@@ -213,7 +350,7 @@ def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
         budget = wire.PlanQuery.time_budget_s  # the protocol's default
     q = wire.PlanQuery(
         q_start=q0,
-        goal=_read_json(args.goal) if args.goal else None,
+        goal=_read_json(args.goal, "--goal", GOAL_FIELDS) if args.goal else None,
         mode="explore" if args.cmd == "explore" else args.mode,
         time_budget_s=budget,
         sample_budget=args.sample_budget,
@@ -248,9 +385,43 @@ def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
     return out
 
 
+def _check_args(args: argparse.Namespace) -> None:
+    """Refuse malformed options before anything is opened (`BadInputError`)."""
+    args.prefix = str(args.prefix).strip("/")
+    if not args.prefix or any(ch in args.prefix for ch in "*$#?"):
+        raise BadInputError(
+            "--prefix", f"expected a key prefix such as brdpn/v1, got {args.prefix!r}"
+        )
+    for ep in args.connect or ():
+        proto, sep, addr = ep.partition("/")
+        if not (sep and proto and addr):
+            raise BadInputError(
+                "--connect", f"expected <proto>/<address>, e.g. tcp/127.0.0.1:7447, got {ep!r}"
+            )
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        raise BadInputError("--zenoh-config", f"no such file: {args.zenoh_config}")
+    if args.instance is not None and not wire.INSTANCE_ID_RE.match(args.instance):
+        raise BadInputError("--instance", f"not an instance id: {args.instance!r}")
+    sid = getattr(args, "session_id", None)
+    if sid is not None and not wire.SESSION_ID_RE.match(sid):
+        raise BadInputError(
+            "session_id", f"expected 32 hex digits (the session_id create printed), got {sid!r}"
+        )
+
+
+def _error(code: str, message: str, field: str = "") -> None:
+    print(json.dumps({"error": {"code": code, "message": message, "field": field}}))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``brdpn-client``."""
     args = _parser().parse_args(argv)
+    try:
+        _check_args(args)
+    except BadInputError as e:
+        _error("bad_input", e.message, e.field)
+        return 2
+    where = ", ".join(args.connect or ["tcp/127.0.0.1:7447"])
     try:
         client = BrdpnClient(
             connect=args.connect,
@@ -259,19 +430,27 @@ def main(argv: list[str] | None = None) -> int:
             timeout=args.timeout,
         )
     except Exception as e:  # zenoh.open failures (bad config, refused credentials)
-        print(json.dumps({"error": {"code": "unavailable", "message": str(e), "field": ""}}))
+        _error("unavailable", f"cannot open a Zenoh session to {where}: {e}")
         return 3
     try:
         with client as c:
             out = run(args, c)
     except ServiceError as e:
-        print(json.dumps({"error": {"code": e.code, "message": e.message, "field": e.field}}))
+        _error(e.code, e.message, e.field)
         return 3 if e.code in ("unavailable", "timeout") else 2
+    except BadInputError as e:
+        _error("bad_input", e.message, e.field)
+        return 2
+    except zenoh.ZError as e:
+        _error("unavailable", f"zenoh ({where}): {e}")
+        return 3
+    except KeyboardInterrupt:
+        # a predict or plan already sent keeps running on the service until it is done
+        _error("interrupted", "interrupted; a query already sent may still run on the service")
+        return 130
     except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
-        # this side's input (a file that is missing or not the JSON a command needs): the
-        # service was not asked, or did not fail
-        msg = f"{type(e).__name__}: {e}"
-        print(json.dumps({"error": {"code": "bad_input", "message": msg, "field": ""}}))
+        # this side's input, refused while building the request: the service was not asked
+        _error("bad_input", f"{type(e).__name__}: {e}")
         return 2
     print(json.dumps(_jsonable(out), indent=1, allow_nan=False))
     if args.cmd == "health" and getattr(out, "status", "") not in ("ok", "degraded"):

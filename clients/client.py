@@ -14,7 +14,8 @@ still running on the service (which does not cancel it), so a retry would only r
 again beside it: those raise ``timeout`` at once. A plan or explore waits at least its
 time budget plus 5 s, whatever ``timeout`` is (with a sample budget alone, 0.1 s per
 sample plus 5 s). A session key that no instance answers
-after the retries raises ``not_found``.
+after the retries raises ``not_found`` when some instance is alive (a liveliness token),
+and ``unavailable`` when none is (nothing running: the session may come back with it).
 
 Shapes: N objects, T frames, K candidates.
 """
@@ -178,6 +179,13 @@ class BrdpnClient:
             if timed_out and op not in _RETRY_AFTER_TIMEOUT:
                 raise last
         assert last is not None
+        if last.code == wire.ErrorCode.NOT_FOUND.value and not self.instances(timeout=1.0):
+            # zero replies and no liveliness token: nothing is running, not a lost session
+            raise ServiceError(
+                wire.ErrorCode.UNAVAILABLE.value,
+                f"no service instance is running (no liveliness token under "
+                f"{self.keys.liveliness('*')}); {key} was not asked",
+            )
         raise last
 
     def _one(self, key: str, op: str, msg: Any, timeout: float | None = None) -> dict[str, Any]:

@@ -42,6 +42,10 @@ def _draw_prediction(
     ax.set_ylabel("y [m]")
 
 
+MAX_PANELS: int = 6
+"""Candidates `plot_prediction` draws, one panel each."""
+
+
 def plot_prediction(
     reply: wire.PredictReply,
     path: str | Path,
@@ -49,18 +53,24 @@ def plot_prediction(
     actual: np.ndarray | None = None,
     title: str = "",
 ) -> Path:
-    """Save one panel per candidate (at most 6): predicted tracks and their spread.
+    """Save one panel per candidate (the first `MAX_PANELS`; the figure's title says so
+    when there are more): predicted tracks and their spread. Returns the file written (a
+    path without a known image suffix gets ``.png``, as matplotlib saves it).
 
     Shapes: diameters (N,); actual (T, N, 2) observed tracks of candidate 0 (dotted).
     """
-    cands = reply.candidates[:6]
+    cands = reply.candidates[:MAX_PANELS]
     fig, axes = plt.subplots(1, len(cands), figsize=(5 * len(cands), 5), squeeze=False)
     for k, (ax, c) in enumerate(zip(axes[0], cands, strict=True)):
         _draw_prediction(ax, c, reply.object_ids, diameters, actual if k == 0 else None)
         ax.set_title(f"{title} candidate {k}".strip())
+    if len(reply.candidates) > MAX_PANELS:
+        fig.suptitle(f"the first {MAX_PANELS} of {len(reply.candidates)} candidates")
     axes[0][0].legend(fontsize=7, loc="best")
     fig.tight_layout()
     out = Path(path)
+    if out.suffix.lstrip(".").lower() not in fig.canvas.get_supported_filetypes():
+        out = out.with_name(out.name + ".png")
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)

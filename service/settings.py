@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from service.wire import PROTOCOL, Limits
+from service.wire import INSTANCE_ID_RE, PROTOCOL, Limits
 
 
 @dataclass(frozen=True)
@@ -78,13 +77,10 @@ class ServiceConfig:
             if getattr(self.limits, f.name) <= 0:
                 raise ValueError(f"limits.{f.name}: must be > 0")
         iid = self.instance_id
-        if iid is not None and not (isinstance(iid, str) and _INSTANCE_ID.fullmatch(iid)):
+        if iid is not None and not (isinstance(iid, str) and INSTANCE_ID_RE.fullmatch(iid)):
             raise ValueError(
                 f"instance_id: 1-64 letters, digits, '_' or '-' (it is a key chunk), got {iid!r}"
             )
-
-
-_INSTANCE_ID = re.compile(r"[0-9A-Za-z_-]{1,64}")
 
 
 def _check_type(name: str, v: Any, default: Any) -> None:

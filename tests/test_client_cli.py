@@ -143,3 +143,110 @@ def test_console_script_module_runs() -> None:
         timeout=60,
     )
     assert res.returncode == 0 and "predict" in res.stdout
+
+
+@pytest.mark.parametrize(
+    ("file_text", "field", "words"),
+    [
+        ("[1, 2]", "--scene", "expected a JSON object"),
+        ('{"object_ids": "ab", "diameters": [0.1, 0.1], "positions": [[0, 0], [0.2, 0]]}',
+         "--scene", "object_ids: expected a list of strings"),
+        ('{"object_ids": ["a"], "diameters": [0.1], "positions": [[0, 0]], "pusher_diam": 0.05}',
+         "--scene", "unknown fields ['pusher_diam']"),
+        ('{"object_ids": ["a", "b"], "diameters": [0.1, 0.1], "positions": [[0, 0], [0.2, 0]], '
+         '"priors": [{"a": "a", "b": "b", "forbidden": "fixed"}]}',
+         "--scene", "priors[0].forbidden: expected a list of strings"),
+        ('{"object_ids": ["a"], "diameters": [0.1], "positions": [[0, 0], [1]]}',
+         "--scene", "positions: expected nested lists of numbers"),
+        ('{"object_ids": ["a"], "diameters": [0.1], "positions": [[0, 0]], '
+         '"pusher_diameter": null}', "--scene", "pusher_diameter: expected a number"),
+    ],
+)  # fmt: skip
+def test_cli_refuses_malformed_files_naming_the_option(
+    port: int, tmp_path: Path, capsys: pytest.CaptureFixture, file_text: str, field: str,
+    words: str,
+) -> None:  # fmt: skip
+    """Each used to be a traceback, a raw Python error, or silently changed input."""
+    (tmp_path / "f.json").write_text(file_text)
+    rc, out = cli(port, "create", "--scene", str(tmp_path / "f.json"), capsys=capsys)
+    assert rc == 2 and out["error"]["code"] == "bad_input", out
+    assert out["error"]["field"] == field and words in out["error"]["message"], out
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["--prefix", "", "info"], "--prefix"),
+        (["--prefix", "brdpn/*", "info"], "--prefix"),
+        (["--instance", "a#b", "info"], "--instance"),
+        (["belief", "not-a-session"], "session_id"),
+        (["belief", "$*"], "session_id"),
+        (["predict", "0" * 32, "--straight", "0,0,0.1"], "--straight"),
+        (["predict", "0" * 32], "--straight"),
+        (["plan", "0" * 32, "--q-start", "a,b"], "--q-start"),
+        (["--zenoh-config", "/nonexistent.json5", "info"], "--zenoh-config"),
+    ],
+)
+def test_cli_refuses_malformed_options_before_asking(
+    port: int, capsys: pytest.CaptureFixture, args: list[str], field: str
+) -> None:
+    rc, out = cli(port, *args, capsys=capsys)
+    assert rc == 2 and out["error"]["code"] == "bad_input" and out["error"]["field"] == field
+    rc = main(["--connect", "127.0.0.1:7447", "info"])  # no tcp/
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 2 and out["error"]["field"] == "--connect"
+
+
+def test_cli_trailing_slash_prefix_and_frames_files_new_push(
+    port: int, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    scene = {"object_ids": ["a"], "diameters": [0.1], "positions": [[0.0, 0.0]]}
+    (tmp_path / "s.json").write_text(json.dumps(scene))
+    rc, out = cli(port, "--prefix", "brdpn/v1/", "create", "--scene", str(tmp_path / "s.json"),
+                  capsys=capsys)  # fmt: skip
+    assert rc == 0, out
+    sid = out["session"]["session_id"]
+    frames = {"t": [0.0, 0.05], "positions": [[[0.0, 0.0]], [[0.0, 0.0]]],
+              "pusher": [[-0.3, 0.0], [-0.29, 0.0]], "new_push": "yes"}  # fmt: skip
+    (tmp_path / "f.json").write_text(json.dumps(frames))
+    rc, out = cli(port, "observe", sid, "--frames", str(tmp_path / "f.json"), capsys=capsys)
+    assert rc == 2 and "new_push: expected true or false" in out["error"]["message"]
+    frames["new_push"] = True
+    (tmp_path / "f.json").write_text(json.dumps(frames))
+    rc, out = cli(port, "observe", sid, "--frames", str(tmp_path / "f.json"), capsys=capsys)
+    assert rc == 0 and out["n_frames"] == 2
+
+
+def test_cli_plot_reports_the_file_it_wrote(
+    port: int, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    scene = {"object_ids": ["a"], "diameters": [0.1], "positions": [[0.0, 0.0]]}
+    (tmp_path / "s.json").write_text(json.dumps(scene))
+    _, out = cli(port, "create", "--scene", str(tmp_path / "s.json"), capsys=capsys)
+    sid = out["session"]["session_id"]
+    rc, out = cli(port, "predict", sid, "--straight=-0.2,0,0.1,0,0.2", "--summary",
+                  "--plot", str(tmp_path / "noext"), capsys=capsys)  # fmt: skip
+    assert rc == 0 and out["plot"] == str(tmp_path / "noext.png")
+    assert (tmp_path / "noext.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_session_commands_with_no_service_running_say_unavailable(
+    capsys: pytest.CaptureFixture,
+) -> None:
+    """Zero replies and no live instance: nothing is running (exit 3), not a lost session."""
+    rc = main(["--connect", endpoint(free_port()), "--timeout", "0.5", "belief", "0" * 32])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 3 and out["error"]["code"] == "unavailable", out
+
+
+def test_cli_help_explains_the_commands_and_file_formats() -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "clients.cli", "create", "--help"],
+        capture_output=True, text=True, check=False, timeout=60,
+    )  # fmt: skip
+    assert res.returncode == 0 and "pusher_diameter" in res.stdout and "table frame" in res.stdout
+    top = subprocess.run(
+        [sys.executable, "-m", "clients.cli", "--help"],
+        capture_output=True, text=True, check=False, timeout=60,
+    )  # fmt: skip
+    assert "per pair: joint-type probabilities" in top.stdout and "bad_input" in top.stdout
