@@ -169,6 +169,17 @@ _HELP = {
 }
 
 
+_PLAN_NUMBERS: tuple[tuple[str, type, float, str], ...] = (
+    ("--n-pushes", int, wire.PlanQuery.n_pushes, "pushes planned ahead, 1-8"),
+    ("--n-hypotheses", int, wire.PlanQuery.n_hypotheses, "joint hypotheses drawn from the belief"),
+    ("--n-alternatives", int, wire.PlanQuery.n_alternatives, "ranked alternatives, 0-32"),
+    ("--risk-aversion", float, wire.PlanQuery.risk_aversion,
+     "score = mean cost + this x its spread across hypotheses"),
+    ("--speed", float, wire.PlanQuery.speed, "push speed, m/s"),
+)  # fmt: skip
+"""plan / explore options: flag, type, default, help."""
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="brdpn-client",
@@ -234,25 +245,8 @@ def _parser() -> argparse.ArgumentParser:
                 "--time-budget", type=float, help="seconds (default 2 unless --sample-budget)"
             )
             s.add_argument("--seed", type=int, default=0, help="the planner's seed (default 0)")
-            s.add_argument(
-                "--n-pushes", type=int, default=wire.PlanQuery.n_pushes,
-                help="pushes planned ahead, 1-8 (default 1)",
-            )  # fmt: skip
-            s.add_argument(
-                "--n-hypotheses", type=int, default=wire.PlanQuery.n_hypotheses,
-                help="joint hypotheses drawn from the belief (default 8)",
-            )  # fmt: skip
-            s.add_argument(
-                "--n-alternatives", type=int, default=wire.PlanQuery.n_alternatives,
-                help="ranked alternatives returned besides the plan, 0-32 (default 3)",
-            )  # fmt: skip
-            s.add_argument(
-                "--risk-aversion", type=float, default=wire.PlanQuery.risk_aversion,
-                help="score = mean cost + this x its spread across hypotheses (default 0.5)",
-            )  # fmt: skip
-            s.add_argument(
-                "--speed", type=float, default=wire.PlanQuery.speed, help="push speed, m/s"
-            )
+            for flag, kind, default, text in _PLAN_NUMBERS:
+                s.add_argument(flag, type=kind, default=default, help=f"{text} (default {default})")
             s.add_argument(
                 "--pushes-left", type=int, help="pushes still allowed for this goal (auto mode)"
             )
