@@ -18,7 +18,14 @@ import time
 from pathlib import Path
 
 from clients.client import BrdpnClient, ServiceError
-from clients.robot_cell import CellConfig, CellReport, add_cell_options, format_table, run_cell
+from clients.robot_cell import (
+    TABLE_LEGEND,
+    CellConfig,
+    CellReport,
+    add_cell_options,
+    format_table,
+    run_cell,
+)
 from service.local import endpoint, free_port, spawn_service, stop, wait_health
 
 log = logging.getLogger("brdpn.demo")
@@ -58,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("interrupted (the service was stopped)")
         return 130
     print(format_table(report))
+    print(TABLE_LEGEND)
     print(f"plot saved to {report.plot}; service log in {out / 'demo-service.log'}")
     return 0
 

@@ -162,15 +162,16 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
         wscene = wire.Scene(ids, scene.diameters, scene.positions, world.config.pusher_diameter)
         sid = client.create(wscene).session.session_id
         b = client.belief(sid)
-        rows.append(
-            PushRow(0, 0, 0, float("nan"), float("nan"), float("nan"), *_belief_scores(b, truth))
-        )
-        t_clock, sent = 0.0, 0
         goal, g_obj, target = None, -1, np.zeros(2)
         if cfg.policy == "task":
             g_obj, target = _task_target(rng, scene.positions, cfg.target_distance)
             goal = {"targets": [{"object": ids[g_obj], "position": target.tolist(),
                                  "tolerance": cfg.tolerance}]}  # fmt: skip
+        start_goal = float(np.linalg.norm(scene.positions[g_obj] - target)) if goal else np.nan
+        nan = float("nan")
+        row0 = PushRow(0, 0, 0, nan, nan, nan, *_belief_scores(b, truth), goal_dist=start_goal)
+        rows.append(row0)
+        t_clock, sent = 0.0, 0
         met = False
         for k in range(1, cfg.n_pushes + 1):
             xyz, _, _ = world.object_states()
@@ -297,6 +298,17 @@ def format_table(report: CellReport) -> str:
     return "\n".join(lines)
 
 
+TABLE_LEGEND = """\
+by: who chose the push (random, or the service's explore / task plan); frames: observed
+frames streamed by put; moved: objects that moved more than 1 cm; pred_final_cm /
+pred_mean_cm: error of the service's prediction of the push (made before its frames were
+sent) at its last frame / over its frames, over the moved objects; static_cm: the error of
+assuming nothing moves (what the prediction must beat); belief_acc: share of object pairs
+whose most likely joint type is the true one; p_true: mean probability of the true type;
+entropy_bits: mean pair entropy (at most 2 bits); goal_cm: goal object to target."""
+"""What `format_table`'s columns mean (the mains print it after the table)."""
+
+
 def _plot(
     rows: list[PushRow],
     last: tuple[wire.PredictReply, np.ndarray] | None,
@@ -304,13 +316,17 @@ def _plot(
     model: wire.ModelInfo,
     path: Path,
 ) -> Path:
+    from matplotlib.ticker import MaxNLocator
+
     from clients.plotting import _draw_prediction, plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     k = [r.push for r in rows]
     axes[0].plot(k, [r.accuracy for r in rows], "o-", label="most likely = true")
     axes[0].plot(k, [r.p_true for r in rows], "s-", label="p(true joint)")
-    axes[0].plot(k, [r.entropy_bits / 2 for r in rows], "^-", label="entropy / 2 bits")
+    axes[0].plot(
+        k, [r.entropy_bits / 2 for r in rows], "^-", label="pair entropy / its 2-bit maximum"
+    )
     axes[0].set_xlabel("pushes observed")
     axes[0].set_ylim(0, 1.05)
     axes[0].legend(fontsize=8)
@@ -327,6 +343,9 @@ def _plot(
         pred, actual = last
         _draw_prediction(axes[2], pred.candidates[0], pred.object_ids, diameters, actual[1:])
         axes[2].set_title("last push: predicted (solid) vs actual (dotted)")
+        axes[2].legend(fontsize=7, loc="best")
+    for ax in axes[:2]:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle(
         f"simulated robot cell, model {model.name}{'' if model.trained else ' (UNTRAINED)'}"
     )
@@ -421,6 +440,7 @@ def main(argv: list[str] | None = None) -> int:
         print("brdpn-cell: interrupted", file=sys.stderr)
         return 130
     print(format_table(report))
+    print(TABLE_LEGEND)
     if report.plot:
         print(f"plot saved to {report.plot}")
     return 0
