@@ -679,12 +679,13 @@ def train(
 
     def evaluate_and_save(final: bool) -> None:
         """Validate, keep the best, save ``last``. A final evaluation between the
-        ``eval_every`` grid points (a budget stop) still validates and may save ``best``,
-        but saves ``last`` with the scheduler, history and best score as they were before
-        it, so a resumed run continues exactly as an uninterrupted one."""
+        ``eval_every`` grid points (a budget stop) still validates and may save ``best``
+        (and the best score ``last`` carries, so ``best`` and ``last`` agree), but saves
+        ``last`` with the LR scheduler and the history as they were before it: those are
+        what steer the training, so a resumed run trains exactly as an uninterrupted one."""
         nonlocal best_score, best_metrics
         off_grid = final and step % tc.eval_every != 0
-        kept = (sched.state_dict(), list(history), best_score, best_metrics)
+        kept = (sched.state_dict(), list(history))
         if tc.net == "physics":
             metrics = evaluate_physics(net, val_set, tc.val_horizon, tc.val_max_traj)
         else:
@@ -709,14 +710,12 @@ def train(
             _save_run(
                 out / "best", net, tc, {"recipe": recipe, "metrics": best_metrics, "step": step}
             )
-        sched_state, hist, best_s, best_m = (
-            kept if off_grid else (sched.state_dict(), history, best_score, best_metrics)
-        )
+        sched_state, hist = kept if off_grid else (sched.state_dict(), history)
         _save_run(
             last_stem, net, tc,
             {
-                "recipe": recipe, "step": step, "history": hist, "best_score": best_s,
-                "best_metrics": best_m, "scheduler": sched_state,
+                "recipe": recipe, "step": step, "history": hist, "best_score": best_score,
+                "best_metrics": best_metrics, "scheduler": sched_state,
                 "numpy_rng": rng.bit_generator.state,
             },
             opt, {"rng.torch": torch.get_rng_state()},

@@ -394,10 +394,10 @@ def _check_args(args: argparse.Namespace) -> None:
             )
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise BadInputError("--zenoh-config", f"no such file: {args.zenoh_config}")
-    if args.instance is not None and not wire.INSTANCE_ID_RE.match(args.instance):
+    if args.instance is not None and not wire.INSTANCE_ID_RE.fullmatch(args.instance):
         raise BadInputError("--instance", f"not an instance id: {args.instance!r}")
     sid = getattr(args, "session_id", None)
-    if sid is not None and not wire.SESSION_ID_RE.match(sid):
+    if sid is not None and not wire.SESSION_ID_RE.fullmatch(sid):
         raise BadInputError(
             "session_id", f"expected 32 hex digits (the session_id create printed), got {sid!r}"
         )

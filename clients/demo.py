@@ -85,6 +85,8 @@ def _run(model_name: str, out: Path, cfg: CellConfig) -> CellReport:
                 model = c.info().models[0]
                 if model.trained:
                     log.info("service ready: model %s (%s)", model.name, model.version)
+                elif model_name.startswith("untrained"):
+                    log.warning("an UNTRAINED model, as asked: the numbers are meaningless")
                 else:
                     log.warning(
                         "NO TRAINED WEIGHTS: the shipped model %r could not be loaded (the "

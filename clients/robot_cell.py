@@ -84,8 +84,8 @@ class CellConfig:
             raise ValueError(f"pushes: at least 1, got {self.n_pushes}")
         if not 0.0 < self.push_length <= 0.6:
             raise ValueError(f"length: metres in (0, 0.6], got {self.push_length}")
-        if not 0.0 < self.speed <= 0.5:
-            raise ValueError(f"speed: m/s in (0, 0.5], got {self.speed}")
+        if not 0.01 <= self.speed <= 0.5:  # the planner's range (PlanRequest.speed)
+            raise ValueError(f"speed: m/s in [0.01, 0.5], got {self.speed}")
         if self.policy not in ("random", "explore", "task"):
             raise ValueError(f"policy: random, explore or task, got {self.policy!r}")
         if self.policy != "random" and not self.arm:
@@ -145,7 +145,19 @@ def _wait_frames(client: BrdpnClient, sid: str, n: int, timeout: float = 60.0) -
 
 
 def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
-    """Run the cell against the service reachable through ``client``."""
+    """Run the cell against the service reachable through ``client``; its session is
+    closed at the end (also when the run fails) unless ``cfg.close_session`` is off."""
+    opened: list[str] = []
+    try:
+        return _run_cell(client, cfg, opened)
+    finally:
+        if cfg.close_session:  # a cell run leaves nothing behind on the service
+            for sid in opened:
+                _close_quietly(client, sid)
+
+
+def _run_cell(client: BrdpnClient, cfg: CellConfig, opened: list[str]) -> CellReport:
+    """`run_cell`'s body; appends the session it creates to ``opened``."""
     from sim.pushes import straight_push
     from sim.scenes import Scene, sparse_scene
     from sim.world import World, WorldConfig
@@ -161,6 +173,7 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
         world.reset(scene)
         wscene = wire.Scene(ids, scene.diameters, scene.positions, world.config.pusher_diameter)
         sid = client.create(wscene).session.session_id
+        opened.append(sid)
         b = client.belief(sid)
         goal, g_obj, target = None, -1, np.zeros(2)
         if cfg.policy == "task":
@@ -232,10 +245,16 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
                 break
             log.debug("push %d: %s", k, rows[-1])
             t_clock = float(t[-1]) + 0.05
-    if cfg.close_session:  # a cell run leaves nothing behind on the service
-        client.close_session(sid)
     plot = _plot(rows, last_pred, scene.diameters, model, cfg.plot) if cfg.plot else None
     return CellReport(sid, model, tuple(rows), plot, goal, met)
+
+
+def _close_quietly(client: BrdpnClient, sid: str) -> None:
+    """Close the run's session; a failure is logged, not raised (the run's report stands)."""
+    try:
+        client.close_session(sid)
+    except ServiceError as e:
+        log.warning("could not close session %s: %s", sid, e)
 
 
 def _ask_plan(

@@ -1000,14 +1000,19 @@ def _check_reach(goal: Goal | None, scene: Scene, space: PushSpace) -> None:
     """Refuse targets and regions no push can bring an object to (`PlanRequestError`).
 
     The pusher stays within ``space.workspace_radius`` of the table centre, so an object
-    it pushes gets its centre at most that plus the pusher's and the object's radii away,
-    plus one more object's diameter when it is pushed through another (the bound takes
-    the largest): beyond, a plan could only report a hopeless success.
+    it pushes gets its centre at most that plus the pusher's and its own radius away,
+    plus the diameters of every other object it could be pushed through (a chain, by
+    contact or joints): beyond that (and beyond where the object already is), a plan
+    could only report a hopeless success. A target already met is never refused.
     """
     if goal is None:
         return
     d = np.asarray(scene.diameters, dtype=float)
-    reach = space.workspace_radius + scene.hand_diameter / 2 + float(d.max())
+    pos = np.asarray(scene.pos, dtype=float)
+    chain = space.workspace_radius + scene.hand_diameter / 2 + float(d.sum())
+
+    def limit_of(i: int) -> float:  # the farthest object i's centre can get
+        return max(chain - float(d[i]) / 2, float(np.linalg.norm(pos[i])))
 
     def refuse(field: str, dist: float, limit: float) -> None:
         raise PlanRequestError(
@@ -1018,14 +1023,13 @@ def _check_reach(goal: Goal | None, scene: Scene, space: PushSpace) -> None:
         )
 
     for k, t in enumerate(goal.targets):
-        limit = reach + d[t.index] / 2
         dist = float(np.linalg.norm(t.position)) - t.tolerance
-        if dist > limit:
-            refuse(f"goal.targets[{k}].position", dist, limit)
+        if dist > limit_of(t.index):
+            refuse(f"goal.targets[{k}].position", dist, limit_of(t.index))
     for k, g in enumerate(goal.groups):
         lo, hi = np.asarray(g.region.lo, dtype=float), np.asarray(g.region.hi, dtype=float)
         nearest = float(np.linalg.norm(np.clip(np.zeros(2), lo, hi)))  # of the box to the centre
-        limit = reach + float(d[list(g.indices)].max()) / 2
+        limit = max(limit_of(i) for i in g.indices)
         if nearest > limit:
             refuse(f"goal.groups[{k}].region", nearest, limit)
 

@@ -25,7 +25,8 @@ class ServiceConfig:
         prefix: key prefix of every key (default ``brdpn/v1``).
         state_dir: where sessions are persisted.
         model: model name or path served (``default-mixed``; ``untrained[:joints]``).
-        allow_untrained_fallback: serve an untrained model (logged) if ``model`` is missing.
+        allow_untrained_fallback: serve an untrained model (logged) if ``model`` is a
+            shipped name (`service.model.SHIPPED_MODELS`) whose weights cannot be loaded.
         idle_timeout_s: a session untouched this long is closed and deleted.
         workers: worker threads serving queries.
         torch_threads: torch intra-op threads (per process).

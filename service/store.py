@@ -191,7 +191,7 @@ class Store:
         for leftover in self.root.glob(".gone-*"):
             shutil.rmtree(leftover, ignore_errors=True)
         for d in sorted(self.root.iterdir()):
-            if not d.is_dir() or not wire.SESSION_ID_RE.match(d.name):
+            if not d.is_dir() or not wire.SESSION_ID_RE.fullmatch(d.name):
                 continue
             records, good_end, size, tail = _read_log(d / _LOG)
             if not records or records[0].get("op") != "create" or not tail:

@@ -43,10 +43,11 @@ ENCODING = "application/msgpack;brdpn/v1"
 ERROR_ENCODING = "application/msgpack;brdpn-error/v1"
 """Zenoh encoding of every ``reply_err`` body (`ErrorReply`)."""
 
-SESSION_ID_RE = re.compile(r"^[0-9a-f]{32}$")
-INSTANCE_ID_RE = re.compile(r"^[0-9A-Za-z_-]{1,64}$")
-"""A fixed instance id (`ServiceConfig.instance_id`; random ones are 16 hex digits)."""
+SESSION_ID_RE = re.compile(r"[0-9a-f]{32}")
 """Session ids are 128 random bits in lower-case hex."""
+INSTANCE_ID_RE = re.compile(r"[0-9A-Za-z_-]{1,64}")
+"""A fixed instance id (`ServiceConfig.instance_id`; random ones are 16 hex digits); use
+``fullmatch``."""
 
 _ALLOWED_DTYPES = frozenset("biuf")  # bool, signed, unsigned, float kinds
 

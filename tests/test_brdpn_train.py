@@ -114,6 +114,8 @@ def test_resume_after_a_stop_between_evaluations_continues_exactly(
     tb, mb = checkpoint.load(tmp_path / "b" / "last")
     assert [e["step"] for e in mb["history"]] == [e["step"] for e in ma["history"]]
     assert [e["lr"] for e in mb["history"]] == [e["lr"] for e in ma["history"]]
+    _, best_b = checkpoint.load(tmp_path / "b" / "best")
+    assert best_b["metrics"]["step"] == mb["best_metrics"]["step"]  # best and last agree
     for k in ta:
         if k.startswith("net."):
             assert torch.equal(ta[k], tb[k]), k

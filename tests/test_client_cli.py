@@ -181,6 +181,7 @@ def test_cli_refuses_malformed_files_naming_the_option(
         (["--instance", "a#b", "info"], "--instance"),
         (["belief", "not-a-session"], "session_id"),
         (["belief", "$*"], "session_id"),
+        (["belief", "0" * 32 + "\n"], "session_id"),  # a pasted id with its newline
         (["predict", "0" * 32, "--straight", "0,0,0.1"], "--straight"),
         (["predict", "0" * 32], "--straight"),
         (["plan", "0" * 32, "--q-start", "a,b"], "--q-start"),

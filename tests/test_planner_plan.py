@@ -270,6 +270,19 @@ def test_objects_out_of_reach_give_no_reachable_candidate() -> None:
     assert "feasible" in res.message
 
 
+def test_targets_where_objects_already_are_are_never_out_of_reach() -> None:
+    """An object beyond the pusher's workspace whose target is where it stands: the goal
+    is met, not refused; a target just beyond it is still refused."""
+    far = np.array([[0.0, 0.9], [0.3, 0.0], [-0.3, 0.0]])
+    here = Goal(targets=(ObjectTarget(0, (0.0, 0.9), 0.02),))
+    assert plan_scene(DYN, _scene(pos=far), _req(goal=here)).status is PlanStatus.GOAL_ALREADY_MET
+    region = Goal(groups=(GroupTarget((0,), Region((-0.05, 0.85), (0.05, 0.95))),))
+    res = plan_scene(DYN, _scene(pos=far), _req(goal=region))
+    assert res.status is PlanStatus.GOAL_ALREADY_MET
+    with pytest.raises(PlanRequestError, match="no push reaches it"):
+        plan_scene(DYN, _scene(pos=far), _req(goal=Goal(targets=(ObjectTarget(0, (0.0, 1.5)),))))
+
+
 def test_two_push_sequence_starts_the_second_from_the_first_outcome() -> None:
     goal = Goal(targets=(ObjectTarget(0, (0.0, 0.38), 0.02),))  # more than one push away
     res = plan_scene(DYN, _scene(), _req(goal=goal, n_pushes=2, sample_budget=240))
