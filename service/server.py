@@ -229,6 +229,9 @@ class Service:
                     self.pool,
                 )  # fmt: skip
                 sess.replay(rec.records[1:], _REPLAY_LIMITS)
+                # idle since its log was last written, not since this start (wall clock)
+                idle = max(0.0, time.time() - self.store.last_used.get(rec.session_id, time.time()))
+                sess.last_used = time.monotonic() - idle
             except Exception:
                 log.exception("session %s could not be rebuilt; left on disk", rec.session_id)
                 self.unrecovered.append(rec.session_id)
@@ -303,11 +306,21 @@ class Service:
         with self._lock:
             held = sid in self.sessions or sid in self._retiring
         if not held:
+            if (
+                sid in self.store.set_aside
+                or sid in self.store.unreadable
+                or (sid in self.unrecovered)
+            ):
+                why = (
+                    "its stored log is damaged or unreadable: it was not loaded at start "
+                    "(info load.unrecovered_sessions; the service log says why)"
+                )
+            else:
+                why = "closed, expired or never created"
             _safe(
                 lambda: _Reply(query).err(
                     wire.ErrorCode.NOT_FOUND,
-                    f"no session {sid!r} on instance {self.instance_id} (closed, expired or "
-                    "never created)",
+                    f"no session {sid!r} on instance {self.instance_id} ({why})",
                     "session",
                 )
             )
@@ -446,7 +459,10 @@ class Service:
             "sessions": len(self.sessions),
             "in_flight": self.pool.running,
             "queued": self.pool.queued + self.pool.waiting,
-            "unrecovered_sessions": len(self.store.set_aside) + len(self.unrecovered),
+            "unrecovered_sessions": (
+                len(self.store.set_aside) + len(self.store.unreadable) + len(self.unrecovered)
+            ),
+            "torn_tails_cut": self.store.cut_tails,
             "recovered_other_model": self.recovered_other_model,
             "served": self.pool.served,
             "uptime_s": round(time.monotonic() - self.started_at, 3),
@@ -619,13 +635,26 @@ class Service:
         return wire.CloseReply(sess.id, True)
 
     def _drop(self, sess: Session, why: str) -> None:
-        """Delete a session durably, then stop routing its keys (call from its lane)."""
+        """Delete a session durably, then stop routing its keys (call from its lane).
+
+        Raises:
+            OSError: the delete failed; the session stays whole and served (its log
+                reopened), so it neither half-closes nor comes back after a restart.
+        """
+        sess.log.close()
+        try:
+            self.store.delete(sess.id)
+        except OSError:
+            try:
+                sess.log = self.store.open_log(sess.id)
+            except OSError:  # moved out of its place after all: gone at the next start
+                log.exception("session %s: delete failed after its log moved", sess.id)
+            else:
+                raise
         sess.closed = True
         with self._lock:
             self._retiring.add(sess.id)
             self.sessions.pop(sess.id, None)
-        sess.log.close()
-        self.store.delete(sess.id)
 
         def retire() -> None:
             for d in sess.declarations:
@@ -655,7 +684,10 @@ class Service:
     def _expire(self, sess: Session) -> None:
         if sess.closed or time.monotonic() - sess.last_used <= self.config.idle_timeout_s:
             return
-        self._drop(sess, f"expired after {self.config.idle_timeout_s} s idle")
+        try:
+            self._drop(sess, f"expired after {self.config.idle_timeout_s} s idle")
+        except OSError as e:  # stays served; the reaper tries again
+            log.error("session %s could not be expired (%s); it stays", sess.id, e)
 
 
 def _replay_limits(limits: wire.Limits) -> wire.Limits:
@@ -825,6 +857,9 @@ def main(argv: list[str] | None = None) -> int:
         svc = Service(cfg).start()
     except (StateDirInUseError, ValueError) as e:  # the state dir is taken; a bad model
         log.error("%s", e)
+        return 2
+    except OSError as e:  # the state directory cannot be made, locked or read
+        log.error("state directory %s unusable: %s", cfg.state_dir, e)
         return 2
     except zenoh.ZError as e:  # e.g. the listen port is taken
         log.error(

@@ -12,12 +12,17 @@ new push; absent otherwise): exactly the validated request, so replaying the log
 the same code rebuilds the same belief. Each append is flushed and fsync'd
 before the caller is answered. A session directory is first written under a temporary
 name and renamed into place (then the parent is fsync'd), so a session exists whole or
-not at all. On open, a torn or corrupt tail record (a kill -9 in the middle of an append,
-whose caller never got a reply) is cut off; everything before it is kept. A bad record
-with more data after it is not a torn tail (appends are sequential and a failed one is
-undone, below): a log in which a valid record follows a bad one is moved aside whole, as
-``.corrupt-<session_id>``, and not loaded, so that no acknowledged record after it is
-cut. An append that fails (a write, flush or fsync error, a full disk) is truncated back
+not at all. On open, a torn tail (a kill -9 in the middle of an append, whose caller
+never got a reply: the file ends inside the last record) or a zero-filled one (a power
+cut after the size but before the data reached the disk) is cut off and counted
+(`Store.cut_tails`); everything before it is kept. Any other bad record is damage to
+data a caller may have been told is stored: a complete last record that fails its
+check, or a bad record followed by valid ones to the end of the file (appends are
+sequential and a failed one is undone, below). Such a log is moved aside whole, as
+``.corrupt-<session_id>[-<n>]``, and not loaded, so that no wrong belief is served and
+nothing acknowledged is cut. A session directory that cannot be read at all (an I/O
+error) is left where it is and not loaded; both count as unrecovered. An append that
+fails (a write, flush or fsync error, a full disk) is truncated back
 off the file before the error reaches the caller, who is told nothing changed; if even
 that fails the log refuses every later append (`LogBrokenError`), so the file never
 holds a record its caller saw fail followed by one it saw succeed.
@@ -156,6 +161,9 @@ class Store:
         self.root = Path(state_dir) / "sessions"
         self.root.mkdir(parents=True, exist_ok=True)
         self.set_aside: list[str] = []  # sessions `recover` moved aside as .corrupt-<id>
+        self.unreadable: list[str] = []  # sessions `recover` could not read (left in place)
+        self.cut_tails = 0  # torn or zero-filled tails `recover` cut off
+        self.last_used: dict[str, float] = {}  # wall-clock mtime of each recovered log
 
     def create(self, session_id: str, first: dict[str, Any]) -> SessionLog:
         """Write a new session whose record 0 is ``first``; atomic (tmp dir + rename)."""
@@ -191,42 +199,74 @@ class Store:
         for leftover in self.root.glob(".gone-*"):
             shutil.rmtree(leftover, ignore_errors=True)
         for d in sorted(self.root.iterdir()):
-            if not d.is_dir() or not wire.SESSION_ID_RE.fullmatch(d.name):
+            if not wire.SESSION_ID_RE.fullmatch(d.name):
                 continue
-            records, good_end, size, tail = _read_log(d / _LOG)
-            if not records or records[0].get("op") != "create" or not tail:
-                why = "no readable create record" if tail else "a corrupt record before its end"
-                log.error("session %s has %s; moved aside whole (not loaded)", d.name, why)
-                os.rename(d, self.root / f".corrupt-{d.name}")
-                _fsync_dir(self.root)
-                self.set_aside.append(d.name)
+            try:
+                got = self._recover_one(d)
+            except OSError as e:  # unreadable (I/O error, not a directory, no permission)
+                log.error("session %s cannot be read (%s); left in place, not loaded", d.name, e)
+                self.unreadable.append(d.name)
                 continue
-            if good_end < size:
-                log.warning("session %s: cutting a torn tail of %d bytes", d.name, size - good_end)
-                with open(d / _LOG, "r+b") as f:
-                    f.truncate(good_end)
-                    os.fsync(f.fileno())
-            yield Recovered(d.name, tuple(records), size - good_end)
+            if got is not None:
+                yield got
+
+    def _recover_one(self, d: Path) -> Recovered | None:
+        """One session directory: its records (a torn tail cut), or None when it was
+        moved aside as corrupt."""
+        path = d / _LOG
+        records, good_end, size, damage = _read_log(path)
+        if not damage and (not records or records[0].get("op") != "create"):
+            damage = "no readable create record"
+        if damage:
+            aside = self._aside_name(d.name)
+            log.error("session %s has %s; moved aside whole as %s (not loaded)",
+                      d.name, damage, aside.name)  # fmt: skip
+            os.rename(d, aside)
+            _fsync_dir(self.root)
+            self.set_aside.append(d.name)
+            return None
+        if good_end < size:
+            log.warning("session %s: cutting a torn tail of %d bytes", d.name, size - good_end)
+            with open(path, "r+b") as f:
+                f.truncate(good_end)
+                os.fsync(f.fileno())
+            self.cut_tails += 1
+        self.last_used[d.name] = path.stat().st_mtime
+        return Recovered(d.name, tuple(records), size - good_end)
+
+    def _aside_name(self, session_id: str) -> Path:
+        """``.corrupt-<id>``, or ``.corrupt-<id>-<n>`` when an earlier one is still there."""
+        path, n = self.root / f".corrupt-{session_id}", 1
+        while path.exists():
+            path, n = self.root / f".corrupt-{session_id}-{n}", n + 1
+        return path
 
     def open_log(self, session_id: str) -> SessionLog:
         return SessionLog(self.root / session_id)
 
 
-def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, bool]:
-    """Records up to the first torn or corrupt one, the byte offset where they end, the
-    file size, and whether what follows them (if anything) is a tail that may be cut:
-    no valid record starts anywhere after the bad one (a torn append, a zero-filled or
-    garbage tail). A bad record followed by a valid one is damage in the middle."""
-    data = path.read_bytes() if path.exists() else b""
+def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, str]:
+    """Records up to the first torn or bad one, the byte offset where they end, the file
+    size, and what is wrong beyond them ("" when nothing is, or the rest is a tail that
+    may be cut: the file ends inside that record, or the rest is zeros).
+
+    Raises:
+        OSError: the log cannot be read.
+    """
+    data = path.read_bytes()
     records: list[dict[str, Any]] = []
     off = 0
     while off + _HEADER.size <= len(data):
         rec, end = _record_at(data, off)
-        if rec is None:  # torn (the file ends inside it) or bad, unless more follows
-            return records, off, len(data), not _valid_record_after(data, off + 1)
+        if rec is None:
+            if _valid_records_after(data, off + 1):
+                return records, off, len(data), "a corrupt record before valid ones"
+            if end > len(data) or not data[off:].strip(b"\0"):
+                return records, off, len(data), ""  # torn or zero-filled: cut
+            return records, off, len(data), "a complete last record that fails its check"
         records.append(rec)
         off = end
-    return records, off, len(data), True
+    return records, off, len(data), ""
 
 
 def _record_at(data: bytes, off: int) -> tuple[dict[str, Any] | None, int]:
@@ -236,24 +276,42 @@ def _record_at(data: bytes, off: int) -> tuple[dict[str, Any] | None, int]:
     end = off + _HEADER.size + n
     if end > len(data):
         return None, end
-    body = data[off + _HEADER.size : end]
+    body = memoryview(data)[off + _HEADER.size : end]
     if zlib.crc32(body) != crc:
         return None, end
-    try:
-        rec = wire.unpackb(body)
+    try:  # what was appended was within the limits then; do not refuse it now
+        rec = wire.unpackb(bytes(body), max_bytes=len(body))
     except wire.WireError:
         return None, end
     return (rec if isinstance(rec, dict) else None), end
 
 
-def _valid_record_after(data: bytes, start: int) -> bool:
-    """Whether a whole, CRC-checked record whose body is a msgpack map starts anywhere at
-    or after ``start``: what tells damage in the middle of a log (acknowledged records
-    after it) from a torn or zero-filled tail (nothing valid after it)."""
-    for off in range(start, len(data) - _HEADER.size):
-        first = data[off + _HEADER.size]
-        if not (0x80 <= first <= 0x8F or first in (0xDE, 0xDF)):
-            continue  # a record body is a msgpack map: a cheap filter before the CRC
-        if _record_at(data, off)[0] is not None:
+def _is_map_start(byte: int) -> bool:
+    return 0x80 <= byte <= 0x8F or byte in (0xDE, 0xDF)
+
+
+def _valid_records_after(data: bytes, start: int) -> bool:
+    """Whether, from some offset at or after ``start``, well-formed records (maps with an
+    ``op``) follow one another exactly to the end of the file: what tells damage in the
+    middle of a log (acknowledged records after it) from a torn tail (whose bytes may
+    happen to hold a record-shaped run, but not one that ends the file). Headers are
+    walked first (cheap); bodies are checked only for a chain that ends the file."""
+    n_data = len(data)
+    for off in range(start, n_data - _HEADER.size):
+        if not _is_map_start(data[off + _HEADER.size]):
+            continue
+        hops, pos = [], off
+        while pos + _HEADER.size < n_data:
+            n, _ = _HEADER.unpack_from(data, pos)
+            end = pos + _HEADER.size + n
+            if n == 0 or end > n_data or not _is_map_start(data[pos + _HEADER.size]):
+                break
+            hops.append(pos)
+            pos = end
+        if pos != n_data or not hops:
+            continue
+        if all(
+            (rec := _record_at(data, p)[0]) is not None and "op" in rec for p in hops
+        ):  # fmt: skip
             return True
     return False

@@ -218,16 +218,19 @@ def test_store_cuts_a_torn_tail_and_keeps_the_rest(tmp_path: Path) -> None:
     (rec,) = list(Store(tmp_path).recover())
     assert [r.get("k") for r in rec.records] == [None, 1] and rec.truncated_bytes > 0
     assert path.stat().st_size < len(full) - 3  # cut back to the last whole record
-    # a flipped bit in a record is caught by the CRC: that record and later ones are dropped
-    data = bytearray(path.read_bytes())
-    data[-2] ^= 0xFF
-    path.write_bytes(bytes(data))
-    (rec,) = list(Store(tmp_path).recover())
-    assert len(rec.records) == 1
     # an interrupted create (tmp dir) is not a session; delete is durable
     (tmp_path / "sessions" / (".tmp-" + "cd" * 16)).mkdir()
     assert [r.session_id for r in Store(tmp_path).recover()] == [sid]
-    Store(tmp_path).delete(sid)
+    # a flipped bit in the last, complete record is caught by the CRC; it may have been
+    # acknowledged, so the log is set aside whole rather than served one record short
+    data = bytearray(path.read_bytes())
+    data[-2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    st2 = Store(tmp_path)
+    assert list(st2.recover()) == [] and st2.set_aside == [sid]
+    other = "ce" * 16
+    Store(tmp_path).create(other, {"op": "create", "n": 2}).close()
+    Store(tmp_path).delete(other)
     assert list(Store(tmp_path).recover()) == []
 
 

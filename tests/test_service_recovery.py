@@ -1,0 +1,162 @@
+"""Recovery of damaged, unreadable and idle session logs, and closes that fail (real
+service, real Zenoh on loopback, real files)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.client import BrdpnClient, ServiceError
+from service import wire
+from service.local import endpoint, free_port
+from service.model import Backend, load_backend
+from service.server import Service, main
+from service.settings import ServiceConfig
+from service.store import Store, _frame
+
+
+@pytest.fixture(scope="module")
+def backend() -> Backend:
+    return load_backend("untrained")
+
+
+def _scene() -> wire.Scene:
+    return wire.Scene(("a", "b"), np.array([0.1, 0.1]), np.array([[0.0, 0.0], [0.12, 0.0]]))
+
+
+def _frames(t0: float) -> wire.Frames:
+    t = t0 + np.arange(8) * 0.05
+    pos = np.stack(
+        [np.stack([0.002 * np.arange(8), np.zeros(8)], 1), np.tile([0.12, 0.0], (8, 1))], 1
+    )
+    return wire.Frames(t, pos, np.stack([-0.06 + 0.002 * np.arange(8), np.zeros(8)], 1))
+
+
+@contextmanager
+def _running(state: Path, backend: Backend, **kw: object) -> Iterator[tuple[Service, BrdpnClient]]:
+    port = free_port()
+    cfg = ServiceConfig(state_dir=state, model="untrained", listen=(endpoint(port),), **kw)
+    with Service(cfg, backend) as svc, BrdpnClient(connect=[endpoint(port)], timeout=20) as c:
+        yield svc, c
+
+
+def _two_sessions(state: Path, backend: Backend) -> tuple[str, str, wire.BeliefReply]:
+    with _running(state, backend) as (_, c):
+        a, b = (c.create(_scene()).session.session_id for _ in range(2))
+        for sid in (a, b):
+            for k in range(3):
+                c.observe(sid, _frames(float(k)))
+        return a, b, c.belief(a)
+
+
+def test_an_unreadable_session_does_not_stop_the_service(tmp_path: Path, backend: Backend) -> None:
+    """A log that cannot be read (here: a directory in its place) is left where it is and
+    counted; the other sessions are served. A session set aside twice gets a new name."""
+    good, bad, before = _two_sessions(tmp_path, backend)
+    log = tmp_path / "sessions" / bad / "log.bin"
+    log.unlink()
+    log.mkdir()
+    with _running(tmp_path, backend) as (_, c):
+        assert [s.session_id for s in c.list_sessions()] == [good]
+        np.testing.assert_array_equal(c.belief(good).probabilities, before.probabilities)
+        assert c.info().load["unrecovered_sessions"] == 1
+        with pytest.raises(ServiceError, match="damaged or unreadable") as e:
+            c.belief(bad)
+        assert e.value.code == "not_found"
+    assert log.is_dir()  # left in place
+    # an operator copies a moved-aside session back to retry: a second set-aside is named anew
+    shutil.rmtree(tmp_path / "sessions" / bad)
+    root = tmp_path / "sessions"
+    (root / f".corrupt-{good}").mkdir()
+    (root / f".corrupt-{good}" / "log.bin").write_bytes(b"old")
+    data = bytearray((root / good / "log.bin").read_bytes())
+    data[8 + int.from_bytes(data[:4], "little") + 8 + 5] ^= 0xFF  # damage before the end
+    (root / good / "log.bin").write_bytes(bytes(data))
+    with _running(tmp_path, backend) as (_, c):
+        assert c.list_sessions() == [] and c.info().load["unrecovered_sessions"] == 1
+    assert (root / f".corrupt-{good}-1" / "log.bin").read_bytes() == bytes(data)
+
+
+def test_a_bad_last_record_is_set_aside_but_torn_and_zero_tails_are_cut(
+    tmp_path: Path, backend: Backend
+) -> None:
+    """A complete last record that fails its CRC may be an acknowledged observe: the
+    session is set aside, not served one call short. A torn record (the file ends inside
+    it) and a zero-filled tail are what a crash leaves: cut off and counted."""
+    a, b, before = _two_sessions(tmp_path, backend)
+    root = tmp_path / "sessions"
+    last = bytearray((root / b / "log.bin").read_bytes())
+    last[-3] ^= 0x01
+    (root / b / "log.bin").write_bytes(bytes(last))
+    clean = (root / a / "log.bin").read_bytes()
+    (root / a / "log.bin").write_bytes(clean + bytes(4096))  # zeros after the last record
+    with _running(tmp_path, backend) as (_, c):
+        assert [s.session_id for s in c.list_sessions()] == [a]
+        np.testing.assert_array_equal(c.belief(a).probabilities, before.probabilities)
+        load = c.info().load
+        assert load["unrecovered_sessions"] == 1 and load["torn_tails_cut"] == 1
+    assert (root / a / "log.bin").read_bytes() == clean
+    assert (root / f".corrupt-{b}" / "log.bin").read_bytes() == bytes(last)
+    torn = Store(tmp_path)
+    record = _frame({"op": "observe", "frames": {"t": list(range(50))}})
+    (root / a / "log.bin").write_bytes(clean + record[: len(record) // 2])  # cut short
+    (got,) = torn.recover()
+    assert torn.cut_tails == 1 and (root / a / "log.bin").read_bytes() == clean
+    assert len(got.records) == 4
+
+
+def test_a_close_whose_delete_fails_leaves_the_session_whole(
+    tmp_path: Path, backend: Backend
+) -> None:
+    """The durable delete fails (a leftover directory blocks its rename): the close
+    answers an error and the session stays served, then and after a restart."""
+    with _running(tmp_path, backend) as (_, c):
+        sid = c.create(_scene()).session.session_id
+        c.observe(sid, _frames(0.0))
+        blocker = tmp_path / "sessions" / f".gone-{sid}"
+        blocker.mkdir()
+        (blocker / "x").write_bytes(b"x")
+        with pytest.raises(ServiceError) as e:
+            c.close_session(sid)
+        assert e.value.code == "internal"
+        assert c.belief(sid).n_frames == 8  # still whole
+        c.observe(sid, _frames(1.0))  # and still taking frames
+    with _running(tmp_path, backend) as (_, c):  # the restart deletes the stale .gone-*
+        assert c.belief(sid).frames_received == 16
+        assert c.close_session(sid).closed
+        with pytest.raises(ServiceError, match="closed, expired or never created"):
+            c.belief(sid)
+
+
+def test_idle_time_counts_across_a_restart(tmp_path: Path, backend: Backend) -> None:
+    """A session idle (by its log's time) longer than the timeout before a restart is not
+    given a fresh idle clock: it expires at once."""
+    with _running(tmp_path, backend) as (_, c):
+        sid = c.create(_scene()).session.session_id
+    past = time.time() - 100.0
+    os.utime(tmp_path / "sessions" / sid / "log.bin", (past, past))
+    with _running(tmp_path, backend, idle_timeout_s=1000.0) as (_, c):
+        (info,) = c.list_sessions()
+        assert info.idle_s >= 99.0
+    os.utime(tmp_path / "sessions" / sid / "log.bin", (past, past))
+    with _running(tmp_path, backend, idle_timeout_s=50.0) as (_, c):
+        deadline = time.monotonic() + 30
+        while c.list_sessions():
+            assert time.monotonic() < deadline, "the long-idle session did not expire"
+            time.sleep(0.2)
+
+
+def test_an_unusable_state_directory_is_a_one_line_error(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    (tmp_path / "file").write_text("not a directory")
+    args = ["--model", "untrained", "--listen", endpoint(free_port())]
+    assert main([*args, "--state-dir", str(tmp_path / "file")]) == 2
+    assert "unusable" in caplog.text or "not a directory" in caplog.text.lower()
