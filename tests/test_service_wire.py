@@ -423,3 +423,24 @@ def test_plan_query_budgets_default_and_stay_under_the_limits() -> None:
         wire.PlanQuery.from_wire({**samples, "sample_budget": None, "time_budget_s": None},
                                  ("a",), short)  # fmt: skip
     assert e.value.field == "time_budget_s"
+
+
+def test_a_record_shaped_run_inside_a_torn_record_is_still_a_torn_tail(tmp_path: Path) -> None:
+    """The bytes of a torn append may hold a complete, CRC-valid record (here an empty
+    map that ends the file): not a well-formed record (no op), so the tail is cut, not
+    taken for damage before acknowledged records."""
+    from service.store import _frame
+
+    st = Store(tmp_path)
+    sid = "fa" * 16
+    log = st.create(sid, {"op": "create", "n": 1})
+    log.append({"op": "observe", "k": 1})
+    log.close()
+    path = tmp_path / "sessions" / sid / "log.bin"
+    whole = path.read_bytes()
+    torn = _frame({"op": "observe", "k": 2, "pad": b"x" * 64})[:40] + _frame({})
+    path.write_bytes(whole + torn)
+    again = Store(tmp_path)
+    (rec,) = list(again.recover())
+    assert [r.get("k") for r in rec.records] == [None, 1] and again.cut_tails == 1
+    assert path.read_bytes() == whole
