@@ -347,16 +347,29 @@ class BrdpnClient:
         )
 
     def wait_ready(self, timeout: float = 30.0) -> wire.HealthReply:
-        """Poll ``health`` until an instance answers (service start-up)."""
+        """Poll ``health`` until an instance answers and has replayed its stored sessions
+        (status other than ``recovering``; service start-up).
+
+        Raises:
+            ServiceError: ``unavailable`` when none answered in time, ``timeout`` when
+                one was still recovering.
+        """
         deadline = time.monotonic() + timeout
         saved, self.retries = self.retries, 0
         try:
             while True:
                 try:
-                    return self.health()
+                    h = self.health()
+                    if h.status != "recovering":
+                        return h
                 except ServiceError:
                     if time.monotonic() > deadline:
                         raise
-                    time.sleep(0.1)
+                if time.monotonic() > deadline:
+                    raise ServiceError(
+                        wire.ErrorCode.TIMEOUT.value,
+                        f"instance {h.instance_id} still recovering after {timeout} s",
+                    )
+                time.sleep(0.1)
         finally:
             self.retries = saved

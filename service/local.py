@@ -64,7 +64,8 @@ def wait_health(
     prefix: str = wire.PROTOCOL,
     proc: subprocess.Popen | None = None,
 ) -> dict:
-    """Poll ``<prefix>/health`` on ``port`` until it answers; returns the reply body.
+    """Poll ``<prefix>/health`` on ``port`` until it answers with a status other than
+    ``recovering`` (its stored sessions replayed); returns the reply body.
 
     Raises:
         TimeoutError: if nothing answered within ``timeout`` (or ``proc`` exited).
@@ -76,7 +77,9 @@ def wait_health(
                 raise TimeoutError(f"service exited with {proc.returncode} before it was ready")
             for r in z.get(f"{prefix}/health", timeout=2.0):
                 if r.ok is not None:
-                    return wire.unpackb(r.ok.payload.to_bytes())
+                    body = wire.unpackb(r.ok.payload.to_bytes())
+                    if body.get("status") != "recovering":  # its sessions all replayed
+                        return body
             time.sleep(0.1)
     raise TimeoutError(f"no health reply on port {port} within {timeout} s")
 

@@ -120,6 +120,7 @@ class Service:
         self.zsession: zenoh.Session | None = None
         self._state_lock: StateLock | None = None
         self.started_at = time.monotonic()
+        self._recovering = True  # replaying stored sessions (health says so)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -152,14 +153,14 @@ class Service:
             connect=self.config.connect,
         )
         self.zsession = zenoh.open(conf)
-        self._recover()
         z, k = self.zsession, self.keys
-        for key, op in (
-            (k.info(), "info"),
-            (k.health(), "health"),
-            (k.create(), "create"),
-            (k.list(), "list"),
-        ):
+        # info and health first: while the stored sessions replay, health says "recovering"
+        for key, op in ((k.info(), "info"), (k.health(), "health")):
+            self._declared.append(
+                z.declare_queryable(key, self._global_handler(op, key), complete=True)
+            )
+        self._recover()
+        for key, op in ((k.create(), "create"), (k.list(), "list")):
             self._declared.append(
                 z.declare_queryable(key, self._global_handler(op, key), complete=True)
             )
@@ -173,6 +174,7 @@ class Service:
             z.declare_queryable(k.session("*", "*"), self._on_unknown_session, complete=False)
         )
         self._declared.append(z.liveliness().declare_token(k.liveliness(self.instance_id)))
+        self._recovering = False  # everything declared: health says ok / degraded from now
         self._reaper = threading.Thread(target=self._reap_loop, name="brdpn-reaper", daemon=True)
         self._reaper.start()
         log.info(
@@ -473,9 +475,12 @@ class Service:
 
     def _op_health(self, obj: dict[str, Any]) -> wire.HealthReply:
         wire.EmptyRequest.from_wire(obj)
-        status = (
-            "stopping" if self._stop.is_set() else ("ok" if self.backend.trained else "degraded")
-        )
+        if self._stop.is_set():
+            status = "stopping"
+        elif self._recovering:
+            status = "recovering"
+        else:
+            status = "ok" if self.backend.trained else "degraded"
         return wire.HealthReply(
             status,
             self.instance_id,
@@ -843,8 +848,19 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     import signal
 
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    # the handlers only while serving: put back on return, so that a caller of main (a
+    # test) and its forked children keep their own (SIGTERM must still end a child)
+    sigs = (signal.SIGTERM, signal.SIGINT)
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in sigs}
+    try:
+        return _serve(args, cfg, stop)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+def _serve(args: argparse.Namespace, cfg: ServiceConfig, stop: threading.Event) -> int:
+    """Run the router or the service until ``stop``; the exit code."""
     if args.router_only:
         conf = zenoh_config(
             cfg.zenoh_config, mode=cfg.mode or "router", listen=cfg.listen, connect=cfg.connect

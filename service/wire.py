@@ -903,7 +903,8 @@ class InfoReply:
 class HealthReply:
     """``<prefix>/health``: cheap liveness and load, answered without waiting for workers."""
 
-    status: str  # "ok" | "degraded" (model fell back to untrained) | "stopping"
+    status: str  # "ok" | "degraded" (model fell back to untrained) | "recovering" (stored
+    # sessions still replaying at start: only info and health answer) | "stopping"
     instance_id: str
     uptime_s: float
     sessions: int

@@ -160,3 +160,42 @@ def test_an_unusable_state_directory_is_a_one_line_error(
     args = ["--model", "untrained", "--listen", endpoint(free_port())]
     assert main([*args, "--state-dir", str(tmp_path / "file")]) == 2
     assert "unusable" in caplog.text or "not a directory" in caplog.text.lower()
+
+
+def test_health_says_recovering_while_stored_sessions_replay(
+    tmp_path: Path, backend: Backend
+) -> None:
+    """info and health answer from the start; health is "recovering" until every stored
+    session is replayed (create and list are declared after it)."""
+    import threading
+
+    from service.store import _frame
+
+    with _running(tmp_path, backend) as (_, c):
+        sid = c.create(_scene()).session.session_id
+    f = _frames(0.0)
+    with open(tmp_path / "sessions" / sid / "log.bin", "ab") as log:  # a long-streamed session
+        for k in range(1500):
+            one = wire.Frames(f.t[:1] + 0.05 * k, f.positions[:1], f.pusher[:1])
+            log.write(_frame({"op": "observe", "frames": one.to_wire()}))
+    port = free_port()
+    cfg = ServiceConfig(state_dir=tmp_path, model="untrained", listen=(endpoint(port),))
+    svc = Service(cfg, backend)
+    starter = threading.Thread(target=svc.start)
+    starter.start()
+    try:
+        while svc.zsession is None and starter.is_alive():
+            time.sleep(0.005)
+        seen = []
+        with BrdpnClient(connect=[endpoint(port)], timeout=5, retries=0) as c:
+            while not seen or seen[-1] == "recovering":
+                try:
+                    seen.append(c.health().status)
+                except ServiceError:
+                    seen.append("no answer")
+            assert c.wait_ready().status == "degraded"
+            assert [s.session_id for s in c.list_sessions()] == [sid]
+        assert "recovering" in seen and seen[-1] == "degraded", seen
+    finally:
+        starter.join()
+        svc.close()

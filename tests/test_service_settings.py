@@ -85,3 +85,15 @@ def test_a_taken_listen_port_is_a_one_line_error(
         args = ["--model", "untrained", "--state-dir", str(tmp_path / "b")]
         assert main([*args, "--listen", endpoint(port)]) == 2
     assert "cannot open the Zenoh session" in caplog.text and str(port) in caplog.text
+
+
+def test_main_puts_its_signal_handlers_back(tmp_path: Path) -> None:
+    """A main that returned (here: a model that does not load) left SIGTERM set to a dead
+    event, and forked children (a multiprocessing pool) inherited it and could not be
+    terminated: a later test hung."""
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    state = ["--state-dir", str(tmp_path / "s"), "--listen", endpoint(free_port())]
+    assert main(["--model", "default-mixd", *state]) == 2
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
