@@ -40,7 +40,7 @@ from service.model import Backend, compile_physics, load_backend
 from service.resample import n_straight_frames, n_timed_frames, straight_path, timed_path
 from service.sessions import Session
 from service.settings import ServiceConfig, load_settings, settings_from_dict
-from service.store import StateDirInUseError, StateLock, Store
+from service.store import BrokenLog, StateDirInUseError, StateLock, Store
 from service.zconf import zenoh_config
 
 log = logging.getLogger("brdpn.service")
@@ -231,9 +231,6 @@ class Service:
                     self.pool,
                 )  # fmt: skip
                 sess.replay(rec.records[1:], _REPLAY_LIMITS)
-                # idle since its log was last written, not since this start (wall clock)
-                idle = max(0.0, time.time() - self.store.last_used.get(rec.session_id, time.time()))
-                sess.last_used = time.monotonic() - idle
             except Exception:
                 log.exception("session %s could not be rebuilt; left on disk", rec.session_id)
                 self.unrecovered.append(rec.session_id)
@@ -248,8 +245,9 @@ class Service:
                     rec.session_id, made_by[0], made_by[1], now[0], now[1],
                 )  # fmt: skip
                 self.recovered_other_model += 1
+            with self._lock:  # held before its keys exist, so a close can always drop it
+                self.sessions[sess.id] = sess
             self._declare_session(sess)
-            self.sessions[sess.id] = sess
             log.info("recovered session %s (%d frames)", sess.id, sess.snapshot.n_frames)
 
     def _declare_session(self, sess: Session) -> None:
@@ -650,12 +648,14 @@ class Service:
         try:
             self.store.delete(sess.id)
         except OSError:
-            try:
-                sess.log = self.store.open_log(sess.id)
-            except OSError:  # moved out of its place after all: gone at the next start
-                log.exception("session %s: delete failed after its log moved", sess.id)
-            else:
+            if self.store.exists(sess.id):  # still in place: it stays, whole and served
+                try:
+                    sess.log = self.store.open_log(sess.id)
+                except OSError as e:  # (say, a read-only file system) it takes no frames
+                    sess.log = BrokenLog(f"not reopened after a failed delete: {e}")
                 raise
+            log.exception("session %s: delete failed after its log moved", sess.id)
+            # moved out of its place (.gone-<id>): gone at the next start, so closed now
         sess.closed = True
         with self._lock:
             self._retiring.add(sess.id)

@@ -118,6 +118,19 @@ class SessionLog:
             self._fd = -1
 
 
+class BrokenLog:
+    """Stands in for a `SessionLog` that cannot be opened: refuses every append."""
+
+    def __init__(self, why: str) -> None:
+        self.broken = why
+
+    def append(self, body: dict[str, Any]) -> None:
+        raise LogBrokenError(f"session log refuses appends: {self.broken}")
+
+    def close(self) -> None:
+        pass
+
+
 class StateDirInUseError(RuntimeError):
     """Another process (or service in this one) holds the state directory's lock."""
 
@@ -163,7 +176,6 @@ class Store:
         self.set_aside: list[str] = []  # sessions `recover` moved aside as .corrupt-<id>
         self.unreadable: list[str] = []  # sessions `recover` could not read (left in place)
         self.cut_tails = 0  # torn or zero-filled tails `recover` cut off
-        self.last_used: dict[str, float] = {}  # wall-clock mtime of each recovered log
 
     def create(self, session_id: str, first: dict[str, Any]) -> SessionLog:
         """Write a new session whose record 0 is ``first``; atomic (tmp dir + rename)."""
@@ -181,6 +193,10 @@ class Store:
         os.rename(tmp, final)
         _fsync_dir(self.root)
         return SessionLog(final)
+
+    def exists(self, session_id: str) -> bool:
+        """Whether the session's directory is in its place (not deleted or moved aside)."""
+        return (self.root / session_id).is_dir()
 
     def delete(self, session_id: str) -> None:
         """Remove a session durably (rename out of the way, fsync, then delete)."""
@@ -231,7 +247,6 @@ class Store:
                 f.truncate(good_end)
                 os.fsync(f.fileno())
             self.cut_tails += 1
-        self.last_used[d.name] = path.stat().st_mtime
         return Recovered(d.name, tuple(records), size - good_end)
 
     def _aside_name(self, session_id: str) -> Path:
@@ -261,8 +276,8 @@ def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, str]:
         if rec is None:
             if _valid_records_after(data, off + 1):
                 return records, off, len(data), "a corrupt record before valid ones"
-            if end > len(data) or not data[off:].strip(b"\0"):
-                return records, off, len(data), ""  # torn or zero-filled: cut
+            if _torn(data, off, end):
+                return records, off, len(data), ""  # what a crash leaves: cut
             return records, off, len(data), "a complete last record that fails its check"
         records.append(rec)
         off = end
@@ -286,6 +301,25 @@ def _record_at(data: bytes, off: int) -> tuple[dict[str, Any] | None, int]:
     return (rec if isinstance(rec, dict) else None), end
 
 
+_BLOCK = 512
+"""A power cut can leave whole blocks of an unfinished append as zeros (sector size)."""
+
+
+def _torn(data: bytes, off: int, end: int) -> bool:
+    """Whether the bad last record at ``off`` (declared end ``end``) is what a crash
+    leaves: the file ends inside it (and it is not a complete record whose length field
+    alone is damaged), or from ``off`` on, or from a block boundary inside it to the end
+    of the file, there are only zeros."""
+    n = len(data)
+    if end > n:
+        _, crc = _HEADER.unpack_from(data, off)
+        whole = memoryview(data)[off + _HEADER.size :]
+        return not (len(whole) and zlib.crc32(whole) == crc)  # a bad length, not a tear
+    zeros = n - len(data.rstrip(b"\0"))
+    start = n - zeros  # where the trailing zeros begin
+    return start <= off or (zeros > 0 and -(-start // _BLOCK) * _BLOCK < n and start > off)
+
+
 def _is_map_start(byte: int) -> bool:
     return 0x80 <= byte <= 0x8F or byte in (0xDE, 0xDF)
 
@@ -295,23 +329,45 @@ def _valid_records_after(data: bytes, start: int) -> bool:
     ``op``) follow one another exactly to the end of the file: what tells damage in the
     middle of a log (acknowledged records after it) from a torn tail (whose bytes may
     happen to hold a record-shaped run, but not one that ends the file). Headers are
-    walked first (cheap); bodies are checked only for a chain that ends the file."""
+    walked first (cheap) and bodies checked only on a chain that ends the file; both
+    are remembered per offset, so the scan stays linear in the records after the damage.
+    """
     n_data = len(data)
+    ends_file: dict[int, bool] = {n_data: True}  # a header chain from here ends the file
+    good: dict[int, bool] = {n_data: True}  # ... and every record on it is well-formed
+
+    def chain_ends(off: int) -> bool:
+        path, pos = [], off
+        while pos not in ends_file:
+            if pos + _HEADER.size >= n_data:
+                ends_file[pos] = False
+                break
+            n, _ = _HEADER.unpack_from(data, pos)
+            nxt = pos + _HEADER.size + n
+            if n == 0 or nxt > n_data or not _is_map_start(data[pos + _HEADER.size]):
+                ends_file[pos] = False
+                break
+            path.append((pos, nxt))
+            pos = nxt
+        for p, nxt in reversed(path):
+            ends_file[p] = ends_file[nxt]
+        return ends_file[off]
+
+    def well_formed(off: int) -> bool:
+        path, pos = [], off
+        while pos not in good:
+            path.append(pos)
+            n, _ = _HEADER.unpack_from(data, pos)
+            pos = pos + _HEADER.size + n
+        ok = good[pos]
+        for p in reversed(path):
+            ok = ok and (rec := _record_at(data, p)[0]) is not None and "op" in rec
+            good[p] = ok
+        return good[off]
+
     for off in range(start, n_data - _HEADER.size):
         if not _is_map_start(data[off + _HEADER.size]):
             continue
-        hops, pos = [], off
-        while pos + _HEADER.size < n_data:
-            n, _ = _HEADER.unpack_from(data, pos)
-            end = pos + _HEADER.size + n
-            if n == 0 or end > n_data or not _is_map_start(data[pos + _HEADER.size]):
-                break
-            hops.append(pos)
-            pos = end
-        if pos != n_data or not hops:
-            continue
-        if all(
-            (rec := _record_at(data, p)[0]) is not None and "op" in rec for p in hops
-        ):  # fmt: skip
+        if chain_ends(off) and well_formed(off):
             return True
     return False
