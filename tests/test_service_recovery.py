@@ -180,29 +180,3 @@ def test_health_says_recovering_while_stored_sessions_replay(
     finally:
         starter.join()
         svc.close()
-
-
-def test_the_tails_a_crash_leaves_are_told_from_damage(tmp_path: Path) -> None:
-    """A last record whose unwritten blocks are zeros (a power cut) is cut; one whose
-    length field alone is damaged (its bytes are all there and pass the CRC) is damage:
-    the log is set aside, not cut one acknowledged record short."""
-    st = Store(tmp_path)
-    sid = "ab" * 16
-    log = st.create(sid, {"op": "create", "n": 1})
-    log.append({"op": "observe", "k": 1})
-    log.close()
-    path = tmp_path / "sessions" / sid / "log.bin"
-    whole = path.read_bytes()
-    big = _frame({"op": "observe", "k": 2, "pad": bytes(range(256)) * 8})
-    boundary = -(-(len(whole) + 100) // 512) * 512 - len(whole)  # a block inside it
-    path.write_bytes(whole + big[:boundary] + bytes(len(big) - boundary))
-    again = Store(tmp_path)
-    (rec,) = list(again.recover())
-    assert [r.get("k") for r in rec.records] == [None, 1] and again.cut_tails == 1
-    assert path.read_bytes() == whole
-    bad_len = bytearray(whole + big)
-    n = int.from_bytes(bad_len[len(whole) : len(whole) + 4], "little")
-    bad_len[len(whole) : len(whole) + 4] = (n + 64).to_bytes(4, "little")  # past the end
-    path.write_bytes(bytes(bad_len))
-    third = Store(tmp_path)
-    assert list(third.recover()) == [] and third.set_aside == [sid]

@@ -21,7 +21,7 @@ from service.resample import (
     straight_path,
     timed_path,
 )
-from service.store import Store
+from service.store import Store, _frame
 
 L = wire.Limits()
 
@@ -306,7 +306,7 @@ def test_only_updates_behind_a_running_one_count_as_waiting() -> None:
 _FAILING_APPEND = """
 import os, resource, signal, sys
 from pathlib import Path
-from service.store import Store
+from service.store import Store, _frame
 root = Path(sys.argv[1])
 st = Store(root)
 log = st.create("ab" * 16, {"op": "create"})
@@ -425,22 +425,44 @@ def test_plan_query_budgets_default_and_stay_under_the_limits() -> None:
     assert e.value.field == "time_budget_s"
 
 
+def _one_observe_log(tmp_path: Path) -> tuple[str, Path, bytes]:
+    """A stored session with a create and one observe record: (id, log path, bytes)."""
+    sid = "ab" * 16
+    log = Store(tmp_path).create(sid, {"op": "create", "n": 1})
+    log.append({"op": "observe", "k": 1})
+    log.close()
+    path = tmp_path / "sessions" / sid / "log.bin"
+    return sid, path, path.read_bytes()
+
+
 def test_a_record_shaped_run_inside_a_torn_record_is_still_a_torn_tail(tmp_path: Path) -> None:
     """The bytes of a torn append may hold a complete, CRC-valid record (here an empty
     map that ends the file): not a well-formed record (no op), so the tail is cut, not
     taken for damage before acknowledged records."""
-    from service.store import _frame
-
-    st = Store(tmp_path)
-    sid = "fa" * 16
-    log = st.create(sid, {"op": "create", "n": 1})
-    log.append({"op": "observe", "k": 1})
-    log.close()
-    path = tmp_path / "sessions" / sid / "log.bin"
-    whole = path.read_bytes()
+    _, path, whole = _one_observe_log(tmp_path)
     torn = _frame({"op": "observe", "k": 2, "pad": b"x" * 64})[:40] + _frame({})
     path.write_bytes(whole + torn)
     again = Store(tmp_path)
     (rec,) = list(again.recover())
     assert [r.get("k") for r in rec.records] == [None, 1] and again.cut_tails == 1
     assert path.read_bytes() == whole
+
+
+def test_the_tails_a_crash_leaves_are_told_from_damage(tmp_path: Path) -> None:
+    """A last record whose unwritten blocks are zeros (a power cut) is cut; one whose
+    length field alone is damaged (its bytes are all there and pass the CRC) is damage:
+    the log is set aside, not cut one acknowledged record short."""
+    sid, path, whole = _one_observe_log(tmp_path)
+    big = _frame({"op": "observe", "k": 2, "pad": bytes(range(256)) * 8})
+    boundary = -(-(len(whole) + 100) // 512) * 512 - len(whole)  # a block inside it
+    path.write_bytes(whole + big[:boundary] + bytes(len(big) - boundary))
+    again = Store(tmp_path)
+    (rec,) = list(again.recover())
+    assert [r.get("k") for r in rec.records] == [None, 1] and again.cut_tails == 1
+    assert path.read_bytes() == whole
+    bad_len = bytearray(whole + big)
+    n = int.from_bytes(bad_len[len(whole) : len(whole) + 4], "little")
+    bad_len[len(whole) : len(whole) + 4] = (n + 64).to_bytes(4, "little")  # past the end
+    path.write_bytes(bytes(bad_len))
+    third = Store(tmp_path)
+    assert list(third.recover()) == [] and third.set_aside == [sid]
