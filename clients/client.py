@@ -360,16 +360,17 @@ class BrdpnClient:
             while True:
                 try:
                     h = self.health()
-                    if h.status != "recovering":
-                        return h
                 except ServiceError:
                     if time.monotonic() > deadline:
                         raise
-                if time.monotonic() > deadline:
-                    raise ServiceError(
-                        wire.ErrorCode.TIMEOUT.value,
-                        f"instance {h.instance_id} still recovering after {timeout} s",
-                    )
+                else:
+                    if h.status != "recovering":
+                        return h
+                    if time.monotonic() > deadline:
+                        raise ServiceError(
+                            wire.ErrorCode.TIMEOUT.value,
+                            f"instance {h.instance_id} still recovering after {timeout} s",
+                        )
                 time.sleep(0.1)
         finally:
             self.retries = saved
