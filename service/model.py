@@ -76,6 +76,12 @@ class Backend:
             rollout(pos, np.zeros((2, 2)), paths, np.full(2, 0.1), rel)
 
     @property
+    def state_id(self) -> str:
+        """What a checkpointed belief state must have been made by: the model's version
+        and its belief net's digest (`brdpn.api.BRDPN.belief_net_id`)."""
+        return f"{self.model.version}/{getattr(self.model, 'belief_net_id', '')}"
+
+    @property
     def info(self) -> wire.ModelInfo:
         return wire.ModelInfo(
             self.name, str(self.model.version), self.supported, self.frame_dt, self.trained

@@ -110,6 +110,7 @@ class Service:
         self.store = Store(config.state_dir)
         self.unrecovered: list[str] = []  # stored sessions that failed to replay
         self.recovered_other_model = 0  # sessions replayed with a model other than theirs
+        self.records_replayed = 0  # log records replayed at start (after any checkpoint)
         self.pool = Pool(config.workers, config.limits.max_queued)
         self.sessions: dict[str, Session] = {}
         self._lock = threading.Lock()  # guards self.sessions, _retiring and session creation
@@ -228,9 +229,13 @@ class Service:
                 sess_log = self.store.open_log(rec.session_id)
                 sess = Session(
                     rec.session_id, scene, self.backend, float(first["created_at"]), sess_log,
-                    self.pool,
+                    self.pool, self.config.checkpoint_every,
                 )  # fmt: skip
-                sess.replay(rec.records[1:], _REPLAY_LIMITS)
+                ck = self.store.read_checkpoint(rec.session_id)
+                k = sess.restore_checkpoint(ck, rec.ends) if rec.ends else 1
+                sess.replay(rec.records[k:], _REPLAY_LIMITS)
+                sess.n_records = len(rec.records)
+                self.records_replayed += len(rec.records) - k
             except Exception:
                 log.exception("session %s could not be rebuilt; left on disk", rec.session_id)
                 self.unrecovered.append(rec.session_id)
@@ -463,6 +468,7 @@ class Service:
                 len(self.store.set_aside) + len(self.store.unreadable) + len(self.unrecovered)
             ),
             "torn_tails_cut": self.store.cut_tails,
+            "records_replayed": self.records_replayed,
             "recovered_other_model": self.recovered_other_model,
             "served": self.pool.served,
             "uptime_s": round(time.monotonic() - self.started_at, 3),
@@ -507,7 +513,10 @@ class Service:
             }
             sess_log = self.store.create(sid, first)
             try:
-                sess = Session(sid, req.scene, self.backend, created_at, sess_log, self.pool)
+                sess = Session(
+                    sid, req.scene, self.backend, created_at, sess_log, self.pool,
+                    self.config.checkpoint_every,
+                )  # fmt: skip
                 self._declare_session(sess)
             except Exception:
                 sess_log.close()
@@ -732,6 +741,7 @@ def build_config(args: argparse.Namespace) -> ServiceConfig:
             over[key] = v
     for flag in (
         "idle_timeout_s",
+        "checkpoint_every",
         "workers",
         "torch_threads",
         "rollout_workers",
@@ -786,6 +796,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", help="Zenoh listen endpoint (repeatable)")
     p.add_argument("--connect", action="append", help="Zenoh connect endpoint (repeatable)")
     p.add_argument("--idle-timeout-s", dest="idle_timeout_s", type=float)
+    p.add_argument(
+        "--checkpoint-every", dest="checkpoint_every", type=int,
+        help="records between a session's state checkpoints (default 500; 0: none)",
+    )  # fmt: skip
     p.add_argument(
         "--compile-model",
         dest="compile_model",

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, is_dataclass
 from typing import Any
 
 import numpy as np
@@ -27,6 +27,51 @@ from service.store import SessionLog
 log = logging.getLogger(__name__)
 
 
+def _encode(v: Any) -> Any:
+    """A value of a snapshot as plain msgpack: dataclasses as maps of their fields,
+    arrays as ndarray maps (read-only kept), torch tensors and tuples tagged."""
+    import torch
+
+    if is_dataclass(v) and not isinstance(v, type):
+        return {"fields": {f.name: _encode(getattr(v, f.name)) for f in fields(v)}}
+    if isinstance(v, np.ndarray):
+        return {"array": wire.encode_array(v), "readonly": not v.flags.writeable}
+    if isinstance(v, torch.Tensor):
+        return {"tensor": wire.encode_array(v.detach().cpu().numpy())}
+    if isinstance(v, tuple):
+        return {"tuple": [_encode(x) for x in v]}
+    if isinstance(v, np.generic):
+        return v.item()
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    raise TypeError(f"cannot checkpoint a {type(v).__name__}")
+
+
+def _decode(obj: Any, cls: type | None = None) -> Any:
+    """The inverse of `_encode`; ``cls``: the dataclass a ``fields`` map is (the only
+    classes built are the ones the caller names, never one the data names)."""
+    import torch
+
+    if not isinstance(obj, dict):
+        return obj
+    if "fields" in obj:
+        if cls is None:
+            raise ValueError("a dataclass in a checkpoint where none is expected")
+        names = {f.name for f in fields(cls)}
+        if set(obj["fields"]) != names:
+            raise ValueError(f"checkpoint fields {sorted(obj['fields'])} are not {cls.__name__}'s")
+        return cls(**{k: _decode(v) for k, v in obj["fields"].items()})
+    if "array" in obj:
+        a = wire.decode_array(obj["array"]).copy()
+        a.flags.writeable = not obj["readonly"]
+        return a
+    if "tensor" in obj:
+        return torch.from_numpy(wire.decode_array(obj["tensor"]).copy())
+    if "tuple" in obj:
+        return tuple(_decode(x) for x in obj["tuple"])
+    raise ValueError(f"unknown checkpoint value {sorted(obj)}")
+
+
 @dataclass(frozen=True)
 class Snapshot:
     """What a session knows at one instant (never mutated, replaced whole)."""
@@ -37,6 +82,28 @@ class Snapshot:
     frames_received: int
     last_grid_pos: np.ndarray  # (N, 2) positions at the last grid frame (or the scene's)
     last_grid_hand: np.ndarray | None  # (2,) pusher at the last grid frame
+
+    def to_checkpoint(self) -> dict[str, Any]:
+        """This snapshot as plain msgpack (`from_checkpoint` rebuilds it exactly)."""
+        return {
+            "model_state": _encode(self.model_state), "grid": _encode(self.grid),
+            "n_frames": self.n_frames, "frames_received": self.frames_received,
+            "last_grid_pos": _encode(self.last_grid_pos),
+            "last_grid_hand": _encode(self.last_grid_hand),
+        }  # fmt: skip
+
+    @classmethod
+    def from_checkpoint(cls, obj: dict[str, Any], state_cls: type) -> Snapshot:
+        """Rebuild a snapshot; ``state_cls``: the model state's class (the backend's).
+
+        Raises:
+            ValueError, KeyError, TypeError, WireError: not a checkpoint of such a snapshot.
+        """
+        return cls(
+            _decode(obj["model_state"], state_cls), _decode(obj["grid"], GridState),
+            int(obj["n_frames"]), int(obj["frames_received"]),
+            _decode(obj["last_grid_pos"]), _decode(obj["last_grid_hand"]),
+        )  # fmt: skip
 
 
 class Session:
@@ -50,8 +117,12 @@ class Session:
         created_at: float,
         log_: SessionLog,
         pool: Pool,
+        checkpoint_every: int = 0,
     ) -> None:
         self.id = session_id
+        self.checkpoint_every = checkpoint_every
+        self.n_records = 1  # records in the log (the create record first)
+        self.checkpointed = 0  # n_records when the last checkpoint was written
         self.scene = scene
         self.backend = backend
         self.created_at = created_at
@@ -134,9 +205,47 @@ class Session:
         if new_push:  # omitted otherwise: logs written before the flag replay unchanged
             rec["new_push"] = True
         self.log.append(rec)
+        self.n_records += 1
         self.snapshot = new
         self.touch()
+        if self.checkpoint_every and self.n_records - self.checkpointed >= self.checkpoint_every:
+            self.write_checkpoint()
         return new
+
+    def write_checkpoint(self) -> None:
+        """Write the snapshot beside the log, with the log's record count and length it
+        stands for (an optimisation: a failure is logged, the log stays the truth)."""
+        body = {
+            "op": "checkpoint", "records": self.n_records, "log_bytes": self.log.size(),
+            "state_id": self.backend.state_id, "snapshot": self.snapshot.to_checkpoint(),
+        }  # fmt: skip
+        try:
+            self.log.write_checkpoint(body)
+        except OSError as e:
+            log.warning("session %s: checkpoint not written (%s)", self.id, e)
+            return
+        self.checkpointed = self.n_records
+
+    def restore_checkpoint(self, ck: dict[str, Any] | None, ends: tuple[int, ...]) -> int:
+        """Take the snapshot of checkpoint ``ck`` (`Store.read_checkpoint`) when it stands
+        for a prefix of this log (``ends``: the byte length after each record) and was
+        made by this model; returns how many records it covers (1: none, the create
+        record only), the first record index left to replay."""
+        if ck is None:
+            return 1
+        try:
+            k = int(ck["records"])
+            if not 1 <= k <= len(ends) or ends[k - 1] != int(ck["log_bytes"]):
+                raise ValueError(f"it stands for {k} records, the log holds {len(ends)}")
+            if ck["state_id"] != self.backend.state_id:
+                raise ValueError(f"made by {ck['state_id']}, not {self.backend.state_id}")
+            snap = Snapshot.from_checkpoint(ck["snapshot"], type(self.snapshot.model_state))
+        except (KeyError, TypeError, ValueError, wire.WireError) as e:
+            log.warning("session %s: checkpoint not used (%s); replaying its log", self.id, e)
+            return 1
+        self.snapshot = snap
+        self.checkpointed = k
+        return k
 
     def belief_reply(self, snap: Snapshot | None = None) -> wire.BeliefReply:
         snap = snap or self.snapshot

@@ -28,6 +28,9 @@ class ServiceConfig:
         allow_untrained_fallback: serve an untrained model (logged) if ``model`` is a
             shipped name (`service.model.SHIPPED_MODELS`) whose weights cannot be loaded.
         idle_timeout_s: a session untouched this long is closed and deleted.
+        checkpoint_every: a session writes a checkpoint of its state (beside its log)
+            every this many appended records, so a restart replays only the records
+            after it; 0: never (every restart replays whole logs).
         workers: worker threads serving queries.
         torch_threads: torch intra-op threads (per process).
         rollout_workers: threads one predict/plan rollout batch is split over (the calling
@@ -47,6 +50,7 @@ class ServiceConfig:
     model: str = "default-mixed"
     allow_untrained_fallback: bool = True
     idle_timeout_s: float = 3600.0
+    checkpoint_every: int = 500
     workers: int = 4
     torch_threads: int = 1
     rollout_workers: int = 0
@@ -77,6 +81,12 @@ class ServiceConfig:
         for f in fields(self.limits):
             if getattr(self.limits, f.name) <= 0:
                 raise ValueError(f"limits.{f.name}: must be > 0")
+        if isinstance(self.checkpoint_every, bool) or not (
+            isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 0
+        ):
+            raise ValueError(
+                f"checkpoint_every: must be an integer >= 0 (0: off), got {self.checkpoint_every!r}"
+            )
         iid = self.instance_id
         if iid is not None and not (isinstance(iid, str) and INSTANCE_ID_RE.fullmatch(iid)):
             raise ValueError(

@@ -27,6 +27,11 @@ off the file before the error reaches the caller, who is told nothing changed; i
 that fails the log refuses every later append (`LogBrokenError`), so the file never
 holds a record its caller saw fail followed by one it saw succeed.
 
+Beside the log, ``checkpoint.bin`` (optional) holds one record: a session's whole state
+after a number of records, and the log's length then (`SessionLog.write_checkpoint`,
+replaced atomically). It is only ever an optimisation: a restart uses it when it stands
+for a prefix of the log as read back, and replays the log whole otherwise.
+
 Bodies are plain msgpack (numpy arrays as ndarray maps, see `service.wire`); nothing is
 ever unpickled.
 """
@@ -50,6 +55,7 @@ log = logging.getLogger(__name__)
 
 _HEADER = struct.Struct("<II")
 _LOG = "log.bin"
+_CHECKPOINT = "checkpoint.bin"
 
 
 def _fsync_dir(path: Path) -> None:
@@ -72,6 +78,7 @@ class Recovered:
     session_id: str
     records: tuple[dict[str, Any], ...]
     truncated_bytes: int
+    ends: tuple[int, ...] = ()  # the log's byte length after each record
 
 
 class LogBrokenError(OSError):
@@ -112,6 +119,25 @@ class SessionLog:
                 raise LogBrokenError(self.broken) from err
             raise
 
+    def size(self) -> int:
+        """The log's length in bytes (where the next record will start)."""
+        return os.lseek(self._fd, 0, os.SEEK_END)
+
+    def write_checkpoint(self, body: dict[str, Any]) -> None:
+        """Replace the session's checkpoint (one CRC'd record) atomically: temp file,
+        fsync, rename, fsync of the directory. A crash leaves the old one or the new one.
+
+        Raises:
+            OSError: it could not be written (the old one stays).
+        """
+        tmp = self.directory / f".{_CHECKPOINT}.tmp"
+        with open(tmp, "wb") as f:
+            f.write(_frame(body))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.directory / _CHECKPOINT)
+        _fsync_dir(self.directory)
+
     def close(self) -> None:
         if self._fd >= 0:
             os.close(self._fd)
@@ -126,6 +152,12 @@ class BrokenLog:
 
     def append(self, body: dict[str, Any]) -> None:
         raise LogBrokenError(f"session log refuses appends: {self.broken}")
+
+    def size(self) -> int:
+        return -1
+
+    def write_checkpoint(self, body: dict[str, Any]) -> None:
+        raise LogBrokenError(f"session log refuses checkpoints: {self.broken}")
 
     def close(self) -> None:
         pass
@@ -230,7 +262,7 @@ class Store:
         """One session directory: its records (a torn tail cut), or None when it was
         moved aside as corrupt."""
         path = d / _LOG
-        records, good_end, size, damage = _read_log(path)
+        records, good_end, size, damage, ends = _read_log(path)
         if not damage and (not records or records[0].get("op") != "create"):
             damage = "no readable create record"
         if damage:
@@ -247,7 +279,7 @@ class Store:
                 f.truncate(good_end)
                 os.fsync(f.fileno())
             self.cut_tails += 1
-        return Recovered(d.name, tuple(records), size - good_end)
+        return Recovered(d.name, tuple(records), size - good_end, tuple(ends))
 
     def _aside_name(self, session_id: str) -> Path:
         """``.corrupt-<id>``, or ``.corrupt-<id>-<n>`` when an earlier one is still there."""
@@ -256,32 +288,52 @@ class Store:
             path, n = self.root / f".corrupt-{session_id}-{n}", n + 1
         return path
 
+    def read_checkpoint(self, session_id: str) -> dict[str, Any] | None:
+        """The session's checkpoint body (`SessionLog.write_checkpoint`), or None when
+        there is none or it does not pass its checks (then the log is replayed whole)."""
+        path = self.root / session_id / _CHECKPOINT
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as e:
+            log.warning("session %s: checkpoint unreadable (%s); replaying its log", session_id, e)
+            return None
+        rec, end = _record_at(data, 0) if len(data) >= _HEADER.size else (None, 0)
+        if rec is None or end != len(data):
+            log.warning("session %s: checkpoint damaged; replaying its whole log", session_id)
+            return None
+        return rec
+
     def open_log(self, session_id: str) -> SessionLog:
         return SessionLog(self.root / session_id)
 
 
-def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, str]:
+def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, str, list[int]]:
     """Records up to the first torn or bad one, the byte offset where they end, the file
-    size, and what is wrong beyond them ("" when nothing is, or the rest is a tail that
-    may be cut: the file ends inside that record, or the rest is zeros).
+    size, what is wrong beyond them ("" when nothing is, or the rest is a tail that may
+    be cut: the file ends inside that record, or the rest is zeros), and the byte offset
+    where each record ends.
 
     Raises:
         OSError: the log cannot be read.
     """
     data = path.read_bytes()
     records: list[dict[str, Any]] = []
+    ends: list[int] = []
     off = 0
     while off + _HEADER.size <= len(data):
         rec, end = _record_at(data, off)
         if rec is None:
             if _valid_records_after(data, off + 1):
-                return records, off, len(data), "a corrupt record before valid ones"
+                return records, off, len(data), "a corrupt record before valid ones", ends
             if _torn(data, off, end):
-                return records, off, len(data), ""  # what a crash leaves: cut
-            return records, off, len(data), "a complete last record that fails its check"
+                return records, off, len(data), "", ends  # what a crash leaves: cut
+            return records, off, len(data), "a complete last record that fails its check", ends
         records.append(rec)
+        ends.append(end)
         off = end
-    return records, off, len(data), ""
+    return records, off, len(data), "", ends
 
 
 def _record_at(data: bytes, off: int) -> tuple[dict[str, Any] | None, int]:

@@ -180,3 +180,34 @@ def test_health_says_recovering_while_stored_sessions_replay(
     finally:
         starter.join()
         svc.close()
+
+
+def test_a_restart_replays_only_the_records_after_the_checkpoint(
+    tmp_path: Path, backend: Backend
+) -> None:
+    """Checkpoints every 4 records: a restart after 13 replays 1, and the session's
+    belief, then and after more frames, is bitwise the one a whole replay gives."""
+    with _running(tmp_path / "a", backend, checkpoint_every=4) as (_, c):
+        sid = c.create(_scene()).session.session_id
+        for k in range(12):  # contiguous 8-frame calls, a new push every fifth
+            c.observe(sid, _frames(0.4 * k), new_push=k % 5 == 0)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    (tmp_path / "b" / "sessions" / sid / "checkpoint.bin").unlink()  # b: the whole log
+    shutil.copytree(tmp_path / "a", tmp_path / "c")
+    ck = tmp_path / "c" / "sessions" / sid / "checkpoint.bin"
+    ck.write_bytes(ck.read_bytes()[:-1] + b"\x00")  # c: a damaged checkpoint, not used
+    got = {}
+    for d in ("a", "b", "c"):
+        with _running(tmp_path / d, backend, checkpoint_every=0) as (_, c):
+            at_start = c.belief(sid)
+            got[d] = (c.info().load["records_replayed"], at_start, c.observe(sid, _frames(4.8)))
+    (r1, b1, a1), (r2, b2, a2) = got["a"], got["b"]
+    assert (r1, r2, got["c"][0]) == (1, 12, 12)
+    np.testing.assert_array_equal(got["c"][1].probabilities, b2.probabilities)
+    np.testing.assert_array_equal(b1.probabilities, b2.probabilities)
+    np.testing.assert_array_equal(a1.probabilities, a2.probabilities)
+    assert (b1.n_frames, b1.frames_received, b1.last_t) == (
+        b2.n_frames,
+        b2.frames_received,
+        b2.last_t,
+    )

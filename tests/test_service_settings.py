@@ -29,6 +29,8 @@ from service.settings import ServiceConfig, load_settings, settings_from_dict
         ({"instance_id": "*"}, "instance_id"),
         ({"instance_id": "a/b"}, "instance_id"),
         ({"instance_id": ""}, "instance_id"),
+        ({"checkpoint_every": -1}, "checkpoint_every"),
+        ({"checkpoint_every": 2.5}, "checkpoint_every"),
     ],
 )
 def test_bad_settings_raise_value_error_naming_the_field(raw: dict, field: str) -> None:
