@@ -48,6 +48,11 @@ _PROB_TOL = 1e-6
 HISTORY_FRAMES: int = MAX_WINDOW + 2
 """Observed frames a ``BeliefState`` keeps for rescoring (``brdpn.rescore``)."""
 
+BELIEF_STATE_VERSION: int = 1
+"""The rules that build a `BeliefState` (``observe``'s constants and steps): bump it when
+they change, so that a state saved by the old rules (a service's session checkpoint) is
+not continued by the new ones."""
+
 SEGMENT_MOVE_M: float = 0.01
 """An object that moved more than this (m) from where a push segment began makes the
 segment evidence about every pair it belongs to (see ``BRDPN.observe``'s ``new_push``)."""

@@ -77,9 +77,13 @@ class Backend:
 
     @property
     def state_id(self) -> str:
-        """What a checkpointed belief state must have been made by: the model's version
-        and its belief net's digest (`brdpn.api.BRDPN.belief_net_id`)."""
-        return f"{self.model.version}/{getattr(self.model, 'belief_net_id', '')}"
+        """What a checkpointed belief state must have been made by: the model's version,
+        its belief net's digest (`brdpn.api.BRDPN.belief_net_id`) and the version of the
+        rules that build the state (`brdpn.api.BELIEF_STATE_VERSION`)."""
+        from brdpn.api import BELIEF_STATE_VERSION
+
+        net = getattr(self.model, "belief_net_id", "")
+        return f"{self.model.version}/{net}/rules-{BELIEF_STATE_VERSION}"
 
     @property
     def info(self) -> wire.ModelInfo:

@@ -232,9 +232,12 @@ class Service:
                     self.pool, self.config.checkpoint_every,
                 )  # fmt: skip
                 ck = self.store.read_checkpoint(rec.session_id)
-                k = sess.restore_checkpoint(ck, rec.ends) if rec.ends else 1
+                k = sess.restore_checkpoint(ck, rec.ends, rec.crcs)
+                if k == 0:  # refused: never to be taken later, when the log regrew
+                    self.store.drop_checkpoint(rec.session_id)
+                    k = 1
                 sess.replay(rec.records[k:], _REPLAY_LIMITS)
-                sess.n_records = len(rec.records)
+                sess.n_records, sess.last_crc = len(rec.records), rec.crcs[-1]
                 self.records_replayed += len(rec.records) - k
             except Exception:
                 log.exception("session %s could not be rebuilt; left on disk", rec.session_id)

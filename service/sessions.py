@@ -122,6 +122,7 @@ class Session:
         self.id = session_id
         self.checkpoint_every = checkpoint_every
         self.n_records = 1  # records in the log (the create record first)
+        self.last_crc = 0  # the CRC of the log's last record (what a checkpoint names)
         self.checkpointed = 0  # n_records when the last checkpoint was written
         self.scene = scene
         self.backend = backend
@@ -204,7 +205,7 @@ class Session:
         rec: dict[str, Any] = {"op": "observe", "frames": frames.to_wire()}
         if new_push:  # omitted otherwise: logs written before the flag replay unchanged
             rec["new_push"] = True
-        self.log.append(rec)
+        self.last_crc = self.log.append(rec)
         self.n_records += 1
         self.snapshot = new
         self.touch()
@@ -215,34 +216,40 @@ class Session:
     def write_checkpoint(self) -> None:
         """Write the snapshot beside the log, with the log's record count and length it
         stands for (an optimisation: a failure is logged, the log stays the truth)."""
-        body = {
-            "op": "checkpoint", "records": self.n_records, "log_bytes": self.log.size(),
-            "state_id": self.backend.state_id, "snapshot": self.snapshot.to_checkpoint(),
-        }  # fmt: skip
         try:
+            body = {
+                "op": "checkpoint", "records": self.n_records, "log_bytes": self.log.size(),
+                "last_crc": self.last_crc, "state_id": self.backend.state_id,
+                "snapshot": self.snapshot.to_checkpoint(),
+            }  # fmt: skip
             self.log.write_checkpoint(body)
-        except OSError as e:
+        except Exception as e:  # the record is durable already: never fail the call for it
             log.warning("session %s: checkpoint not written (%s)", self.id, e)
             return
         self.checkpointed = self.n_records
 
-    def restore_checkpoint(self, ck: dict[str, Any] | None, ends: tuple[int, ...]) -> int:
+    def restore_checkpoint(
+        self, ck: dict[str, Any] | None, ends: tuple[int, ...], crcs: tuple[int, ...]
+    ) -> int:
         """Take the snapshot of checkpoint ``ck`` (`Store.read_checkpoint`) when it stands
-        for a prefix of this log (``ends``: the byte length after each record) and was
-        made by this model; returns how many records it covers (1: none, the create
-        record only), the first record index left to replay."""
+        for a prefix of this log (``ends``, ``crcs``: the byte length after each record and
+        its CRC; the checkpoint names the count, the length and its last record's CRC) and
+        was made by this model; returns how many records it covers (0: it was not taken;
+        the caller drops it), the first record index left to replay being max(1, that)."""
         if ck is None:
             return 1
         try:
             k = int(ck["records"])
             if not 1 <= k <= len(ends) or ends[k - 1] != int(ck["log_bytes"]):
                 raise ValueError(f"it stands for {k} records, the log holds {len(ends)}")
+            if crcs[k - 1] != int(ck["last_crc"]):
+                raise ValueError(f"its record {k} is not the log's")
             if ck["state_id"] != self.backend.state_id:
                 raise ValueError(f"made by {ck['state_id']}, not {self.backend.state_id}")
             snap = Snapshot.from_checkpoint(ck["snapshot"], type(self.snapshot.model_state))
         except (KeyError, TypeError, ValueError, wire.WireError) as e:
             log.warning("session %s: checkpoint not used (%s); replaying its log", self.id, e)
-            return 1
+            return 0
         self.snapshot = snap
         self.checkpointed = k
         return k

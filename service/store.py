@@ -79,6 +79,7 @@ class Recovered:
     records: tuple[dict[str, Any], ...]
     truncated_bytes: int
     ends: tuple[int, ...] = ()  # the log's byte length after each record
+    crcs: tuple[int, ...] = ()  # each record's CRC (a checkpoint names its last one's)
 
 
 class LogBrokenError(OSError):
@@ -93,8 +94,8 @@ class SessionLog:
         self._fd = os.open(directory / _LOG, os.O_WRONLY | os.O_APPEND | os.O_CLOEXEC)
         self.broken: str | None = None  # why appends are refused, once an undo failed
 
-    def append(self, body: dict[str, Any]) -> None:
-        """Append one record and make it durable (fsync) before returning.
+    def append(self, body: dict[str, Any]) -> int:
+        """Append one record and make it durable (fsync) before returning its CRC.
 
         Raises:
             OSError: the record could not be written; the file is as it was before the
@@ -103,7 +104,8 @@ class SessionLog:
         """
         if self.broken is not None:
             raise LogBrokenError(f"session log refuses appends: {self.broken}")
-        data = memoryview(_frame(body))
+        frame = _frame(body)
+        data = memoryview(frame)
         start = os.lseek(self._fd, 0, os.SEEK_END)
         try:
             while data:
@@ -118,6 +120,7 @@ class SessionLog:
                 log.error("%s: %s", self.directory.name, self.broken)
                 raise LogBrokenError(self.broken) from err
             raise
+        return _HEADER.unpack_from(frame)[1]
 
     def size(self) -> int:
         """The log's length in bytes (where the next record will start)."""
@@ -150,7 +153,7 @@ class BrokenLog:
     def __init__(self, why: str) -> None:
         self.broken = why
 
-    def append(self, body: dict[str, Any]) -> None:
+    def append(self, body: dict[str, Any]) -> int:
         raise LogBrokenError(f"session log refuses appends: {self.broken}")
 
     def size(self) -> int:
@@ -262,6 +265,7 @@ class Store:
         """One session directory: its records (a torn tail cut), or None when it was
         moved aside as corrupt."""
         path = d / _LOG
+        (d / f".{_CHECKPOINT}.tmp").unlink(missing_ok=True)  # a checkpoint write cut short
         records, good_end, size, damage, ends = _read_log(path)
         if not damage and (not records or records[0].get("op") != "create"):
             damage = "no readable create record"
@@ -279,7 +283,8 @@ class Store:
                 f.truncate(good_end)
                 os.fsync(f.fileno())
             self.cut_tails += 1
-        return Recovered(d.name, tuple(records), size - good_end, tuple(ends))
+        crcs = tuple(c for _, c in ends)
+        return Recovered(d.name, tuple(records), size - good_end, tuple(e for e, _ in ends), crcs)
 
     def _aside_name(self, session_id: str) -> Path:
         """``.corrupt-<id>``, or ``.corrupt-<id>-<n>`` when an earlier one is still there."""
@@ -287,6 +292,14 @@ class Store:
         while path.exists():
             path, n = self.root / f".corrupt-{session_id}-{n}", n + 1
         return path
+
+    def drop_checkpoint(self, session_id: str) -> None:
+        """Remove a session's checkpoint durably (one that no longer stands for its log
+        must not be taken later, when the log has grown back to its length)."""
+        path = self.root / session_id / _CHECKPOINT
+        if path.exists():
+            path.unlink()
+            _fsync_dir(path.parent)
 
     def read_checkpoint(self, session_id: str) -> dict[str, Any] | None:
         """The session's checkpoint body (`SessionLog.write_checkpoint`), or None when
@@ -309,18 +322,18 @@ class Store:
         return SessionLog(self.root / session_id)
 
 
-def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, str, list[int]]:
+def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, str, list[tuple[int, int]]]:
     """Records up to the first torn or bad one, the byte offset where they end, the file
     size, what is wrong beyond them ("" when nothing is, or the rest is a tail that may
-    be cut: the file ends inside that record, or the rest is zeros), and the byte offset
-    where each record ends.
+    be cut: the file ends inside that record, or the rest is zeros), and each record's
+    end offset and CRC.
 
     Raises:
         OSError: the log cannot be read.
     """
     data = path.read_bytes()
     records: list[dict[str, Any]] = []
-    ends: list[int] = []
+    ends: list[tuple[int, int]] = []
     off = 0
     while off + _HEADER.size <= len(data):
         rec, end = _record_at(data, off)
@@ -331,7 +344,7 @@ def _read_log(path: Path) -> tuple[list[dict[str, Any]], int, int, str, list[int
                 return records, off, len(data), "", ends  # what a crash leaves: cut
             return records, off, len(data), "a complete last record that fails its check", ends
         records.append(rec)
-        ends.append(end)
+        ends.append((end, _HEADER.unpack_from(data, off)[1]))
         off = end
     return records, off, len(data), "", ends
 

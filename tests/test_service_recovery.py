@@ -211,3 +211,39 @@ def test_a_restart_replays_only_the_records_after_the_checkpoint(
         b2.frames_received,
         b2.last_t,
     )
+
+
+def _record_ends(data: bytes) -> list[int]:
+    ends, off = [], 0
+    while off < len(data):
+        off += 8 + int.from_bytes(data[off : off + 4], "little")
+        ends.append(off)
+    return ends
+
+
+def test_a_refused_checkpoint_is_dropped_and_a_regrown_log_is_replayed(
+    tmp_path: Path, backend: Backend
+) -> None:
+    """A log cut back below its checkpoint (a restored backup, say): the checkpoint is
+    refused and removed, so when the log grows back to the same length with other frames
+    the next restart replays it instead of taking a state that is not its own."""
+    with _running(tmp_path, backend, checkpoint_every=4) as (_, c):
+        sid = c.create(_scene()).session.session_id
+        for k in range(12):
+            c.observe(sid, _frames(0.4 * k))
+    log_path = tmp_path / "sessions" / sid / "log.bin"
+    ck = tmp_path / "sessions" / sid / "checkpoint.bin"
+    assert ck.exists()
+    saved = ck.read_bytes()
+    data = log_path.read_bytes()
+    log_path.write_bytes(data[: _record_ends(data)[8]])  # 9 of the 13 records
+    with _running(tmp_path, backend, checkpoint_every=0) as (_, c):
+        assert c.info().load["records_replayed"] == 8 and not ck.exists()
+        for k in range(8, 11):  # grow back to 12 records, other frames
+            c.observe(sid, _frames(0.4 * k + 0.01))
+        live = c.belief(sid)
+    assert log_path.stat().st_size == len(data) - (_record_ends(data)[12] - _record_ends(data)[11])
+    ck.write_bytes(saved)  # had it stayed: the same count and length, another last record
+    with _running(tmp_path, backend, checkpoint_every=0) as (_, c):
+        assert c.info().load["records_replayed"] == 11  # refused by its last record's CRC
+        np.testing.assert_array_equal(c.belief(sid).probabilities, live.probabilities)
