@@ -380,9 +380,9 @@ def _torn(data: bytes, off: int, end: int) -> bool:
         _, crc = _HEADER.unpack_from(data, off)
         whole = memoryview(data)[off + _HEADER.size :]
         return not (len(whole) and zlib.crc32(whole) == crc)  # a bad length, not a tear
-    zeros = n - len(data.rstrip(b"\0"))
-    start = n - zeros  # where the trailing zeros begin
-    return start <= off or (zeros > 0 and -(-start // _BLOCK) * _BLOCK < n and start > off)
+    start = off + len(data[off:].rstrip(b"\0"))  # where the trailing zeros begin
+    boundary = -(-start // _BLOCK) * _BLOCK  # the first block boundary at or after it
+    return start == off or boundary < n
 
 
 def _is_map_start(byte: int) -> bool:
