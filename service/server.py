@@ -40,7 +40,7 @@ from service.model import Backend, compile_physics, load_backend
 from service.resample import n_straight_frames, n_timed_frames, straight_path, timed_path
 from service.sessions import Session
 from service.settings import ServiceConfig, load_settings, settings_from_dict
-from service.store import BrokenLog, StateDirInUseError, StateLock, Store
+from service.store import BrokenLog, Recovered, StateDirInUseError, StateLock, Store
 from service.zconf import zenoh_config
 
 log = logging.getLogger("brdpn.service")
@@ -229,7 +229,7 @@ class Service:
                 sess_log = self.store.open_log(rec.session_id)
                 sess = Session(
                     rec.session_id, scene, self.backend, float(first["created_at"]), sess_log,
-                    self.pool, self.config.checkpoint_every,
+                    self.pool, self.config.checkpoint_every, self._mark_every_s(),
                 )  # fmt: skip
                 ck = self.store.read_checkpoint(rec.session_id)
                 k = sess.restore_checkpoint(ck, rec.ends, rec.crcs)
@@ -239,6 +239,7 @@ class Service:
                 sess.replay(rec.records[k:], _REPLAY_LIMITS)
                 sess.n_records, sess.last_crc = len(rec.records), rec.crcs[-1]
                 self.records_replayed += len(rec.records) - k
+                sess.set_idle(self._idle_before(rec))
             except Exception:
                 log.exception("session %s could not be rebuilt; left on disk", rec.session_id)
                 self.unrecovered.append(rec.session_id)
@@ -257,6 +258,20 @@ class Service:
                 self.sessions[sess.id] = sess
             self._declare_session(sess)
             log.info("recovered session %s (%d frames)", sess.id, sess.snapshot.n_frames)
+
+    def _mark_every_s(self) -> float:
+        """How often a used session marks its log (its idle time across a restart is
+        at most this much short)."""
+        return min(60.0, self.config.idle_timeout_s / 20)
+
+    def _idle_before(self, rec: Recovered) -> float:
+        """How long a stored session had been idle while a service last ran: from its
+        log's last use to that service's last heartbeat (time with no service running
+        does not count; 0 when either is unknown or the clock went back)."""
+        alive = self._state_lock.last_alive if self._state_lock is not None else None
+        if alive is None or rec.used_at is None:
+            return 0.0
+        return max(0.0, alive - rec.used_at)
 
     def _declare_session(self, sess: Session) -> None:
         assert self.zsession is not None
@@ -518,7 +533,7 @@ class Service:
             try:
                 sess = Session(
                     sid, req.scene, self.backend, created_at, sess_log, self.pool,
-                    self.config.checkpoint_every,
+                    self.config.checkpoint_every, self._mark_every_s(),
                 )  # fmt: skip
                 self._declare_session(sess)
             except Exception:
@@ -688,6 +703,8 @@ class Service:
     def _reap_loop(self) -> None:
         period = min(5.0, self.config.idle_timeout_s / 4)
         while not self._stop.wait(period):
+            if self._state_lock is not None:
+                self._state_lock.beat()  # a restart counts idle time up to here
             now = time.monotonic()
             with self._lock:
                 idle = [

@@ -118,8 +118,10 @@ class Session:
         log_: SessionLog,
         pool: Pool,
         checkpoint_every: int = 0,
+        mark_every_s: float = 60.0,
     ) -> None:
         self.id = session_id
+        self.mark_every_s = mark_every_s  # how often a use without an append marks the log
         self.checkpoint_every = checkpoint_every
         self.n_records = 1  # records in the log (the create record first)
         self.last_crc = 0  # the CRC of the log's last record (what a checkpoint names)
@@ -139,6 +141,7 @@ class Session:
         )
         self.closed = False
         self.last_used = time.monotonic()
+        self._marked = self.last_used  # when the log's mtime was last set (monotonic)
         self.put_errors = 0
         self.last_put_error = ""
         self.declarations: list[Any] = []  # zenoh queryable/subscriber of this session
@@ -149,7 +152,21 @@ class Session:
         return len(self.scene.object_ids)
 
     def touch(self) -> None:
-        self.last_used = time.monotonic()
+        """The session was used now: reset its idle clock, and every ``mark_every_s`` set
+        its log's mtime, which a restart reads back as its last use."""
+        now = time.monotonic()
+        self.last_used = now
+        if now - self._marked >= self.mark_every_s:
+            self._marked = now
+            self.log.mark_used()
+
+    def set_idle(self, idle_s: float) -> None:
+        """Start the idle clock ``idle_s`` seconds ago (a restart carrying it over), and
+        mark the log as used then, so that the next restart counts from there (and not
+        the time no service ran)."""
+        idle_s = max(0.0, idle_s)
+        self.last_used = self._marked = time.monotonic() - idle_s
+        self.log.mark_used(time.time() - idle_s)
 
     def advance(
         self, frames: wire.Frames, new_push: bool = False, max_grid_frames: int | None = None
@@ -208,6 +225,7 @@ class Session:
         self.last_crc = self.log.append(rec)
         self.n_records += 1
         self.snapshot = new
+        self._marked = time.monotonic()  # the append set the log's mtime
         self.touch()
         if self.checkpoint_every and self.n_records - self.checkpointed >= self.checkpoint_every:
             self.write_checkpoint()

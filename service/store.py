@@ -3,7 +3,8 @@
 Layout under the state directory::
 
     sessions/<session_id>/log.bin     one log per session
-    LOCK                              held (flock) by the one service using the directory
+    LOCK                              held (flock) by the one service using the directory;
+                                      its mtime is the service's heartbeat
 
 A log is a sequence of records ``[u32 length][u32 crc32][msgpack body]`` (little-endian).
 Record 0 is ``{"op": "create", ...}`` (the scene and creation time), every later one
@@ -26,6 +27,13 @@ fails (a write, flush or fsync error, a full disk) is truncated back
 off the file before the error reaches the caller, who is told nothing changed; if even
 that fails the log refuses every later append (`LogBrokenError`), so the file never
 holds a record its caller saw fail followed by one it saw succeed.
+
+A log's mtime is when its session was last used (an append, or `SessionLog.mark_used`
+for the calls that read it), and the LOCK file's mtime when the service holding the
+directory was last alive (`StateLock.beat`), so that a restart can carry each session's
+idle time over: idle time counts only while a service runs (`Recovered.used_at`,
+`StateLock.last_alive`). Both are metadata only, never fsync'd: a power cut can make
+them older, which a restart reads as less idle time.
 
 Beside the log, ``checkpoint.bin`` (optional) holds one record: a session's whole state
 after a number of records, and the log's length then (`SessionLog.write_checkpoint`,
@@ -80,6 +88,7 @@ class Recovered:
     truncated_bytes: int
     ends: tuple[int, ...] = ()  # the log's byte length after each record
     crcs: tuple[int, ...] = ()  # each record's CRC (a checkpoint names its last one's)
+    used_at: float | None = None  # the log's mtime as found (wall clock, s): last use
 
 
 class LogBrokenError(OSError):
@@ -126,6 +135,18 @@ class SessionLog:
         """The log's length in bytes (where the next record will start)."""
         return os.lseek(self._fd, 0, os.SEEK_END)
 
+    def mark_used(self, at: float | None = None) -> None:
+        """Set the log's mtime to ``at`` (wall clock, s; None: now): the session was last
+        used then without an append (a belief or predict), which a restart reads back as
+        the end of its use. Best effort: a failure is logged, never raised."""
+        times = None if at is None else (at, at)
+        try:
+            os.utime(self.directory / _LOG, times)  # by path: the descriptor may be closing
+        except FileNotFoundError:  # closed and deleted meanwhile
+            pass
+        except OSError as e:
+            log.warning("%s: could not mark the log used (%s)", self.directory.name, e)
+
     def write_checkpoint(self, body: dict[str, Any]) -> None:
         """Replace the session's checkpoint (one CRC'd record) atomically: temp file,
         fsync, rename, fsync of the directory. A crash leaves the old one or the new one.
@@ -159,6 +180,9 @@ class BrokenLog:
     def size(self) -> int:
         return -1
 
+    def mark_used(self, at: float | None = None) -> None:
+        pass
+
     def write_checkpoint(self, body: dict[str, Any]) -> None:
         raise LogBrokenError(f"session log refuses checkpoints: {self.broken}")
 
@@ -176,12 +200,19 @@ class StateLock:
     Two instances on one directory would load the same sessions, both append to their
     logs, and diverge; the second to start is refused instead. The lock goes with the
     process (also on kill -9), so a crashed service never leaves a stale one. The file
-    holds the holder's pid, for the message.
+    holds the holder's pid, for the message, and its mtime is the holder's heartbeat
+    (`beat`).
+
+    Attributes:
+        last_alive: the file's mtime as found (wall clock, s), i.e. when the previous
+            holder last beat; None when there was no previous holder.
     """
 
     def __init__(self, state_dir: Path) -> None:
         path = Path(state_dir) / "LOCK"
         path.parent.mkdir(parents=True, exist_ok=True)
+        self._path = path
+        self.last_alive: float | None = None
         self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -193,11 +224,24 @@ class StateLock:
                 f"state directory {Path(state_dir)} is in use by another service (pid"
                 f" {holder}); give each instance its own --state-dir"
             ) from None
+        st = os.fstat(self._fd)
+        if st.st_size > 0:  # a previous holder wrote its pid: its mtime is its last beat
+            self.last_alive = st.st_mtime
         os.ftruncate(self._fd, 0)
         os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
 
+    def beat(self) -> None:
+        """Set the file's mtime to now (this service is alive). Best effort."""
+        if self._fd < 0:
+            return
+        try:
+            os.utime(self._path)  # by path: another thread may be releasing the descriptor
+        except OSError as e:
+            log.warning("could not update the state directory's heartbeat (%s)", e)
+
     def release(self) -> None:
         if self._fd >= 0:
+            self.beat()
             os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = -1
 
@@ -266,6 +310,7 @@ class Store:
         moved aside as corrupt."""
         path = d / _LOG
         (d / f".{_CHECKPOINT}.tmp").unlink(missing_ok=True)  # a checkpoint write cut short
+        used_at = path.stat().st_mtime  # before a cut below changes it
         records, good_end, size, damage, ends = _read_log(path)
         if not damage and (not records or records[0].get("op") != "create"):
             damage = "no readable create record"
@@ -284,7 +329,9 @@ class Store:
                 os.fsync(f.fileno())
             self.cut_tails += 1
         crcs = tuple(c for _, c in ends)
-        return Recovered(d.name, tuple(records), size - good_end, tuple(e for e, _ in ends), crcs)
+        return Recovered(
+            d.name, tuple(records), size - good_end, tuple(e for e, _ in ends), crcs, used_at
+        )
 
     def _aside_name(self, session_id: str) -> Path:
         """``.corrupt-<id>``, or ``.corrupt-<id>-<n>`` when an earlier one is still there."""

@@ -3,6 +3,7 @@ service, real Zenoh on loopback, real files)."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from collections.abc import Iterator
@@ -247,3 +248,56 @@ def test_a_refused_checkpoint_is_dropped_and_a_regrown_log_is_replayed(
     with _running(tmp_path, backend, checkpoint_every=0) as (_, c):
         assert c.info().load["records_replayed"] == 11  # refused by its last record's CRC
         np.testing.assert_array_equal(c.belief(sid).probabilities, live.probabilities)
+
+
+def _log_path(state: Path, sid: str) -> Path:
+    return state / "sessions" / sid / "log.bin"
+
+
+def _set_mtime(path: Path, t: float) -> None:
+    os.utime(path, (t, t))
+
+
+def test_idle_time_carries_over_a_restart_without_the_downtime(
+    tmp_path: Path, backend: Backend
+) -> None:
+    """A restart starts each session's idle clock where the last service left it: from
+    the log's last use to that service's last heartbeat (the LOCK file's mtime); the days
+    with no service running do not count, and the next restart counts on from there."""
+    state = tmp_path / "st"
+    with _running(state, backend) as (_, c):
+        old, recent = (c.create(_scene()).session.session_id for _ in range(2))
+        c.observe(old, _frames(0.0))
+    # as if the service last beat 3 days ago, `old` then idle 3000 s and `recent` 10 s
+    alive = time.time() - 3 * 86400
+    _set_mtime(state / "LOCK", alive)
+    _set_mtime(_log_path(state, old), alive - 3000)
+    _set_mtime(_log_path(state, recent), alive - 10)
+    with _running(state, backend) as (_, c):
+        idle = {s.session_id: s.idle_s for s in c.list_sessions()}
+    assert 3000 <= idle[old] < 3000 + 60 and 10 <= idle[recent] < 10 + 60, idle
+    # the next start counts on from the re-anchored use, not from the 3 days ago
+    with _running(state, backend, idle_timeout_s=1000.0) as (svc, c):
+        deadline = time.monotonic() + 30
+        while old in svc.sessions:
+            assert time.monotonic() < deadline, "the session idle 3000 s never expired"
+            time.sleep(0.1)
+        assert [s.session_id for s in c.list_sessions()] == [recent]
+        assert not (state / "sessions" / old).exists()
+
+
+def test_a_read_marks_the_log_used(tmp_path: Path, backend: Backend) -> None:
+    """belief and predict write nothing, but set the log's mtime (at most every
+    idle_timeout_s / 20), which is what a restart reads as the last use."""
+    state = tmp_path / "st"
+    with _running(state, backend, idle_timeout_s=20.0) as (_, c):
+        sid = c.create(_scene()).session.session_id
+        log_path = _log_path(state, sid)
+        then = time.time() - 5000
+        _set_mtime(log_path, then)
+        time.sleep(1.1)  # past the marking interval (1 s here)
+        c.belief(sid)
+        assert log_path.stat().st_mtime > then + 4000
+    with _running(state, backend, idle_timeout_s=20.0) as (_, c):
+        (info,) = c.list_sessions()
+    assert info.idle_s < 20  # not the 5000 s the old mtime would give
