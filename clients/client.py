@@ -23,7 +23,9 @@ Shapes: N objects, T frames, K candidates.
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -62,6 +64,31 @@ def _checked(data: bytes, key: str) -> dict[str, Any]:
     return obj
 
 
+PUT_MATCH_WAIT_S: float = 1.0
+"""Longest `BrdpnClient.put_frames` waits for a new publisher to find the session's
+subscriber (immediate on loopback; through routers the interest takes a round trip)."""
+
+MAX_PUBLISHERS: int = 64
+"""Frames publishers a client keeps declared (one per session it streams to)."""
+
+
+def _matched(pub: zenoh.Publisher, wait_s: float) -> bool:
+    """Whether a subscriber matches ``pub``, polling up to ``wait_s`` seconds."""
+    deadline = time.monotonic() + wait_s
+    while not pub.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def _undeclare(pub: zenoh.Publisher) -> None:
+    try:
+        pub.undeclare()
+    except Exception as e:  # the session may be closing
+        log.debug("publisher undeclare failed: %s", e)
+
+
 class BrdpnClient:
     """A connection to the service instances reachable through one Zenoh session.
 
@@ -92,8 +119,14 @@ class BrdpnClient:
         if session is None:
             session = zenoh.open(zconf or client_config(zenoh_config, connect=connect))
         self.z = session
+        self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()  # session id ->
+        self._pub_lock = threading.Lock()
 
     def close(self) -> None:
+        with self._pub_lock:
+            pubs, self._publishers = list(self._publishers.values()), OrderedDict()
+        for pub in pubs:
+            _undeclare(pub)
         if self._own:
             self.z.close()
 
@@ -243,13 +276,57 @@ class BrdpnClient:
         )
 
     def put_frames(self, session_id: str, frames: wire.Frames, new_push: bool = False) -> None:
-        """Stream frames without waiting (errors are counted in the session's info);
-        ``new_push`` as in `observe`."""
-        self.z.put(
-            self.keys.session(session_id, "frames"),
-            wire.packb(wire.ObserveRequest(frames, new_push).to_wire()),
-            encoding=zenoh.Encoding(wire.ENCODING),
-        )
+        """Stream frames without waiting for the belief; ``new_push`` as in `observe`.
+
+        The service answers nothing to a put: frames it refuses are counted in the
+        session's info (``put_errors``, ``last_put_error``). A put that no service would
+        receive (the session is closed, expired, never created, or its instance is down)
+        is refused here instead of vanishing: the session's publisher must have a
+        matching subscriber (Zenoh's matching status, waited for up to
+        `PUT_MATCH_WAIT_S` on the first put to a session).
+
+        Raises:
+            ServiceError: ``not_found`` (field ``session``) when nothing subscribes to
+                the session's frames key, ``unavailable`` when no instance is running
+                at all; nothing was sent.
+        """
+        pub = self._publisher(session_id)
+        if not _matched(pub, PUT_MATCH_WAIT_S):
+            if not self.instances(timeout=1.0):
+                raise ServiceError(
+                    wire.ErrorCode.UNAVAILABLE.value,
+                    f"no service instance is running; session {session_id}'s frames were not sent",
+                )
+            raise ServiceError(
+                wire.ErrorCode.NOT_FOUND.value,
+                f"no service takes session {session_id}'s frames (closed, expired or never "
+                "created, or its instance is down); nothing was sent",
+                "session",
+            )
+        pub.put(wire.packb(wire.ObserveRequest(frames, new_push).to_wire()))
+
+    def _publisher(self, session_id: str) -> zenoh.Publisher:
+        """The session's frames publisher, declared once (the last `MAX_PUBLISHERS` kept)."""
+        with self._pub_lock:
+            pub = self._publishers.get(session_id)
+            if pub is not None:
+                self._publishers.move_to_end(session_id)
+                return pub
+            key = self.keys.session(session_id, "frames")
+            pub = self.z.declare_publisher(key, encoding=zenoh.Encoding(wire.ENCODING))
+            self._publishers[session_id] = pub
+            old = None
+            if len(self._publishers) > MAX_PUBLISHERS:
+                old = self._publishers.popitem(last=False)[1]
+        if old is not None:
+            _undeclare(old)
+        return pub
+
+    def _forget_publisher(self, session_id: str) -> None:
+        with self._pub_lock:
+            pub = self._publishers.pop(session_id, None)
+        if pub is not None:
+            _undeclare(pub)
 
     def belief(self, session_id: str) -> wire.BeliefReply:
         return wire.BeliefReply.from_wire(
@@ -300,6 +377,7 @@ class BrdpnClient:
         return [s for r in replies for s in wire.ListReply.from_wire(r).sessions]
 
     def close_session(self, session_id: str) -> wire.CloseReply:
+        self._forget_publisher(session_id)
         return wire.CloseReply.from_wire(
             self._one(self.keys.session(session_id, "close"), "close", wire.EmptyRequest())
         )

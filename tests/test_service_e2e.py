@@ -263,6 +263,32 @@ def test_frames_put_stream_equals_observe(client: BrdpnClient, backend: Backend)
     assert "stale_frames" in info.last_put_error and info.frames_received == len(t)
 
 
+def test_a_put_no_service_takes_is_refused_not_lost(client: BrdpnClient, tmp_path: Path) -> None:
+    """Frames put to a session nobody serves (never created, closed) raise not_found in
+    the client instead of vanishing; with no service running at all, unavailable."""
+    t = np.arange(0, 0.2, 1 / 25)
+    with pytest.raises(ServiceError) as e:
+        client.put_frames("0" * 32, push_frames(t))
+    assert (e.value.code, e.value.field) == ("not_found", "session")
+    sid = client.create(scene()).session.session_id
+    client.put_frames(sid, push_frames(t))  # served: sent
+    client.close_session(sid)
+    # the closed session's subscriber goes just after the close's reply
+    deadline = time.monotonic() + 20
+    while True:
+        try:
+            client.put_frames(sid, push_frames(t + 1.0))
+        except ServiceError as err:
+            assert err.code == "not_found"
+            break
+        assert time.monotonic() < deadline, "puts to a closed session are still sent"
+        time.sleep(0.05)
+    with BrdpnClient(connect=[endpoint(free_port())], timeout=2) as alone:
+        with pytest.raises(ServiceError) as e:
+            alone.put_frames(sid, push_frames(t))
+        assert e.value.code == "unavailable"
+
+
 def _raw(client: BrdpnClient, key: str, payload: bytes) -> tuple[str, str]:
     replies = list(client.z.get(key, payload=payload, timeout=30))
     assert len(replies) == 1, f"expected exactly one reply on {key}, got {len(replies)}"
