@@ -99,6 +99,8 @@ class EvalConfig:
             variant (the ablation section); empty: none.
         ablation_sets: name prefixes of the sets the ablation checkpoints are measured on
             (e.g. ("sparse-fixed-9", "dense")); empty: every sparse and dense set.
+        variants: the relation variants to compare (ids or labels of
+            ``brdpn.eval.VARIANTS``); empty: all of them (`variants_for`).
         command: the command line recorded in the report.
     """
 
@@ -122,11 +124,14 @@ class EvalConfig:
     rescore: RescoreConfig = field(default_factory=RescoreConfig)
     physics_ablation: tuple[tuple[str, str], ...] = ()
     ablation_sets: tuple[str, ...] = ()
+    variants: tuple[str, ...] = ()
     command: str = ""
 
     def __post_init__(self) -> None:
         if not self.models:
             raise ValueError("models: give at least one model")
+        ids = tuple(dict.fromkeys(ev.variant_id(v) for v in self.variants))  # ValueError
+        object.__setattr__(self, "variants", ids)
         if self.max_trajectories < 1:
             raise ValueError(f"max_trajectories must be >= 1, got {self.max_trajectories}")
         if self.query_max < 0:
@@ -416,7 +421,7 @@ def _headline(run: Run) -> list[list[str]]:
                 ev.pool_stats([st for (k, vv), st in shifted.queries.items() if vv == v])
                 for v in ("brdpn", "propnet_gt")
             ]
-            cells.append(" / ".join(_f(p.mean_cm) for p in pooled)
+            cells.append(" / ".join(_f(p.mean_cm) if p.n_entries else "-" for p in pooled)
                          + f" (motion {_f(shifted.physics_gt.motion_cm, 1)})")  # fmt: skip
         else:
             cells.append("-")
@@ -599,7 +604,7 @@ def render_report(run: Run) -> str:
             add(f"**{s.name}, {m}**\n")
             add("| variant | " + " | ".join(f"t={q}" for q in qs) + " |")
             add("|---|" + "---|" * len(qs))
-            for v in ev.VARIANTS:
+            for v in _shown(r):
                 cells = []
                 for q in qs:
                     st = r.queries.get((q, v))
@@ -634,7 +639,7 @@ def render_report(run: Run) -> str:
         add("| model | variant | " + " | ".join(f"+{k}" for k in SHIFTED_COLUMNS) + " | all |")
         add("|---|---|" + "---|" * (len(SHIFTED_COLUMNS) + 1))
         for m, r in shifted:
-            for v in ev.VARIANTS:
+            for v in _shown(r):
                 cells = [_f(r.queries[(k, v)].mean_cm) if (k, v) in r.queries else "-"
                          for k in SHIFTED_COLUMNS]  # fmt: skip
                 pooled = ev.pool_stats([st for (k, vv), st in r.queries.items() if vv == v])
@@ -881,9 +886,18 @@ def _job_cost(spec: str, s: TestSet) -> float:
     return fam * size * (2.5 if spec.startswith("release") else 1.0)
 
 
-def variants_for(spec: str) -> tuple[str, ...]:
-    """The relation variants a model is evaluated with: the released weights skip the
+def _shown(r: ev.SetResult) -> tuple[str, ...]:
+    """The variants measured in ``r``'s relation comparison, in ``VARIANTS`` order."""
+    have = {v for _, v in r.queries}
+    return tuple(v for v in ev.VARIANTS if v in have)
+
+
+def variants_for(spec: str, chosen: Sequence[str] = ()) -> tuple[str, ...]:
+    """The relation variants a model is evaluated with: ``chosen`` (ids, in
+    ``VARIANTS`` order) when given, else all, except that the released weights skip the
     rescoring variants (they cost the most there and are not what the release does)."""
+    if chosen:
+        return tuple(v for v in ev.VARIANTS if v in chosen)
     if spec.startswith("release-"):
         return tuple(v for v in ev.VARIANTS if not v.startswith("brdpn_rs"))
     return ev.VARIANTS
@@ -929,7 +943,7 @@ def _run_job(config: EvalConfig, spec: str, s: TestSet) -> tuple[str, str, int, 
     t0 = time.time()
     proto = protocol_for(s, config.quick)
     result = ev.evaluate_set(
-        model, data, proto, idx, variants_for(spec),
+        model, data, proto, idx, variants_for(spec, config.variants),
         query_trajectories=config.query_limit(s.family), belief_stride=config.belief_stride,
         rescore=config.rescore,
     )  # fmt: skip
@@ -1097,6 +1111,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--ablation-sets", default="",
                     help="comma-separated set-name prefixes for --physics-ablation "
                     "(default: every sparse and dense set)")  # fmt: skip
+    ap.add_argument("--variants", default="",
+                    help="comma-separated relation variants to compare, ids or labels ("
+                    + ", ".join(ev.VARIANTS) + "; default: all)")  # fmt: skip
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(
@@ -1132,6 +1149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if x
             ),
             ablation_sets=tuple(x for x in a.ablation_sets.split(",") if x),
+            variants=tuple(x.strip() for x in a.variants.split(",") if x.strip()),
             command="brdpn-eval " + shlex.join(args),
         )
         run = run_eval(config)

@@ -165,6 +165,21 @@ def test_bad_input_is_refused_and_nothing_is_written(test_sets: Path, tmp_path: 
     assert not out.exists() or not (out / "RESULTS.md").exists()
 
 
+def test_variants_choose_the_baselines_compared(test_sets: Path, tmp_path: Path) -> None:
+    """--variants (ids or labels) restricts the relation comparison to those baselines;
+    an unknown one is refused before anything runs."""
+    assert _run(test_sets, tmp_path, "--sets", "sparse-fixed-4,shifted-fixed", "--gifs", "0",
+                "--variants", "PropNet_gt,propnet_n") == 0  # fmt: skip
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for cell in summary.values():
+        assert {k.split("/")[1] for k in cell["queries"]} == {"propnet_gt", "propnet_n"}
+    md = (tmp_path / "RESULTS.md").read_text()
+    assert "| PropNet_n |" in md and "| BRDPN |" not in md
+    out = tmp_path / "bad"
+    assert _run(test_sets, out, "--variants", "propnet_x") == 2
+    assert not (out / "RESULTS.md").exists()
+
+
 def test_set_names_and_subsampling() -> None:
     assert eval_cli.parse_set_name("sparse-mixed-12") == ("sparse", "mixed", "12")
     assert eval_cli.parse_set_name("dense-fixed-2x4") == ("dense", "fixed", "2x4")
