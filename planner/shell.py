@@ -801,7 +801,15 @@ def _plan_sequence(
             stage_deadline = np.inf
         else:
             margin = cfg.budget_margin * budget  # for the estimates' error (shared CPUs)
-            left = deadline - margin - now - reserve * (n_pushes - p)
+            free = deadline - margin - now
+            if p > 0 and free < reserve:
+                # no time for another push: the sequence ends here (each later push is
+                # re-planned after the robot's next observation anyway)
+                break
+            # this push's winners' IK + Ruckig, and the later pushes' (never more than
+            # half of what is left after this push's)
+            later = min(reserve * (n_pushes - p - 1), 0.5 * max(free - reserve, 0.0))
+            left = free - reserve - later
             stage_deadline = now + max(left, 0.0) * shares[p] / shares[p:].sum()
         sample_budget = None
         if sample_total is not None:
@@ -898,8 +906,10 @@ def _plan_auto(
         why = (f"auto: task, the joints' uncertainty does not change the task: {stake}; explore "
                f"needs goal share < {sc.explore_goal_p:.0%} and spread >= {sc.explore_spread} "
                f"or regret >= {sc.explore_regret}")  # fmt: skip
-        if budget is not None and req.sample_budget is None:  # the rest of the time: search
-            # on from the task plan (the time the exploring search would have had)
+        left = clock.deadline - time.perf_counter() - cfg.budget_margin * (budget or 0.0)
+        if budget is not None and req.sample_budget is None and left > 0.0:
+            # the rest of the time: search on from the task plan (the time the exploring
+            # search would have had)
             warm_task = np.array([c.params for c in task])
             more, _, _ = _plan_sequence(
                 dynamics, scene, req, PlanMode.TASK, task_obj, cfg, clock, rng, stage,
@@ -1056,6 +1066,10 @@ def _result(
     T1 = len(first.hand)
     clock.add("other", t0)
     msg = f"{len(choices)} push(es) planned; first push {robot.trajectory.duration:.2f} s"
+    if len(choices) < req.n_pushes:
+        msg = (f"{len(choices)} of the {req.n_pushes} pushes asked planned (no time left for "
+               f"more; each is re-planned after the next push anyway); first push "
+               f"{robot.trajectory.duration:.2f} s")  # fmt: skip
     spent = time.perf_counter() - clock.start
     if req.time_budget_s is not None and spent > 1.25 * req.time_budget_s:
         msg += (

@@ -293,6 +293,19 @@ def test_two_push_sequence_starts_the_second_from_the_first_outcome() -> None:
     assert np.linalg.norm(second[0] - first_end) < 0.2  # it pushes object 0 again
 
 
+def test_a_sequence_ends_when_its_time_budget_is_spent() -> None:
+    """Past the deadline no later push of a sequence is searched (each would still score
+    a whole population): the plan returns the pushes it had time for and says so, and
+    auto mode does not search on after the task plan."""
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.38), 0.02),))
+    for mode in (PlanMode.TASK, PlanMode.AUTO):
+        req = _req(goal=goal, mode=mode, n_pushes=8, time_budget_s=1e-3, sample_budget=None)
+        res = plan_scene(DYN, _scene([0.5, 0.5, 0.0, 0.0]), req)
+        assert res.ok, res.message
+        assert len(res.sequence) == 1 and "1 of the 8 pushes asked planned" in res.message
+        assert "search continued" not in res.mode_reason
+
+
 def test_warm_start_seeds_the_search() -> None:
     first = plan_scene(DYN, _scene(), _req())
     again = plan_scene(DYN, _scene(), _req(sample_budget=8, warm_start=(first.push.params,)))
