@@ -823,7 +823,11 @@ def _plan_sequence(
             dynamics, stage, layout, objective, cfg, req, rng, clock, stage_deadline,
             sample_budget, stage_warm, cache,
         )  # fmt: skip
-        hard = deadline + 0.5 * budget if budget is not None else np.inf
+        # the call's own hard limit (1.5 x its budget), also for a part of it (auto's task
+        # search): a part's first candidates failing IK must not end the call empty-handed
+        hard = np.inf
+        if budget is not None:
+            hard = max(deadline + 0.5 * budget, 1.5 * clock.deadline - 0.5 * clock.start)
         choice, st, msg = _verify(
             search, stage, dynamics, objective, cache, cfg, req, clock, deadline, hard, layout
         )
