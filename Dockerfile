@@ -23,18 +23,19 @@ RUN pip install . \
     && chown -R brdpn:brdpn /var/lib/brdpn
 
 USER brdpn
+# (the model is the service's default, default-mixed: set BRDPN_MODEL or --model to change it)
 ENV BRDPN_STATE_DIR=/var/lib/brdpn/state \
     BRDPN_ZENOH_CONFIG=/etc/brdpn/zenoh.json5 \
-    BRDPN_MODEL=default-mixed \
     BRDPN_HEALTH_ARGS="--connect tcp/127.0.0.1:7447"
 VOLUME ["/var/lib/brdpn/state"]
 EXPOSE 7447
 
-# health: a real `health` query over Zenoh (set BRDPN_HEALTH_ARGS to
-# "--zenoh-config FILE" when the service needs credentials or TLS, and to
-# "--connect tcp/<router>:7447" when it runs in client mode behind a router)
+# health: a real `health` query over Zenoh to this container's own instance (its id is
+# in the state directory's INSTANCE file), so that behind a router another instance
+# cannot answer for it. Set BRDPN_HEALTH_ARGS to "--zenoh-config FILE" when the service
+# needs credentials or TLS, and to "--connect tcp/<router>:7447" in client mode.
 HEALTHCHECK --interval=30s --timeout=15s --start-period=60s --retries=3 \
-    CMD brdpn-client --timeout 5 $BRDPN_HEALTH_ARGS health
+    CMD brdpn-client --timeout 5 $BRDPN_HEALTH_ARGS --instance-of $BRDPN_STATE_DIR health
 
 ENTRYPOINT ["brdpn-service"]
 CMD ["--no-untrained-fallback"]

@@ -198,6 +198,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", default=wire.PROTOCOL, help="the service's key prefix")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per query")
     p.add_argument("--instance", help="address one instance (info, health, create)")
+    p.add_argument(
+        "--instance-of", metavar="STATE_DIR",
+        help="address the instance serving this state directory (the id in its INSTANCE "
+        "file; what a container's health check uses)",
+    )  # fmt: skip
     sub = p.add_subparsers(dest="cmd", required=True, metavar="command")
     for name in ("info", "health", "instances", "list"):
         sub.add_parser(name, help=_HELP[name], description=_HELP[name])
@@ -394,6 +399,18 @@ def _check_args(args: argparse.Namespace) -> None:
             )
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise BadInputError("--zenoh-config", f"no such file: {args.zenoh_config}")
+    if args.instance_of is not None:
+        if args.instance is not None:
+            raise BadInputError("--instance-of", "give --instance or --instance-of, not both")
+        path = Path(args.instance_of) / "INSTANCE"
+        try:
+            args.instance = path.read_text().strip()
+        except OSError as e:
+            raise BadInputError(
+                "--instance-of", f"cannot read {path} ({e.strerror}): no service started there"
+            ) from None
+        if not wire.INSTANCE_ID_RE.fullmatch(args.instance):
+            raise BadInputError("--instance-of", f"{path} holds no instance id")
     if args.instance is not None and not wire.INSTANCE_ID_RE.fullmatch(args.instance):
         raise BadInputError("--instance", f"not an instance id: {args.instance!r}")
     sid = getattr(args, "session_id", None)

@@ -41,7 +41,7 @@ from service.resample import n_straight_frames, n_timed_frames, straight_path, t
 from service.sessions import Session
 from service.settings import ServiceConfig, load_settings, settings_from_dict
 from service.store import BrokenLog, Recovered, StateDirInUseError, StateLock, Store
-from service.zconf import zenoh_config
+from service.zconf import effective, zenoh_config
 
 log = logging.getLogger("brdpn.service")
 
@@ -134,6 +134,7 @@ class Service:
         """
         self._state_lock = StateLock(self.config.state_dir)
         try:
+            self._state_lock.write_instance(self.instance_id)
             return self._start()
         except BaseException:
             self.close()
@@ -864,12 +865,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         cfg = build_config(args)
-        zenoh_config(cfg.zenoh_config, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect)
+        conf = zenoh_config(cfg.zenoh_config, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect)
     except ValueError as e:
         log.error("%s", e)
         return 2
     if args.check:
         d = asdict(cfg)
+        d["zenoh_effective"] = effective(conf)  # what the session will listen on / connect to
         if not args.router_only:  # the model the service would serve, loaded as it would
             try:
                 backend = load_backend(cfg.model, allow_untrained=cfg.allow_untrained_fallback)
@@ -912,10 +914,12 @@ def _serve(args: argparse.Namespace, cfg: ServiceConfig, stop: threading.Event) 
         log.error("state directory %s unusable: %s", cfg.state_dir, e)
         return 2
     except zenoh.ZError as e:  # e.g. the listen port is taken
+        conf = zenoh_config(cfg.zenoh_config, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect)
+        eff = effective(conf)
         log.error(
             "cannot open the Zenoh session (listen %s, connect %s): %s; choose another "
             "endpoint with --listen / --connect or fix --zenoh-config",
-            list(cfg.listen or ()), list(cfg.connect or ()), e,
+            eff["listen"], eff["connect"], e,
         )  # fmt: skip
         return 2
     try:

@@ -5,6 +5,7 @@ Layout under the state directory::
     sessions/<session_id>/log.bin     one log per session
     LOCK                              held (flock) by the one service using the directory;
                                       its mtime is the service's heartbeat
+    INSTANCE                          the instance id of the service that last started here
 
 A log is a sequence of records ``[u32 length][u32 crc32][msgpack body]`` (little-endian).
 Record 0 is ``{"op": "create", ...}`` (the scene and creation time), every later one
@@ -229,6 +230,14 @@ class StateLock:
             self.last_alive = st.st_mtime
         os.ftruncate(self._fd, 0)
         os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+
+    def write_instance(self, instance_id: str) -> None:
+        """Write ``<state_dir>/INSTANCE``: the id of the instance serving this directory
+        (atomically; a container's health check reads it to ask this instance itself)."""
+        path = self._path.with_name("INSTANCE")
+        tmp = path.with_name(".INSTANCE.tmp")
+        tmp.write_text(f"{instance_id}\n")
+        os.replace(tmp, path)
 
     def beat(self) -> None:
         """Set the file's mtime to now (this service is alive). Best effort."""

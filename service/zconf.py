@@ -4,7 +4,7 @@ Without a config file the session is a peer on loopback with multicast and gossi
 scouting off (``service/config/peer-loopback.json5`` holds the same settings). A Zenoh
 JSON5 config file (authentication, TLS, access control, client mode against a router)
 is passed through unchanged; the ``mode``, ``listen`` and ``connect`` arguments, when
-given, override its values.
+given, override its values. In client mode without a file nothing is listened on.
 """
 
 from __future__ import annotations
@@ -43,7 +43,9 @@ def zenoh_config(
         conf.insert_json5("mode", '"peer"')
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
-        conf.insert_json5("listen/endpoints", json.dumps(list(DEFAULT_LISTEN)))
+        # a client listens nowhere (it reaches the network through its router)
+        default_listen = [] if mode == "client" else list(DEFAULT_LISTEN)
+        conf.insert_json5("listen/endpoints", json.dumps(default_listen))
         conf.insert_json5("connect/endpoints", "[]")
     if mode is not None:
         if mode not in ("peer", "client", "router"):
@@ -71,3 +73,13 @@ def client_config(
     return zenoh_config(
         None, mode=mode or "peer", listen=[], connect=list(connect or DEFAULT_LISTEN)
     )
+
+
+def effective(conf: zenoh.Config) -> dict[str, object]:
+    """What a config will do, as JSON values: ``mode`` (None: Zenoh's default, peer),
+    ``listen`` and ``connect`` endpoints (a list, or a map per mode as Zenoh allows)."""
+    return {
+        "mode": json.loads(conf.get_json("mode")),
+        "listen": json.loads(conf.get_json("listen/endpoints")),
+        "connect": json.loads(conf.get_json("connect/endpoints")),
+    }

@@ -251,3 +251,13 @@ def test_cli_help_explains_the_commands_and_file_formats() -> None:
         capture_output=True, text=True, check=False, timeout=60,
     )  # fmt: skip
     assert "per pair: joint-type probabilities" in top.stdout and "bad_input" in top.stdout
+
+
+def test_instance_of_reads_the_state_directorys_instance(
+    port: int, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    rc, out = cli(port, "--instance-of", str(tmp_path / "none"), "health", capsys=capsys)
+    assert rc == 2 and out["error"]["field"] == "--instance-of"
+    (tmp_path / "INSTANCE").write_text("not an id!\n")
+    rc, out = cli(port, "--instance-of", str(tmp_path), "health", capsys=capsys)
+    assert rc == 2 and "holds no instance id" in out["error"]["message"]

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from service.local import endpoint, free_port
 from service.model import load_backend
@@ -94,26 +95,44 @@ def test_entrypoint_command_runs_and_reads_the_baked_config(tmp_path: Path) -> N
     assert bad.returncode == 2 and "zenoh_config" in bad.stderr
 
 
-def test_healthcheck_command_queries_health(tmp_path: Path) -> None:
+def test_healthcheck_asks_the_containers_own_instance(tmp_path: Path) -> None:
+    """The HEALTHCHECK command, run as the image would (its env substituted), is healthy
+    only while the instance serving its state directory answers: behind a router another
+    instance must not answer for a dead one (both client mode, as in docs/SERVICE.md)."""
     df = _dockerfile()
     hc = df["HEALTHCHECK"][0]
-    cmd = shlex.split(hc[hc.index("CMD") + 3 :])
-    port = free_port()
-    args = _env(df)["BRDPN_HEALTH_ARGS"].replace("7447", str(port))
-    cmd = [a for c in cmd for a in (shlex.split(args) if c == "$BRDPN_HEALTH_ARGS" else [c])]
+    words = shlex.split(hc[hc.index("CMD") + 3 :])
+    rport = free_port()
+    env = {**_env(df), "BRDPN_STATE_DIR": str(tmp_path / "a")}
+    env["BRDPN_HEALTH_ARGS"] = f"--connect {endpoint(rport)}"  # client mode: the router
+    cmd = [a for w in words for a in (shlex.split(env[w[1:]]) if w.startswith("$") else [w])]
     exe = shutil.which(cmd[0])
     base = [exe] if exe else [sys.executable, "-m", "clients.cli"]
-    down = subprocess.run(
-        [*base, *cmd[1:]], capture_output=True, text=True, timeout=60, check=False
-    )
-    assert down.returncode != 0  # nothing listens yet: unhealthy
-    cfg = ServiceConfig(state_dir=tmp_path, model="untrained", listen=(endpoint(port),))
-    with Service(cfg, load_backend("untrained")):
-        up = subprocess.run(
+
+    def check() -> subprocess.CompletedProcess:
+        return subprocess.run(
             [*base, *cmd[1:]], capture_output=True, text=True, timeout=60, check=False
         )
-    assert up.returncode == 0, up.stdout + up.stderr
-    assert json.loads(up.stdout)["status"] in ("ok", "degraded")
+
+    assert check().returncode != 0  # nothing started there yet: unhealthy
+    router = zenoh.open(zenoh_config(None, mode="router", listen=[endpoint(rport)]))
+    backend = load_backend("untrained")
+    via = (endpoint(rport),)
+    try:
+        a = Service(ServiceConfig(state_dir=tmp_path / "a", model="untrained", mode="client",
+                                  connect=via), backend).start()  # fmt: skip
+        b = Service(ServiceConfig(state_dir=tmp_path / "b", model="untrained", mode="client",
+                                  connect=via), backend).start()  # fmt: skip
+        try:
+            up = check()
+            assert up.returncode == 0, up.stdout + up.stderr
+            assert json.loads(up.stdout)["instance_id"] == a.instance_id
+        finally:
+            a.close()
+        assert check().returncode != 0  # a is gone; b alone must not make it healthy
+        b.close()
+    finally:
+        router.close()
 
 
 @pytest.mark.parametrize("name", ["peer-loopback.json5", "client-router.json5"])

@@ -680,10 +680,11 @@ def test_instances_behind_a_router(tmp_path: Path, backend: Backend) -> None:
 
     rport = free_port()
     router = zenoh.open(zenoh_config(None, mode="router", listen=[endpoint(rport)], connect=[]))
-    insts = [
-        start(tmp_path / f"i{k}", backend, mode="client", listen=(), connect=(endpoint(rport),))[0]
-        for k in range(2)
-    ]
+    # no listen given, as from the command line: a client listens nowhere (before, both
+    # took the peer default 127.0.0.1:7447 and the second could not start)
+    via = (endpoint(rport),)
+    insts = [start(tmp_path / f"i{k}", backend, mode="client", listen=None, connect=via)[0]
+             for k in range(2)]  # fmt: skip
     try:
         conf = client_config(mode="client", connect=[endpoint(rport)])
         with BrdpnClient(conf, timeout=30) as c:

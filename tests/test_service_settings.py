@@ -99,3 +99,29 @@ def test_main_puts_its_signal_handlers_back(tmp_path: Path) -> None:
     state = ["--state-dir", str(tmp_path / "s"), "--listen", endpoint(free_port())]
     assert main(["--model", "default-mixd", *state]) == 2
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+
+
+def test_flags_beat_the_environment_which_beats_the_settings_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    f = tmp_path / "s.json"
+    f.write_text(json.dumps({"prefix": "file/p", "state_dir": str(tmp_path / "file"),
+                             "idle_timeout_s": 7}))  # fmt: skip
+    monkeypatch.setenv("BRDPN_PREFIX", "env/p")
+    monkeypatch.setenv("BRDPN_STATE_DIR", str(tmp_path / "env"))
+    argv = ["--settings", str(f), "--router-only", "--check"]
+    assert main([*argv, "--state-dir", str(tmp_path / "flag")]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert (got["prefix"], got["state_dir"]) == ("env/p", str(tmp_path / "flag"))
+    assert got["idle_timeout_s"] == 7  # the file still sets what nothing else does
+
+
+def test_client_mode_listens_nowhere_by_default(capsys: pytest.CaptureFixture) -> None:
+    argv = ["--mode", "client", "--connect", "tcp/127.0.0.1:9", "--router-only", "--check"]
+    assert main(argv) == 0
+    eff = json.loads(capsys.readouterr().out)["zenoh_effective"]
+    assert eff == {"mode": "client", "listen": [], "connect": ["tcp/127.0.0.1:9"]}
+    assert main(["--router-only", "--check"]) == 0
+    assert json.loads(capsys.readouterr().out)["zenoh_effective"]["listen"] == [
+        "tcp/127.0.0.1:7447"
+    ]
