@@ -3,17 +3,28 @@
 A checkpoint ``stem`` is two files, ``stem.safetensors`` (tensors only, flat names such as
 ``physics.relation_encoder.layers.0.weight``) and ``stem.json`` (configs, recipe, metrics,
 and the non-tensor part of an optimiser state). Nothing is ever unpickled.
+
+The JSON names the SHA-256 of the weights it belongs with (``weights_sha256``), so a
+pair from two different saves is never loaded as one: `save` writes both to temporary
+files and renames the weights first, then the JSON, and `load` completes a save that was
+cut between the two renames (the new JSON is still in its temporary file) or refuses the
+pair. Checkpoints written before the digest (the shipped models') load unchecked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load as load_bytes
+from safetensors.torch import save_file
+
+log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 
@@ -41,10 +52,8 @@ def meta_path(stem: str | os.PathLike) -> Path:
     return s.with_name(s.name + ".json")
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+def _tmp(path: Path) -> Path:
+    return path.with_name(path.name + ".tmp")
 
 
 def save(
@@ -52,19 +61,40 @@ def save(
     tensors: dict[str, torch.Tensor],
     meta: dict[str, Any],
 ) -> Path:
-    """Write ``stem.safetensors`` and ``stem.json`` (atomically, each via a temp file).
+    """Write ``stem.safetensors`` and ``stem.json`` as one pair (see the module docstring):
+    a failure before the renames (a tensor or a JSON value that cannot be written) leaves
+    the old pair as it was; a crash between them is completed by the next `load`.
 
     Returns the stem path.
+
+    Raises:
+        TypeError, ValueError: ``meta`` is not JSON-able (nothing was replaced).
     """
     stem = stem_of(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
+    weights, mpath = weights_path(stem), meta_path(stem)
     flat = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    tmp = stem.with_name(stem.name + ".safetensors.tmp")
-    save_file(flat, str(tmp))
-    os.replace(tmp, weights_path(stem))
-    meta = {"format_version": FORMAT_VERSION, **meta}
-    _atomic_write_text(meta_path(stem), json.dumps(meta, indent=1, sort_keys=True))
+    save_file(flat, str(_tmp(weights)))
+    try:
+        digest = hashlib.sha256(_tmp(weights).read_bytes()).hexdigest()
+        text = json.dumps(
+            {"format_version": FORMAT_VERSION, **meta, "weights_sha256": digest},
+            indent=1, sort_keys=True,
+        )  # fmt: skip
+        _tmp(mpath).write_text(text)
+    except BaseException:
+        _tmp(weights).unlink(missing_ok=True)
+        raise
+    os.replace(_tmp(weights), weights)
+    os.replace(_tmp(mpath), mpath)  # the pair is committed here
     return stem
+
+
+def _read_meta(path: Path) -> dict[str, Any]:
+    meta = json.loads(path.read_text())
+    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: format_version must be {FORMAT_VERSION}")
+    return meta
 
 
 def load(stem: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -72,17 +102,31 @@ def load(stem: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, An
 
     Raises:
         FileNotFoundError: if either file is missing.
-        ValueError: if the JSON is not a checkpoint of a known format version.
+        ValueError: if the JSON is not a checkpoint of a known format version, or it names
+            other weights than the file holds (and no cut save can be completed).
     """
     stem = stem_of(stem)
     weights, mpath = weights_path(stem), meta_path(stem)
     for p in (weights, mpath):
         if not p.is_file():
             raise FileNotFoundError(f"checkpoint file missing: {p}")
-    meta = json.loads(mpath.read_text())
-    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{mpath}: format_version must be {FORMAT_VERSION}")
-    return load_file(str(weights)), meta
+    meta = _read_meta(mpath)
+    data = weights.read_bytes()
+    want = meta.get("weights_sha256")
+    if want is not None:
+        got = hashlib.sha256(data).hexdigest()
+        if got != want:
+            pending = _tmp(mpath)
+            if pending.is_file() and _read_meta(pending).get("weights_sha256") == got:
+                log.warning("%s: completing a save that was cut before its JSON", stem)
+                os.replace(pending, mpath)
+                meta = _read_meta(mpath)
+            else:
+                raise ValueError(
+                    f"{weights}: the weights are not the ones {mpath.name} names (sha256 "
+                    f"{got[:12]}..., expected {want[:12]}...): the pair comes from two saves"
+                )
+    return load_bytes(data), meta
 
 
 def prefixed(prefix: str, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -352,6 +352,33 @@ def test_dotted_checkpoint_names_keep_their_whole_name(model: BRDPN, tmp_path: P
     assert BRDPN.load(tmp_path / "m-alpha0.5.safetensors").prior_correction == 0.5
 
 
+def test_a_checkpoint_pair_is_never_mixed_from_two_saves(model: BRDPN, tmp_path: Path) -> None:
+    """A save that fails on its metadata replaces nothing; a save cut between its two
+    renames is completed by the next load; weights from another save are refused."""
+    stem = model.save(tmp_path / "m")
+    version = BRDPN.load(stem).meta["version"]
+    other = BRDPN.untrained(seed=3)
+    with pytest.raises(TypeError):
+        other.save(stem, note=np.float32(1))  # not JSON-able: fails before any rename
+    back = BRDPN.load(stem)
+    assert back.meta["version"] == version
+    torch.testing.assert_close(back.physics.state_dict(), model.physics.state_dict())
+    # a save cut after its weights were renamed: the new JSON is still pending
+    newer = other.save(tmp_path / "n")
+    (tmp_path / "m.json").replace(tmp_path / "keep.json")
+    (tmp_path / "n.json").replace(tmp_path / "m.json.tmp")
+    (tmp_path / "n.safetensors").replace(tmp_path / "m.safetensors")
+    (tmp_path / "keep.json").replace(tmp_path / "m.json")
+    done = BRDPN.load(stem)  # completes the cut save
+    torch.testing.assert_close(done.physics.state_dict(), other.physics.state_dict())
+    assert not (tmp_path / "m.json.tmp").exists() and newer.name == "n"
+    # the weights of some other save, no pending JSON: refused, not loaded as this one
+    model.save(tmp_path / "o")
+    (tmp_path / "o.safetensors").replace(tmp_path / "m.safetensors")
+    with pytest.raises(ValueError, match="two saves"):
+        BRDPN.load(stem)
+
+
 def test_a_new_push_restarts_the_history_velocity_and_rescoring_window(model: BRDPN) -> None:
     d, (pos_a, hand_a), (pos_b, hand_b) = _two_pushes()
     a = model.observe(model.new_belief(d), pos_a, hand_a)
