@@ -61,7 +61,7 @@ class PlanStatus(str, Enum):
     """Outcome code of a plan (after MoveIt's error codes)."""
 
     SUCCESS = "success"
-    GOAL_ALREADY_MET = "goal_already_met"  # predicted and current state already meet the goal
+    GOAL_ALREADY_MET = "goal_already_met"  # met now and where the objects come to rest
     NO_REACHABLE_CANDIDATE = "no_reachable_candidate"  # every candidate failed IK/limits/timing
     TIMED_OUT = "timed_out"  # the budget ran out before any candidate was scored and verified
     INVALID_GOAL = "invalid_goal"  # used by the service when plan() raises for a goal field

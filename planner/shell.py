@@ -953,6 +953,29 @@ def _plan_auto(
     return _result(explored, PlanMode.EXPLORE, why, req, cfg, scene, clock, version, stage)
 
 
+REST_SPEED: float = 0.05
+"""m/s: objects all slower than this are at rest (a few mm of observation noise per
+frame stays below it); faster ones may still leave the goal."""
+
+SETTLE_FRAMES: int = 25
+"""Frames (1.25 s) a moving scene is rolled out, pusher away, to see where it comes to rest."""
+
+
+def _goal_met_at_rest(dynamics: Dynamics, scene: Scene, stage: _Stage, goal: Goal | None) -> bool:
+    """Whether the goal is met now and stays met: with every object at rest, now; with
+    some still moving, also where the model predicts them after `SETTLE_FRAMES` frames
+    with the pusher far away (at the belief's weighted mean)."""
+    if not goal_met_now(scene.pos, goal):
+        return False
+    if float(np.linalg.norm(scene.vel, axis=-1).max(initial=0.0)) <= REST_SPEED:
+        return True
+    away = scene.pos.mean(0) + 10.0  # beyond any edge cutoff: the pusher plays no part
+    hand = np.broadcast_to(away, (1, SETTLE_FRAMES + 1, 2)).copy()
+    traj = dynamics(stage.pos0, stage.vel0, hand, stage.hyps)  # (H, 1, T+1, N, 2)
+    rest = np.einsum("h,hnd->nd", stage.weights, traj[:, 0, -1])
+    return goal_met_now(rest, goal)
+
+
 def plan_scene(
     dynamics: Dynamics,
     scene: Scene,
@@ -972,13 +995,6 @@ def plan_scene(
     clock = _Clock(start, start + (budget if budget is not None else np.inf))
     rng = np.random.default_rng(req.seed)
     mode, reason = _requested(req, scene.belief)
-    if mode is not PlanMode.EXPLORE and goal_met_now(scene.pos, req.goal):
-        if mode is PlanMode.AUTO:
-            reason = "auto: task, the goal is already met"
-        return _empty_result(
-            PlanStatus.GOAL_ALREADY_MET, "the current state already meets the goal",
-            PlanMode.TASK, reason, req, cfg, scene, clock, model_version,
-        )  # fmt: skip
     t0 = time.perf_counter()
     hyps, weights = sample_hypotheses(scene.belief, req.n_hypotheses, rng)
     H = len(weights)
@@ -990,6 +1006,13 @@ def plan_scene(
         q_start=np.asarray(req.q_start, dtype=float),
     )
     clock.add("other", t0)
+    if mode is not PlanMode.EXPLORE and _goal_met_at_rest(dynamics, scene, stage, req.goal):
+        if mode is PlanMode.AUTO:
+            reason = "auto: task, the goal is already met"
+        return _empty_result(
+            PlanStatus.GOAL_ALREADY_MET, "the current state already meets the goal",
+            PlanMode.TASK, reason, req, cfg, scene, clock, model_version,
+        )  # fmt: skip
     warm = np.asarray(req.warm_start, dtype=float) if req.warm_start else None
     n_p = cand.n_params(cfg.push)
     if warm is not None and (warm.ndim != 2 or warm.shape[-1] != n_p):

@@ -306,6 +306,26 @@ def test_a_sequence_ends_when_its_time_budget_is_spent() -> None:
         assert "search continued" not in res.mode_reason
 
 
+def test_a_goal_met_by_a_sliding_object_is_not_already_met() -> None:
+    """goal_already_met needs the goal met where the objects come to rest: an object
+    sliding through its target (dynamics that keep it going) gets a plan instead."""
+
+    def sliding(pos0: np.ndarray, vel0: np.ndarray, hand: np.ndarray, hyps: np.ndarray):
+        steps = np.arange(hand.shape[1])[:, None, None] * 0.05  # (T+1, 1, 1) s
+        traj = pos0[:, None, None] + vel0[:, None, None] * steps  # (H, 1, T+1, N, 2)
+        return np.broadcast_to(traj, (len(pos0), hand.shape[0], *traj.shape[2:])).copy()
+
+    goal = Goal(targets=(ObjectTarget(0, (0.0, 0.0), 0.03),))
+    at_rest = _scene()
+    assert plan_scene(sliding, at_rest, _req(goal=goal)).status is PlanStatus.GOAL_ALREADY_MET
+    moving = replace(at_rest, vel=np.array([[0.6, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    res = plan_scene(sliding, moving, _req(goal=goal, sample_budget=8))
+    assert res.status is not PlanStatus.GOAL_ALREADY_MET, res.message
+    # slow enough to stop inside the tolerance: already met
+    creeping = replace(at_rest, vel=np.array([[0.04, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    assert plan_scene(sliding, creeping, _req(goal=goal)).status is PlanStatus.GOAL_ALREADY_MET
+
+
 def test_warm_start_seeds_the_search() -> None:
     first = plan_scene(DYN, _scene(), _req())
     again = plan_scene(DYN, _scene(), _req(sample_budget=8, warm_start=(first.push.params,)))
