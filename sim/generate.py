@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Iterable
@@ -84,6 +85,17 @@ class GenConfig:
             raise ValueError(f"scenes: must be >= 1, got {self.scenes}")
         if self.trajectories < 0 or self.frames < 0:
             raise ValueError("trajectories, frames: must be >= 0")
+        if self.seed < 0:
+            raise ValueError(f"seed: must be >= 0, got {self.seed}")
+        if self.solver_iterations < 1:
+            raise ValueError(f"solver_iterations: must be >= 1, got {self.solver_iterations}")
+        if not (math.isfinite(self.speed) and 0.0 < self.speed <= 2.0):
+            raise ValueError(f"speed: must be in (0, 2] m/s, got {self.speed}")
+        if self.family == "sparse" and self.joints_per_scene > self.objects - 1:
+            raise ValueError(
+                f"joints_per_scene: at most objects - 1 = {self.objects - 1} (a forest), "
+                f"got {self.joints_per_scene}"
+            )
 
     @property
     def n_trajectories(self) -> int:
@@ -246,6 +258,10 @@ def _check_manifest(out: Path, cfg: GenConfig) -> dict[str, Any] | None:
     fields = {f.name: f.default for f in dataclasses.fields(GenConfig)}
     # a key the set's manifest lacks was added later: the set was made with its default
     diff = [k for k, v in cfg.to_json().items() if old.get(k, fields[k]) != v]
+    if diff and not any((out / ds.SHARD_DIR).glob("*.h5")):
+        # nothing generated under the old config (it failed at its first scene): start over
+        log.info("%s: replacing the manifest of a run that wrote no scene", out)
+        return None
     if diff:
         k = diff[0]
         was = old.get(k, fields[k])

@@ -31,3 +31,21 @@ def test_generate_info_show(tmp_path: Path, capsys) -> None:
     assert main(["show", str(out), "--scene", "5", "--out", str(show)]) == 2
     assert "no scene 5" in capsys.readouterr().err
     assert main(["info", str(tmp_path)]) == 2  # not a data set: clear error, exit 2
+
+
+def test_bad_generate_arguments_are_refused_before_anything_is_written(
+    tmp_path: Path, capsys
+) -> None:
+    """Values the simulator would fail on at the first scene are refused up front, and a
+    run that wrote no scene does not lock its folder to its config."""
+    out = tmp_path / "set"
+    base = ["generate", "--scenes", "1", "--seed", "0", "--frames", "10", "--trajectories", "1",
+            "--out", str(out), "--workers", "1", "--quiet"]  # fmt: skip
+    for bad in (["--speed", "0"], ["--seed", "-1"], ["--solver-iterations", "0"],
+                ["--objects", "4", "--joints-per-scene", "9"]):  # fmt: skip
+        assert main([*base, *bad]) == 2, bad
+        assert not (out / ds.MANIFEST).exists(), bad
+    capsys.readouterr()
+    assert main([*base, "--objects", "40"]) != 0  # fails at its first scene: no room
+    assert main([*base, "--objects", "3"]) == 0  # the corrected command is not refused
+    assert len(ds.load(out)) == 1
