@@ -236,7 +236,17 @@ def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndar
         raise ValueError(f"{name} must have shape {want}, got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} contains non-finite values")
+    if a.size and float(np.abs(a).max()) > MAX_ABS_VALUE:
+        raise ValueError(
+            f"{name} has values beyond +-{MAX_ABS_VALUE:g} (metres or m/frame: far off any "
+            "table; the nets' float32 arithmetic would overflow)"
+        )
     return a
+
+
+MAX_ABS_VALUE: float = 1e6
+"""Largest magnitude `BRDPN` takes in a position, size or path (m): squares of it stay
+finite in float32 (1e20 turned the belief state to NaN for good)."""
 
 
 def _net_id(net: torch.nn.Module) -> str:
@@ -880,9 +890,15 @@ class BRDPN:
             or n_hypotheses < 1
         ):
             raise ValueError(f"n_hypotheses must be a positive integer, got {n_hypotheses!r}")
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"rng must be a numpy Generator, got {type(rng).__name__}")
         N = state.n_objects
         hp = _as_float_array("hand_paths", hand_paths, (None, None, 2))
         K, T1, _ = hp.shape
+        if K < 1 or T1 < 2:
+            raise ValueError(
+                f"hand_paths must hold at least one path of at least 2 points, got {hp.shape}"
+            )
         b = self.belief(state) if rescore is None else self.rescored_belief(state, rescore)
         iu, ju = np.triu_indices(N, 1)
         pu = b[iu, ju]  # (U, C)

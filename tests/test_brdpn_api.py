@@ -88,6 +88,15 @@ def test_bad_inputs_raise_value_errors_naming_the_field(model: BRDPN) -> None:
         model.observe(s, np.full_like(pos, np.nan), hand)
     with pytest.raises(ValueError, match="observe"):
         model.predict(s, np.zeros((1, 5, 2)), 4, np.random.default_rng(0))
+    huge = pos.copy()
+    huge[0, 1] = (1e20, 0.0)  # finite, but its square overflows float32: NaN for good
+    with pytest.raises(ValueError, match="pos has values beyond"):
+        model.observe(s, huge, hand)
+    seen = model.observe(s, pos, hand)
+    with pytest.raises(ValueError, match="at least one path"):
+        model.predict(seen, np.zeros((0, 5, 2)), 4, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="rng must be"):
+        model.predict(seen, np.zeros((1, 5, 2)), 4, None)  # type: ignore[arg-type]
 
 
 def test_a_belief_state_is_refused_by_another_belief_net() -> None:
