@@ -183,6 +183,11 @@ class TrainConfig:
             raise ValueError("TrainConfig.init: release weights need arch='release'")
         if self.budget_min <= 0:
             raise ValueError("TrainConfig.budget_min must be positive")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(
+                f"TrainConfig.max_steps must be >= 1 (or unset: the budget alone), got "
+                f"{self.max_steps}"
+            )
         if not (np.isfinite(self.belief_noise_m) and 0.0 <= self.belief_noise_m < 0.05):
             raise ValueError(
                 "TrainConfig.belief_noise_m must be in [0, 0.05) metres, "
@@ -596,6 +601,15 @@ def initial_net(tc: TrainConfig) -> PhysicsNet | BeliefNet:
     return net
 
 
+class ResumeError(ValueError):
+    """A ``resume`` that cannot continue the run found in the output directory."""
+
+
+RESUME_MAY_CHANGE: tuple[str, ...] = ("budget_min", "max_steps")
+"""The `TrainConfig` fields a resumed run may set differently from the run it continues
+(how much longer to go); any other difference is refused."""
+
+
 def train(
     tc: TrainConfig,
     train_set: TrajectorySet,
@@ -619,7 +633,18 @@ def train(
         tensors, meta = checkpoint.load(last_stem)
         old = TrainConfig.from_dict(meta["train_config"])
         if (old.net, old.joints, old.arch) != (tc.net, tc.joints, tc.arch):
-            raise ValueError(f"resume: {last_stem} is a {old.net}/{old.joints}/{old.arch} run")
+            raise ResumeError(f"resume: {last_stem} is a {old.net}/{old.joints}/{old.arch} run")
+        changed = [
+            f.name for f in dataclasses.fields(TrainConfig)
+            if f.name not in RESUME_MAY_CHANGE and getattr(old, f.name) != getattr(tc, f.name)
+        ]  # fmt: skip
+        if changed:
+            k = changed[0]
+            raise ResumeError(
+                f"resume: {last_stem} was trained with {k}={getattr(old, k)!r}, this run asks "
+                f"for {getattr(tc, k)!r}; resume with the run's settings (only "
+                f"{', '.join(RESUME_MAY_CHANGE)} may change) or start a new --out"
+            )
         cfg_cls = PhysicsConfig if tc.net == "physics" else BeliefConfig
         net = build_net(config_from_dict(cfg_cls, meta["net_config"]))
         net.load_state_dict(checkpoint.unprefixed("net", tensors))

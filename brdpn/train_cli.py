@@ -29,7 +29,7 @@ from brdpn.belief_net import BeliefNet
 from brdpn.data import TrajectorySet, load_dataset
 from brdpn.physics import PhysicsNet
 from brdpn.toy import toy_set
-from brdpn.train import TrainConfig, load_trained_net, train
+from brdpn.train import ResumeError, TrainConfig, load_trained_net, train
 
 log = logging.getLogger("brdpn.train_cli")
 
@@ -97,6 +97,10 @@ def _train(args: argparse.Namespace) -> int:
         if not args.data or not (args.val or args.val_split > 0):
             print("brdpn-train: --data and --val (or --val-split) are required", file=sys.stderr)
             return 2
+        if not args.val and not 0.0 < args.val_split < 1.0:
+            print(f"brdpn-train: --val-split must be in (0, 1), got {args.val_split}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
         train_set = _load_sets(args.data, args.allow_partial)
         recipe = {"train": args.data, "val": args.val, "allow_partial": args.allow_partial}
         if args.val:
@@ -105,12 +109,22 @@ def _train(args: argparse.Namespace) -> int:
             n_val = max(1, round(len(train_set) * args.val_split))
             n_val = max(4, n_val - n_val % 4)
             idx = np.arange(len(train_set))
+            if n_val >= len(train_set):
+                print(f"brdpn-train: --val-split {args.val_split} holds out all "
+                      f"{len(train_set)} trajectories (4 at least): nothing left to train on",
+                      file=sys.stderr)  # fmt: skip
+                return 2
             val_set, train_set = train_set.subset(idx[-n_val:]), train_set.subset(idx[:-n_val])
             recipe["val"] = f"last {n_val} trajectories of the training set (held out)"
         recipe["n_train_trajectories"] = len(train_set)
-    result = train(
-        tc, train_set, val_set, args.out, resume=args.resume, data_recipe=recipe, device=args.device
-    )
+    try:
+        result = train(
+            tc, train_set, val_set, args.out, resume=args.resume, data_recipe=recipe,
+            device=args.device,
+        )  # fmt: skip
+    except ResumeError as e:  # a --resume with other settings than the run's
+        print(f"brdpn-train: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(result, indent=1))
     return 0
 

@@ -95,6 +95,11 @@ def test_resume_continues_exactly(toy: tuple, tmp_path: Path) -> None:
             tmp_path / "b",
             resume=True,
         )
+    with pytest.raises(ValueError, match="trained with batch_size=8, this run asks for 16"):
+        train(TrainConfig(**{**kw, "batch_size": 16}, max_steps=30), tr, va, tmp_path / "b",
+              resume=True)  # fmt: skip
+    with pytest.raises(ValueError, match="max_steps must be >= 1"):
+        TrainConfig(**kw, max_steps=0)
 
 
 def test_resume_after_a_stop_between_evaluations_continues_exactly(
