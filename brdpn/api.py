@@ -509,8 +509,14 @@ class BRDPN:
             raise ValueError("diameters: need at least one object")
         if np.any(d <= 0):
             raise ValueError("diameters must be positive (metres)")
-        if not (np.isfinite(hand_diameter) and hand_diameter > 0):
-            raise ValueError(f"hand_diameter must be positive, got {hand_diameter!r}")
+        try:
+            if isinstance(hand_diameter, (str, bytes, bool, np.bool_)):
+                raise TypeError
+            hd = float(hand_diameter)  # a number or a 0-d array
+        except (TypeError, ValueError):
+            hd = math.nan
+        if not (math.isfinite(hd) and hd > 0):
+            raise ValueError(f"hand_diameter must be a positive number, got {hand_diameter!r}")
         mask = np.zeros((N, N, NUM_JOINT_CLASSES), dtype=bool)
         mask[..., : self.model_classes] = True
         if allowed is not None:
@@ -766,9 +772,10 @@ class BRDPN:
             hypotheses (H, N, N) int classes -> (H,) summing to 1
         """
         h = np.asarray(hypotheses)
+        N = state.n_objects
+        if h.ndim != 3 or h.shape[0] < 1 or h.shape[1:] != (N, N):
+            raise ValueError(f"hypotheses must have shape (H, {N}, {N}), got {h.shape}")
         if state.recent_pos is None:
-            if h.ndim != 3 or h.shape[0] < 1:
-                raise ValueError(f"hypotheses must have shape (H, N, N), got {h.shape}")
             return np.full(h.shape[0], 1.0 / h.shape[0])
         return hypothesis_weights(
             self.physics, h, self.belief(state), state.recent_pos, state.recent_hand,
@@ -820,8 +827,14 @@ class BRDPN:
             raise ValueError(f"hand_paths: need at least one path of one point, got {hp.shape}")
         if np.any(d <= 0):
             raise ValueError("diameters must be positive (metres)")
-        if not (np.isfinite(hand_diameter) and hand_diameter > 0):
-            raise ValueError(f"hand_diameter must be positive, got {hand_diameter!r}")
+        try:
+            if isinstance(hand_diameter, (str, bytes, bool, np.bool_)):
+                raise TypeError
+            hd = float(hand_diameter)  # a number or a 0-d array
+        except (TypeError, ValueError):
+            hd = math.nan
+        if not (math.isfinite(hd) and hd > 0):
+            raise ValueError(f"hand_diameter must be a positive number, got {hand_diameter!r}")
         if r.shape[0] not in (1, K):
             raise ValueError(f"relations must have 1 or K={K} rows, got {r.shape[0]}")
         _check_relations(r)

@@ -159,7 +159,8 @@ _HELP = {
     "health": "status of one instance (exit 3 when none answers)",
     "instances": "ids of the live instances (liveliness tokens)",
     "list": "every session of every instance",
-    "create": "create a belief session for a scene; prints its session_id",
+    "create": "create a belief session for a scene; prints the reply: the session's info "
+    "(its session_id first) and its keys",
     "observe": "append observed frames; prints the belief",
     "belief": "per pair: joint-type probabilities, entropy, most likely type",
     "predict": "predicted object tracks for candidate pusher paths, with their spread",
@@ -197,7 +198,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--prefix", default=wire.PROTOCOL, help="the service's key prefix")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per query")
-    p.add_argument("--instance", help="address one instance (info, health, create)")
+    p.add_argument("--instance", help="address one instance (info, health, create, list)")
     p.add_argument(
         "--instance-of", metavar="STATE_DIR",
         help="address the instance serving this state directory (the id in its INSTANCE "
@@ -287,7 +288,7 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
     if args.cmd == "instances":
         return {"instances": c.instances()}
     if args.cmd == "list":
-        return {"sessions": c.list_sessions()}
+        return {"sessions": c.list_sessions(args.instance)}
     if args.cmd == "create":
         return c.create(_scene(_read_json(args.scene, "--scene", SCENE_FIELDS)), args.instance)
     if args.cmd == "observe":

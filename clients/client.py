@@ -365,10 +365,10 @@ class BrdpnClient:
             )
         )
 
-    def list_sessions(self) -> list[wire.SessionInfo]:
-        """Sessions of every reachable instance."""
+    def list_sessions(self, instance: str | None = None) -> list[wire.SessionInfo]:
+        """Sessions of every reachable instance (``instance``: of that one only)."""
         replies = self._query(
-            self.keys.list(),
+            self.keys.list() if instance is None else self.keys.instance(instance, "list"),
             "list",
             wire.EmptyRequest().to_wire(),
             target=zenoh.QueryTarget.ALL,

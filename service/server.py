@@ -812,7 +812,7 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="fail instead of serving an untrained model when --model is missing",
     )
-    p.add_argument("--prefix", help="key prefix (default brdpn/v1)")
+    p.add_argument("--prefix", help="key prefix (default brdpn/v1; env BRDPN_PREFIX)")
     p.add_argument("--mode", choices=("peer", "client", "router"), help="override the Zenoh mode")
     p.add_argument("--listen", action="append", help="Zenoh listen endpoint (repeatable)")
     p.add_argument("--connect", action="append", help="Zenoh connect endpoint (repeatable)")

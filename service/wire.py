@@ -208,10 +208,9 @@ class Fields:
             )
         unknown = sorted(set(obj) - set(known) - {"schema_version"}, key=repr)
         if unknown:
+            what = f"known: {', '.join(known)}" if known else "this message takes no fields"
             raise WireError(
-                ErrorCode.INVALID_FIELD,
-                f"unknown field (known: {', '.join(known)})",
-                _join(path, unknown[0]),
+                ErrorCode.INVALID_FIELD, f"unknown field ({what})", _join(path, unknown[0])
             )
         self.obj, self.path = obj, path
 

@@ -97,6 +97,10 @@ def test_bad_inputs_raise_value_errors_naming_the_field(model: BRDPN) -> None:
         model.predict(seen, np.zeros((0, 5, 2)), 4, np.random.default_rng(0))
     with pytest.raises(ValueError, match="rng must be"):
         model.predict(seen, np.zeros((1, 5, 2)), 4, None)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="hand_diameter"):
+        model.new_belief(d, "0.1")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="hypotheses must have shape"):
+        model.hypothesis_weights(s, np.zeros((2, N + 1, N + 1), dtype=int))
 
 
 def test_a_belief_state_is_refused_by_another_belief_net() -> None:

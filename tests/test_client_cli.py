@@ -261,3 +261,15 @@ def test_instance_of_reads_the_state_directorys_instance(
     (tmp_path / "INSTANCE").write_text("not an id!\n")
     rc, out = cli(port, "--instance-of", str(tmp_path), "health", capsys=capsys)
     assert rc == 2 and "holds no instance id" in out["error"]["message"]
+
+
+def test_list_can_address_one_instance(
+    port: int, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    rc, info = cli(port, "info", capsys=capsys)
+    iid = info["instance_id"]
+    rc, everyone = cli(port, "list", capsys=capsys)
+    rc1, mine = cli(port, "--instance", iid, "list", capsys=capsys)
+    assert rc == rc1 == 0 and mine["sessions"] == everyone["sessions"]
+    rc, out = cli(port, "--instance", "0" * 16, "list", capsys=capsys)
+    assert rc != 0 and "error" in out  # nobody answers for that instance
