@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             n_pushes=args.pushes,
             arm=not args.no_arm,
             policy=args.policy,
+            plan_samples=args.plan_samples,
             plot=out / "demo_robot_cell.png",
         )
     except (OSError, ValueError) as e:

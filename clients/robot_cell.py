@@ -71,7 +71,7 @@ class CellConfig:
     chunk: int = 5
     n_hypotheses: int = 8
     policy: str = "random"
-    plan_samples: int = 32
+    plan_samples: int = 64
     target_distance: float = 0.12
     tolerance: float = 0.03
     plot: Path | None = None
@@ -88,6 +88,8 @@ class CellConfig:
             raise ValueError(f"speed: m/s in [0.01, 0.5], got {self.speed}")
         if self.policy not in ("random", "explore", "task"):
             raise ValueError(f"policy: random, explore or task, got {self.policy!r}")
+        if not 1 <= self.plan_samples <= 4096:  # the service's default max_plan_samples
+            raise ValueError(f"plan_samples: 1 to 4096, got {self.plan_samples}")
         if self.policy != "random" and not self.arm:
             raise ValueError(
                 f"policy {self.policy!r} runs the planner's arm trajectories: drop --no-arm"
@@ -422,6 +424,11 @@ def add_cell_options(p: argparse.ArgumentParser, objects: int, pushes: int) -> N
         help="how pushes are chosen (explore: the service's most informative push; task: "
         "the service's plans that push a random object to a target 12 cm away)",
     )
+    p.add_argument(
+        "--plan-samples", type=int, default=CellConfig.plan_samples,
+        help="candidate pushes each explore / task plan scores "
+        f"(default {CellConfig.plan_samples})",
+    )  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -439,6 +446,7 @@ def main(argv: list[str] | None = None) -> int:
             speed=args.speed,
             arm=not args.no_arm,
             policy=args.policy,
+            plan_samples=args.plan_samples,
             plot=Path(args.plot) if args.plot else None,
             close_session=not args.keep_session,
         )
