@@ -6,9 +6,10 @@ and the non-tensor part of an optimiser state). Nothing is ever unpickled.
 
 The JSON names the SHA-256 of the weights it belongs with (``weights_sha256``), so a
 pair from two different saves is never loaded as one: `save` writes both to temporary
-files and renames the weights first, then the JSON, and `load` completes a save that was
-cut between the two renames (the new JSON is still in its temporary file) or refuses the
-pair. Checkpoints written before the digest (the shipped models') load unchecked.
+files and renames the weights first, then the JSON, and `load` takes the pending JSON of
+a save cut between the two renames (it is still in its temporary file; nothing on disk is
+changed by a load, so readers never race a saver) or refuses the pair. Checkpoints
+written before the digest (the shipped models') load unchecked.
 """
 
 from __future__ import annotations
@@ -97,36 +98,56 @@ def _read_meta(path: Path) -> dict[str, Any]:
     return meta
 
 
+def _try_meta(path: Path) -> dict[str, Any] | None:
+    """A JSON file's checkpoint metadata, or None when it is missing or unreadable (a
+    pending file being renamed or written by a concurrent save)."""
+    try:
+        return _read_meta(path)
+    except (OSError, ValueError):
+        return None
+
+
 def load(stem: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Read a checkpoint written by ``save``.
+    """Read a checkpoint written by ``save``, as one pair.
+
+    The JSON that names the weights' SHA-256 is the one taken: ``stem.json``, or the
+    pending ``stem.json.tmp`` of a save cut between its two renames (read, not renamed:
+    the disk is left to the next save). A save landing while this reads is retried once.
+    Checkpoints without a digest (written before it, such as the shipped models) load as
+    they are, unless a pending JSON names the weights now on disk.
 
     Raises:
-        FileNotFoundError: if either file is missing.
-        ValueError: if the JSON is not a checkpoint of a known format version, or it names
-            other weights than the file holds (and no cut save can be completed).
+        FileNotFoundError: if the weights or every JSON for them is missing.
+        ValueError: if the JSON is not a checkpoint of a known format version, or no JSON
+            names the weights the file holds (the pair comes from two saves).
     """
     stem = stem_of(stem)
     weights, mpath = weights_path(stem), meta_path(stem)
-    for p in (weights, mpath):
-        if not p.is_file():
-            raise FileNotFoundError(f"checkpoint file missing: {p}")
-    meta = _read_meta(mpath)
-    data = weights.read_bytes()
-    want = meta.get("weights_sha256")
-    if want is not None:
+    for attempt in range(2):
+        if not weights.is_file():
+            raise FileNotFoundError(f"checkpoint file missing: {weights}")
+        meta = _read_meta(mpath) if mpath.is_file() else None
+        data = weights.read_bytes()
         got = hashlib.sha256(data).hexdigest()
-        if got != want:
-            pending = _tmp(mpath)
-            if pending.is_file() and _read_meta(pending).get("weights_sha256") == got:
-                log.warning("%s: completing a save that was cut before its JSON", stem)
-                os.replace(pending, mpath)
-                meta = _read_meta(mpath)
-            else:
-                raise ValueError(
-                    f"{weights}: the weights are not the ones {mpath.name} names (sha256 "
-                    f"{got[:12]}..., expected {want[:12]}...): the pair comes from two saves"
-                )
-    return load_bytes(data), meta
+        if meta is not None and meta.get("weights_sha256") in (None, got):
+            pending = _try_meta(_tmp(mpath)) if "weights_sha256" not in meta else None
+            if pending is not None and pending.get("weights_sha256") == got:
+                meta = pending  # a cut save over a checkpoint written before the digest
+            return load_bytes(data), meta
+        pending = _try_meta(_tmp(mpath))
+        if pending is not None and pending.get("weights_sha256") == got:
+            log.warning("%s: taking the JSON of a save cut before its last rename", stem)
+            return load_bytes(data), pending
+        if attempt == 0:
+            continue  # a save may have renamed both files between the two reads
+        if meta is None:
+            raise FileNotFoundError(f"checkpoint file missing: {mpath}")
+        raise ValueError(
+            f"{weights}: the weights are not the ones {mpath.name} names (sha256 "
+            f"{got[:12]}..., expected {str(meta.get('weights_sha256'))[:12]}...): the pair "
+            "comes from two saves"
+        )
+    raise AssertionError("unreachable")
 
 
 def prefixed(prefix: str, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

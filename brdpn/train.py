@@ -207,7 +207,10 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"TrainConfig: unknown fields {sorted(unknown)}")
         # fields added later, with the value that runs saved before them actually used
-        return cls(**{**(_LEGACY_DEFAULTS if saved else {}), **d})
+        d = {**(_LEGACY_DEFAULTS if saved else {}), **d}
+        if saved and d.get("max_steps") == 0:  # runs before session 15: 0 meant no limit
+            d["max_steps"] = None
+        return cls(**d)
 
 
 _LEGACY_DEFAULTS: dict[str, Any] = {"augment": "none"}

@@ -543,10 +543,12 @@ def _verify(
     soft_deadline: float,
     hard_deadline: float,
     layout: cand.Layout,
+    n_alternatives: int,
 ) -> tuple[_Choice | None, PlanStatus, str]:
-    """Best first through IK + Ruckig; the first that passes is the plan, the next few that
-    pass (before ``soft_deadline``) are its ranked alternatives. The executed pusher is
-    checked against the layout's keep-out boxes (`build_trajectory`)."""
+    """Best first through IK + Ruckig; the first that passes is the plan, the next
+    ``n_alternatives`` that pass (before ``soft_deadline``) are its ranked alternatives.
+    The executed pusher is checked against the layout's keep-out boxes
+    (`build_trajectory`)."""
     space = cfg.push
     keep_out = (layout.keep_lo, layout.keep_hi)
     order = _ranked(search, cfg.max_verify, space)
@@ -562,7 +564,7 @@ def _verify(
     failures: list[str] = []
     timed_out = False
     for r in range(len(order)):
-        if chosen and len(chosen) > req.n_alternatives:
+        if chosen and len(chosen) > n_alternatives:
             break
         now = time.perf_counter()
         if chosen and now > soft_deadline:
@@ -789,10 +791,16 @@ def _plan_sequence(
 ) -> tuple[list[_Choice], PlanStatus, str]:
     """Search and verify ``n_pushes`` pushes in turn, each from the previous one's predicted
     outcomes, within ``deadline`` (``budget`` seconds for this part, None: no time limit) and
-    ``sample_total`` candidates. A task search's first choice also carries its regret."""
+    ``sample_total`` candidates. A task search's first choice also carries its regret.
+
+    Returns the choices, the status and message of a first push that failed, or, when a
+    later push ended the sequence early, why (in the message, with status success)."""
     shares = np.array([0.6] + [0.4 / max(n_pushes - 1, 1)] * (n_pushes - 1))
     shares = shares / shares.sum()
-    reserve = 0.05 * (1 + req.n_alternatives)  # seconds kept for IK + Ruckig of the winners
+    # seconds kept for IK + Ruckig of the winners: the first push's with its alternatives,
+    # a later push's alone (its alternatives are not returned)
+    reserve = 0.05 * (1 + req.n_alternatives)
+    reserve_later = 0.05
     choices: list[_Choice] = []
     status, message = PlanStatus.SUCCESS, ""
     for p in range(n_pushes):
@@ -802,14 +810,16 @@ def _plan_sequence(
         else:
             margin = cfg.budget_margin * budget  # for the estimates' error (shared CPUs)
             free = deadline - margin - now
-            if p > 0 and free < reserve:
+            if p > 0 and free < reserve_later:
                 # no time for another push: the sequence ends here (each later push is
                 # re-planned after the robot's next observation anyway)
+                message = "no time left for more"
                 break
             # this push's winners' IK + Ruckig, and the later pushes' (never more than
             # half of what is left after this push's)
-            later = min(reserve * (n_pushes - p - 1), 0.5 * max(free - reserve, 0.0))
-            left = free - reserve - later
+            own = reserve if p == 0 else reserve_later
+            later = min(reserve_later * (n_pushes - p - 1), 0.5 * max(free - own, 0.0))
+            left = free - own - later
             stage_deadline = now + max(left, 0.0) * shares[p] / shares[p:].sum()
         sample_budget = None
         if sample_total is not None:
@@ -829,11 +839,14 @@ def _plan_sequence(
         if budget is not None:
             hard = max(deadline + 0.5 * budget, 1.5 * clock.deadline - 0.5 * clock.start)
         choice, st, msg = _verify(
-            search, stage, dynamics, objective, cache, cfg, req, clock, deadline, hard, layout
-        )
+            search, stage, dynamics, objective, cache, cfg, req, clock, deadline, hard, layout,
+            req.n_alternatives if p == 0 else 0,
+        )  # fmt: skip
         if choice is None:
             if p == 0:
                 status, message = st, msg
+            else:
+                message = f"push {p + 1}: {st.value}, {msg}"
             break
         if p == 0 and mode is PlanMode.TASK:
             regret, disagree, n_cmp = _regret(choice.params.tobytes(), cache, stage, objective, cfg)
@@ -896,7 +909,7 @@ def _plan_auto(
                              req, cfg, scene, clock, version)  # fmt: skip
     if ruled_out:
         return _result(task, PlanMode.TASK, f"auto: task, {ruled_out}", req, cfg, scene, clock,
-                       version, stage)  # fmt: skip
+                       version, stage, message)  # fmt: skip
     v = task[0].values
     scale = min((t.tolerance for t in goal.targets), default=sc.cost_scale)
     spread, regret = v["cost_std"] / scale, v["regret"] / scale
@@ -911,18 +924,19 @@ def _plan_auto(
                f"needs goal share < {sc.explore_goal_p:.0%} and spread >= {sc.explore_spread} "
                f"or regret >= {sc.explore_regret}")  # fmt: skip
         left = clock.deadline - time.perf_counter() - cfg.budget_margin * (budget or 0.0)
+        left -= 0.05 * (1 + req.n_alternatives)  # its winners' IK + Ruckig
         if budget is not None and req.sample_budget is None and left > 0.0:
             # the rest of the time: search on from the task plan (the time the exploring
             # search would have had)
             warm_task = np.array([c.params for c in task])
-            more, _, _ = _plan_sequence(
+            more, _, more_msg = _plan_sequence(
                 dynamics, scene, req, PlanMode.TASK, task_obj, cfg, clock, rng, stage,
                 clock.deadline, budget - task_budget, None, req.n_pushes, warm_task,
             )  # fmt: skip
             if more and more[0].values["score"] <= v["score"]:
-                task = more
+                task, message = more, more_msg
             why += "; task search continued for the rest of the time budget"
-        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
+        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage, message)
     explore_budget = None if budget is None else budget - task_budget
     explore_samples = None
     if req.sample_budget is not None:
@@ -934,7 +948,7 @@ def _plan_auto(
     )  # fmt: skip
     if not explored:
         why = f"auto: task, at stake ({stake}) but no exploring push was found ({why_not})"
-        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
+        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage, message)
     e = explored[0].values
     extra = e["info_rel"] - v["info_rel"]
     info = (f"the exploring push tells {e['info_rel']:.2f} nats about the goal-relevant joints "
@@ -944,24 +958,29 @@ def _plan_auto(
         why = (f"auto: task, at stake ({stake}) but the best exploring push would break the "
                f"goal's keep-out/still constraints (expected cost {e['broken']:.3f} against the "
                f"task push's {v['broken']:.3f})")  # fmt: skip
-        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
+        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage, message)
     if e["info_rel"] < sc.min_info_gain or extra < need:
         why = (f"auto: task, at stake ({stake}) but exploring does not pay: {info} < "
                f"{need:.2f} nats needed")  # fmt: skip
-        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage)
+        return _result(task, PlanMode.TASK, why, req, cfg, scene, clock, version, stage, message)
     why = f"auto: explore, at stake ({stake}) and {info} >= {need:.2f} nats needed"
-    return _result(explored, PlanMode.EXPLORE, why, req, cfg, scene, clock, version, stage)
+    return _result(explored, PlanMode.EXPLORE, why, req, cfg, scene, clock, version, stage,
+                   "an exploring plan is one push")  # fmt: skip
 
 
-REST_SPEED: float = 0.05
-"""m/s: objects all slower than this are at rest (a few mm of observation noise per
-frame stays below it); faster ones may still leave the goal."""
+REST_SPEED: float = 0.15
+"""m/s: objects all slower than this count as at rest. On a table, friction stops a
+sliding object at about mu g ~ 3 m/s^2, within v^2 / (2 mu g) ~ 4 mm from 0.15 m/s, and
+observation noise of a few mm per frame (0.05 s) makes apparent speeds of several cm/s:
+below this the goal check needs no prediction; faster objects may still leave the goal."""
 
 SETTLE_FRAMES: int = 25
 """Frames (1.25 s) a moving scene is rolled out, pusher away, to see where it comes to rest."""
 
 
-def _goal_met_at_rest(dynamics: Dynamics, scene: Scene, stage: _Stage, goal: Goal | None) -> bool:
+def _goal_met_at_rest(
+    dynamics: Dynamics, scene: Scene, stage: _Stage, goal: Goal | None, clock: _Clock
+) -> bool:
     """Whether the goal is met now and stays met: with every object at rest, now; with
     some still moving, also where the model predicts them after `SETTLE_FRAMES` frames
     with the pusher far away (at the belief's weighted mean)."""
@@ -971,7 +990,9 @@ def _goal_met_at_rest(dynamics: Dynamics, scene: Scene, stage: _Stage, goal: Goa
         return True
     away = scene.pos.mean(0) + 10.0  # beyond any edge cutoff: the pusher plays no part
     hand = np.broadcast_to(away, (1, SETTLE_FRAMES + 1, 2)).copy()
+    t0 = time.perf_counter()
     traj = dynamics(stage.pos0, stage.vel0, hand, stage.hyps)  # (H, 1, T+1, N, 2)
+    clock.add("model", t0)
     rest = np.einsum("h,hnd->nd", stage.weights, traj[:, 0, -1])
     return goal_met_now(rest, goal)
 
@@ -1006,7 +1027,7 @@ def plan_scene(
         q_start=np.asarray(req.q_start, dtype=float),
     )
     clock.add("other", t0)
-    if mode is not PlanMode.EXPLORE and _goal_met_at_rest(dynamics, scene, stage, req.goal):
+    if mode is not PlanMode.EXPLORE and _goal_met_at_rest(dynamics, scene, stage, req.goal, clock):
         if mode is PlanMode.AUTO:
             reason = "auto: task, the goal is already met"
         return _empty_result(
@@ -1030,7 +1051,7 @@ def plan_scene(
     )  # fmt: skip
     if not choices:
         return _empty_result(status, message, mode, reason, req, cfg, scene, clock, model_version)
-    return _result(choices, mode, reason, req, cfg, scene, clock, model_version, stage)
+    return _result(choices, mode, reason, req, cfg, scene, clock, model_version, stage, message)
 
 
 def _check_reach(goal: Goal | None, scene: Scene, space: PushSpace) -> None:
@@ -1081,7 +1102,10 @@ def _result(
     clock: _Clock,
     version: str,
     first_stage: _Stage,
+    stopped: str = "",
 ) -> PlanResult:
+    """The reply of a plan that found ``choices`` (``stopped``: why a sequence holds
+    fewer pushes than asked)."""
     first = choices[0]
     t0 = time.perf_counter()
     hyps, weights = first_stage.hyps, first_stage.weights
@@ -1094,9 +1118,9 @@ def _result(
     clock.add("other", t0)
     msg = f"{len(choices)} push(es) planned; first push {robot.trajectory.duration:.2f} s"
     if len(choices) < req.n_pushes:
-        msg = (f"{len(choices)} of the {req.n_pushes} pushes asked planned (no time left for "
-               f"more; each is re-planned after the next push anyway); first push "
-               f"{robot.trajectory.duration:.2f} s")  # fmt: skip
+        msg = (f"{len(choices)} of the {req.n_pushes} pushes asked planned ("
+               f"{stopped or 'the sequence ended early'}; each is re-planned after the next "
+               f"push anyway); first push {robot.trajectory.duration:.2f} s")  # fmt: skip
     spent = time.perf_counter() - clock.start
     if req.time_budget_s is not None and spent > 1.25 * req.time_budget_s:
         msg += (

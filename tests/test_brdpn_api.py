@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -382,14 +383,40 @@ def test_a_checkpoint_pair_is_never_mixed_from_two_saves(model: BRDPN, tmp_path:
     (tmp_path / "n.json").replace(tmp_path / "m.json.tmp")
     (tmp_path / "n.safetensors").replace(tmp_path / "m.safetensors")
     (tmp_path / "keep.json").replace(tmp_path / "m.json")
-    done = BRDPN.load(stem)  # completes the cut save
+    done = BRDPN.load(stem)  # takes the cut save's pending JSON, changing nothing on disk
     torch.testing.assert_close(done.physics.state_dict(), other.physics.state_dict())
-    assert not (tmp_path / "m.json.tmp").exists() and newer.name == "n"
+    assert (tmp_path / "m.json.tmp").exists() and newer.name == "n"
     # the weights of some other save, no pending JSON: refused, not loaded as this one
-    model.save(tmp_path / "o")
+    BRDPN.untrained(seed=5).save(tmp_path / "o")
     (tmp_path / "o.safetensors").replace(tmp_path / "m.safetensors")
     with pytest.raises(ValueError, match="two saves"):
         BRDPN.load(stem)
+
+
+def test_a_load_between_a_saves_two_renames_takes_the_new_pair_and_the_save_completes(
+    model: BRDPN, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A reader (the service loading a model a trainer is saving) that lands between the
+    saver's renames gets the new pair and leaves the disk alone, so the save still ends."""
+    from brdpn import checkpoint
+
+    stem = model.save(tmp_path / "m")
+    other = BRDPN.untrained(seed=4)
+    seen = []
+    rename = os.replace
+
+    def replace_then_read(src: object, dst: object) -> None:
+        rename(src, dst)
+        if str(dst).endswith(".safetensors"):
+            seen.append(BRDPN.load(stem))  # the weights are new, the JSON still pending
+
+    monkeypatch.setattr(checkpoint.os, "replace", replace_then_read)
+    other.save(stem)
+    monkeypatch.undo()
+    torch.testing.assert_close(seen[0].physics.state_dict(), other.physics.state_dict())
+    after = BRDPN.load(stem)
+    torch.testing.assert_close(after.physics.state_dict(), other.physics.state_dict())
+    assert not (tmp_path / "m.json.tmp").exists()
 
 
 def test_a_new_push_restarts_the_history_velocity_and_rescoring_window(model: BRDPN) -> None:

@@ -100,6 +100,8 @@ def test_resume_continues_exactly(toy: tuple, tmp_path: Path) -> None:
               resume=True)  # fmt: skip
     with pytest.raises(ValueError, match="max_steps must be >= 1"):
         TrainConfig(**kw, max_steps=0)
+    # a run saved before the check stored 0 for "no limit": it still loads (average, resume)
+    assert TrainConfig.from_dict({**kw, "max_steps": 0}).max_steps is None
 
 
 def test_resume_after_a_stop_between_evaluations_continues_exactly(

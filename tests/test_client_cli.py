@@ -270,6 +270,8 @@ def test_list_can_address_one_instance(
     iid = info["instance_id"]
     rc, everyone = cli(port, "list", capsys=capsys)
     rc1, mine = cli(port, "--instance", iid, "list", capsys=capsys)
-    assert rc == rc1 == 0 and mine["sessions"] == everyone["sessions"]
+    assert rc == rc1 == 0
+    ids = {s["session_id"] for s in everyone["sessions"]}  # (idle_s moves between calls)
+    assert {s["session_id"] for s in mine["sessions"]} == ids
     rc, out = cli(port, "--instance", "0" * 16, "list", capsys=capsys)
     assert rc != 0 and "error" in out  # nobody answers for that instance

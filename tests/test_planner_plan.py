@@ -322,7 +322,7 @@ def test_a_goal_met_by_a_sliding_object_is_not_already_met() -> None:
     res = plan_scene(sliding, moving, _req(goal=goal, sample_budget=8))
     assert res.status is not PlanStatus.GOAL_ALREADY_MET, res.message
     # slow enough to stop inside the tolerance: already met
-    creeping = replace(at_rest, vel=np.array([[0.04, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    creeping = replace(at_rest, vel=np.array([[0.1, 0.0], [0.0, 0.0], [0.0, 0.0]]))
     assert plan_scene(sliding, creeping, _req(goal=goal)).status is PlanStatus.GOAL_ALREADY_MET
 
 
