@@ -13,13 +13,16 @@ Shapes: N objects, T frames.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import json
 import logging
 import math
 import multiprocessing as mp
+import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -288,6 +291,40 @@ def generate(
         DatasetError: the directory holds a set made with another config.
     """
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with _folder_lock(out):
+        return _generate(cfg, out, workers, progress, max_scenes)
+
+
+@contextlib.contextmanager
+def _folder_lock(out: Path) -> Iterator[None]:
+    """An exclusive flock on ``out/.lock`` while a run writes the set (released on exit,
+    also on kill -9), so two runs never write one folder at once.
+
+    Raises:
+        DatasetError: another run holds it.
+    """
+    fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ds.DatasetError(
+                f"{out}: another brdpn-sim generate is writing this folder (nothing was "
+                "changed); wait for it or use another --out"
+            ) from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _generate(
+    cfg: GenConfig,
+    out: Path,
+    workers: int,
+    progress: Callable[[int, int], None] | None,
+    max_scenes: int | None,
+) -> dict[str, Any]:
     m = _check_manifest(out, cfg)
     if m is not None and m.get("status") == "complete":
         log.info("%s is already complete (%d trajectories)", out, m.get("n_trajectories", 0))

@@ -201,3 +201,21 @@ def test_sets_made_before_a_config_key_existed_still_resume(tmp_path: Path) -> N
         generate(GenConfig(**{**TINY.to_json(), "chain": True}), out, workers=1)
     m = generate(TINY, out, workers=1)  # the missing key is read as its default
     assert m["status"] == "complete" and m["last_run"]["new_scenes"] == 1
+
+
+def test_two_runs_never_write_one_folder(tmp_path: Path) -> None:
+    """While one run holds the folder (its flock), another is refused and changes nothing."""
+    import fcntl
+    import os
+
+    out = tmp_path / "set"
+    out.mkdir()
+    fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running generate holds it
+        with pytest.raises(ds.DatasetError, match="another brdpn-sim generate"):
+            generate(TINY, out, workers=1)
+        assert not (out / ds.MANIFEST).exists()
+    finally:
+        os.close(fd)
+    assert generate(TINY, out, workers=1)["status"] == "complete"
