@@ -196,7 +196,10 @@ def _parser() -> argparse.ArgumentParser:
         default=os.environ.get("BRDPN_CLIENT_ZENOH_CONFIG"),
         help="Zenoh JSON5 config file of this client (env BRDPN_CLIENT_ZENOH_CONFIG)",
     )
-    p.add_argument("--prefix", default=wire.PROTOCOL, help="the service's key prefix")
+    p.add_argument(
+        "--prefix", default=os.environ.get("BRDPN_PREFIX", wire.PROTOCOL),
+        help="the service's key prefix (env BRDPN_PREFIX; default brdpn/v1)",
+    )  # fmt: skip
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per query")
     p.add_argument("--instance", help="address one instance (info, health, create, list)")
     p.add_argument(

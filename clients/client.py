@@ -27,6 +27,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -82,6 +83,17 @@ def _matched(pub: zenoh.Publisher, wait_s: float) -> bool:
     return True
 
 
+@dataclass
+class _Publisher:
+    """A session's cached frames publisher: its users now, whether it has left the cache
+    (then undeclared by its last user), whether no put has used it yet."""
+
+    pub: zenoh.Publisher
+    users: int = 0
+    retired: bool = False
+    fresh: bool = True
+
+
 def _undeclare(pub: zenoh.Publisher) -> None:
     try:
         pub.undeclare()
@@ -119,14 +131,14 @@ class BrdpnClient:
         if session is None:
             session = zenoh.open(zconf or client_config(zenoh_config, connect=connect))
         self.z = session
-        self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()  # session id ->
+        self._publishers: OrderedDict[str, _Publisher] = OrderedDict()  # by session id
         self._pub_lock = threading.Lock()
 
     def close(self) -> None:
         with self._pub_lock:
-            pubs, self._publishers = list(self._publishers.values()), OrderedDict()
-        for pub in pubs:
-            _undeclare(pub)
+            entries, self._publishers = list(self._publishers.values()), OrderedDict()
+        for entry in entries:
+            _undeclare(entry.pub)
         if self._own:
             self.z.close()
 
@@ -283,50 +295,77 @@ class BrdpnClient:
         receive (the session is closed, expired, never created, or its instance is down)
         is refused here instead of vanishing: the session's publisher must have a
         matching subscriber (Zenoh's matching status, waited for up to
-        `PUT_MATCH_WAIT_S` on the first put to a session).
+        `PUT_MATCH_WAIT_S` on the first put to a session; later puts check it at once).
+        Safe from several threads.
 
         Raises:
             ServiceError: ``not_found`` (field ``session``) when nothing subscribes to
                 the session's frames key, ``unavailable`` when no instance is running
                 at all; nothing was sent.
         """
-        pub = self._publisher(session_id)
-        if not _matched(pub, PUT_MATCH_WAIT_S):
-            if not self.instances(timeout=1.0):
+        entry = self._acquire_publisher(session_id)
+        try:
+            wait = PUT_MATCH_WAIT_S if entry.fresh else 0.0
+            entry.fresh = False
+            if not _matched(entry.pub, wait):
+                if not self.instances(timeout=1.0):
+                    raise ServiceError(
+                        wire.ErrorCode.UNAVAILABLE.value,
+                        f"no service instance is running; session {session_id}'s frames "
+                        "were not sent",
+                    )
                 raise ServiceError(
-                    wire.ErrorCode.UNAVAILABLE.value,
-                    f"no service instance is running; session {session_id}'s frames were not sent",
+                    wire.ErrorCode.NOT_FOUND.value,
+                    f"no service takes session {session_id}'s frames (closed, expired or "
+                    "never created, or its instance is down); nothing was sent",
+                    "session",
                 )
-            raise ServiceError(
-                wire.ErrorCode.NOT_FOUND.value,
-                f"no service takes session {session_id}'s frames (closed, expired or never "
-                "created, or its instance is down); nothing was sent",
-                "session",
-            )
-        pub.put(wire.packb(wire.ObserveRequest(frames, new_push).to_wire()))
+            entry.pub.put(wire.packb(wire.ObserveRequest(frames, new_push).to_wire()))
+        finally:
+            self._release_publisher(entry)
 
-    def _publisher(self, session_id: str) -> zenoh.Publisher:
-        """The session's frames publisher, declared once (the last `MAX_PUBLISHERS` kept)."""
+    def _acquire_publisher(self, session_id: str) -> _Publisher:
+        """The session's frames publisher (declared on first use; the last
+        `MAX_PUBLISHERS` kept), counted as in use until `_release_publisher`: one evicted
+        or forgotten meanwhile is undeclared only when its last user is done."""
+        done: list[_Publisher] = []
         with self._pub_lock:
-            pub = self._publishers.get(session_id)
-            if pub is not None:
+            entry = self._publishers.get(session_id)
+            if entry is None:
+                key = self.keys.session(session_id, "frames")
+                entry = _Publisher(
+                    self.z.declare_publisher(key, encoding=zenoh.Encoding(wire.ENCODING))
+                )
+                self._publishers[session_id] = entry
+                while len(self._publishers) > MAX_PUBLISHERS:
+                    done += self._retire(self._publishers.popitem(last=False)[1])
+            else:
                 self._publishers.move_to_end(session_id)
-                return pub
-            key = self.keys.session(session_id, "frames")
-            pub = self.z.declare_publisher(key, encoding=zenoh.Encoding(wire.ENCODING))
-            self._publishers[session_id] = pub
-            old = None
-            if len(self._publishers) > MAX_PUBLISHERS:
-                old = self._publishers.popitem(last=False)[1]
-        if old is not None:
-            _undeclare(old)
-        return pub
+            entry.users += 1
+        for old in done:
+            _undeclare(old.pub)
+        return entry
+
+    def _release_publisher(self, entry: _Publisher) -> None:
+        with self._pub_lock:
+            entry.users -= 1
+            done = entry.retired and entry.users == 0
+        if done:
+            _undeclare(entry.pub)
+
+    @staticmethod
+    def _retire(entry: _Publisher) -> list[_Publisher]:
+        """Mark ``entry`` out of the cache (call under the lock); it is returned when it
+        can be undeclared now (no user)."""
+        entry.retired = True
+        return [entry] if entry.users == 0 else []
 
     def _forget_publisher(self, session_id: str) -> None:
         with self._pub_lock:
-            pub = self._publishers.pop(session_id, None)
-        if pub is not None:
-            _undeclare(pub)
+            entry = self._publishers.pop(session_id, None)
+            done = self._retire(entry) if entry is not None else []
+        for old in done:
+            _undeclare(old.pub)
 
     def belief(self, session_id: str) -> wire.BeliefReply:
         return wire.BeliefReply.from_wire(

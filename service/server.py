@@ -177,6 +177,8 @@ class Service:
         )
         self._declared.append(z.liveliness().declare_token(k.liveliness(self.instance_id)))
         self._recovering = False  # everything declared: health says ok / degraded from now
+        assert self._state_lock is not None
+        self._state_lock.go_live()  # from here on the heartbeat counts as time served
         self._reaper = threading.Thread(target=self._reap_loop, name="brdpn-reaper", daemon=True)
         self._reaper.start()
         log.info(
@@ -865,7 +867,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         cfg = build_config(args)
-        conf = zenoh_config(cfg.zenoh_config, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect)
+        mode = (cfg.mode or "router") if args.router_only else cfg.mode
+        conf = zenoh_config(cfg.zenoh_config, mode=mode, listen=cfg.listen, connect=cfg.connect)
     except ValueError as e:
         log.error("%s", e)
         return 2

@@ -195,6 +195,10 @@ class StateDirInUseError(RuntimeError):
     """Another process (or service in this one) holds the state directory's lock."""
 
 
+_HEARTBEAT = "heartbeat"
+"""The LOCK file's second line: its mtime is a live service's heartbeat."""
+
+
 class StateLock:
     """An exclusive, non-blocking ``flock`` on ``<state_dir>/LOCK`` for one service's life.
 
@@ -202,11 +206,16 @@ class StateLock:
     logs, and diverge; the second to start is refused instead. The lock goes with the
     process (also on kill -9), so a crashed service never leaves a stale one. The file
     holds the holder's pid, for the message, and its mtime is the holder's heartbeat
-    (`beat`).
+    (`beat`), which moves only once the holder is `live` (its sessions recovered and
+    served): locking the file keeps its mtime, so a start that fails or is killed before
+    then does not count the time since the last live holder as time a service ran.
 
     Attributes:
-        last_alive: the file's mtime as found (wall clock, s), i.e. when the previous
-            holder last beat; None when there was no previous holder.
+        last_alive: the file's mtime as found (wall clock, s), i.e. when the last live
+            holder last beat; None when unknown: no previous holder, or only holders of
+            a version that wrote no heartbeat (before session 15: their mtime was their
+            start and their reads never marked their logs).
+        live: whether `beat` moves the mtime (`go_live`, once the service serves).
     """
 
     def __init__(self, state_dir: Path) -> None:
@@ -214,11 +223,13 @@ class StateLock:
         path.parent.mkdir(parents=True, exist_ok=True)
         self._path = path
         self.last_alive: float | None = None
+        self.live = False
         self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            holder = os.pread(self._fd, 32, 0).decode(errors="replace").strip() or "?"
+            head = os.pread(self._fd, 64, 0).decode(errors="replace").strip()
+            holder = head.splitlines()[0] if head else "?"
             os.close(self._fd)
             self._fd = -1
             raise StateDirInUseError(
@@ -226,10 +237,26 @@ class StateLock:
                 f" {holder}); give each instance its own --state-dir"
             ) from None
         st = os.fstat(self._fd)
-        if st.st_size > 0:  # a previous holder wrote its pid: its mtime is its last beat
+        # the second line says the mtime is a heartbeat (versions before it wrote the pid
+        # alone: their mtime was their start, and their reads never marked the logs)
+        beating = _HEARTBEAT in os.pread(self._fd, 64, 0).decode(errors="replace").split()
+        if beating:  # the last live holder's last beat
             self.last_alive = st.st_mtime
+        self._pid_line = f"{os.getpid()}\n"
+        self._write(self._pid_line + (f"{_HEARTBEAT}\n" if beating else ""))
+        if st.st_size > 0:  # keep the last live holder's heartbeat until this one is live
+            os.utime(self._fd, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+    def _write(self, text: str) -> None:
         os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+        os.pwrite(self._fd, text.encode(), 0)
+
+    def go_live(self) -> None:
+        """This service serves: from now on `beat` moves the heartbeat (beats once now)."""
+        if self._fd >= 0:
+            self._write(self._pid_line + f"{_HEARTBEAT}\n")
+        self.live = True
+        self.beat()
 
     def write_instance(self, instance_id: str) -> None:
         """Write ``<state_dir>/INSTANCE``: the id of the instance serving this directory
@@ -240,8 +267,8 @@ class StateLock:
         os.replace(tmp, path)
 
     def beat(self) -> None:
-        """Set the file's mtime to now (this service is alive). Best effort."""
-        if self._fd < 0:
+        """Set the file's mtime to now (this service is alive) once `live`. Best effort."""
+        if self._fd < 0 or not self.live:
             return
         try:
             os.utime(self._path)  # by path: another thread may be releasing the descriptor

@@ -4,7 +4,8 @@ Without a config file the session is a peer on loopback with multicast and gossi
 scouting off (``service/config/peer-loopback.json5`` holds the same settings). A Zenoh
 JSON5 config file (authentication, TLS, access control, client mode against a router)
 is passed through unchanged; the ``mode``, ``listen`` and ``connect`` arguments, when
-given, override its values. In client mode without a file nothing is listened on.
+given, override its values. In client mode nothing is listened on unless ``listen`` is
+given (not the peer default, nor a file's listeners when ``mode`` makes it a client).
 """
 
 from __future__ import annotations
@@ -51,6 +52,8 @@ def zenoh_config(
         if mode not in ("peer", "client", "router"):
             raise ValueError(f"mode: must be peer, client or router, got {mode!r}")
         conf.insert_json5("mode", json.dumps(mode))
+        if mode == "client" and listen is None:  # a file's listener would answer nothing
+            conf.insert_json5("listen/endpoints", "[]")
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect is not None:

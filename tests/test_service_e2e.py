@@ -289,6 +289,42 @@ def test_a_put_no_service_takes_is_refused_not_lost(client: BrdpnClient, tmp_pat
         assert e.value.code == "unavailable"
 
 
+def test_puts_from_threads_over_more_sessions_than_cached_publishers(
+    client: BrdpnClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """4 threads stream to 4 sessions through a cache of 2 publishers: an evicted
+    publisher is undeclared only after its last put, so every frame arrives."""
+    import threading
+
+    import clients.client as client_mod
+
+    monkeypatch.setattr(client_mod, "MAX_PUBLISHERS", 2)
+    sids = [client.create(scene()).session.session_id for _ in range(4)]
+    t = np.arange(0, 1.2, 1 / 25)
+    chunks = np.array_split(np.arange(len(t)), 10)
+    errors: list[BaseException] = []
+
+    def stream(sid: str) -> None:
+        try:
+            for idx in chunks:
+                client.put_frames(sid, push_frames(t[idx]))
+        except BaseException as e:  # reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=stream, args=(sid,)) for sid in sids]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not errors, errors
+    deadline = time.monotonic() + 30
+    for sid in sids:
+        while client.belief(sid).frames_received < len(t):
+            assert time.monotonic() < deadline, "streamed frames never all arrived"
+            time.sleep(0.05)
+    assert len(client._publishers) <= 2
+
+
 def _raw(client: BrdpnClient, key: str, payload: bytes) -> tuple[str, str]:
     replies = list(client.z.get(key, payload=payload, timeout=30))
     assert len(replies) == 1, f"expected exactly one reply on {key}, got {len(replies)}"

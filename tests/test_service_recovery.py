@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -301,3 +302,35 @@ def test_a_read_marks_the_log_used(tmp_path: Path, backend: Backend) -> None:
     with _running(state, backend, idle_timeout_s=20.0) as (_, c):
         (info,) = c.list_sessions()
     assert info.idle_s < 20  # not the 5000 s the old mtime would give
+
+
+def test_a_failed_start_and_an_old_lock_do_not_count_as_time_served(
+    tmp_path: Path, backend: Backend
+) -> None:
+    """Locking keeps the heartbeat: a start that fails (its listen port taken) before it
+    serves leaves the last live holder's, so the next start still carries 10 s of idle
+    time, not the 3 days since. A LOCK of a version without heartbeats (the pid alone) is
+    no heartbeat: idle time starts at 0 rather than from that version's start."""
+    state = tmp_path / "st"
+    with _running(state, backend) as (_, c):
+        sid = c.create(_scene()).session.session_id
+    alive = time.time() - 3 * 86400
+    _set_mtime(state / "LOCK", alive)
+    _set_mtime(_log_path(state, sid), alive - 10)
+    port = free_port()
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", port))
+        taken.listen()
+        cfg = ServiceConfig(state_dir=state, model="untrained", listen=(endpoint(port),))
+        with pytest.raises(Exception):  # noqa: B017 - zenoh's error type
+            Service(cfg, backend).start()
+    assert abs((state / "LOCK").stat().st_mtime - alive) < 1e-3
+    with _running(state, backend) as (_, c):
+        (info,) = c.list_sessions()
+    assert 10 <= info.idle_s < 10 + 60
+    (state / "LOCK").write_text("12345\n")  # as the version before heartbeats left it
+    _set_mtime(state / "LOCK", alive)
+    _set_mtime(_log_path(state, sid), alive - 5000)
+    with _running(state, backend) as (_, c):
+        (info,) = c.list_sessions()
+    assert info.idle_s < 60

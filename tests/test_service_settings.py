@@ -125,3 +125,15 @@ def test_client_mode_listens_nowhere_by_default(capsys: pytest.CaptureFixture) -
     assert json.loads(capsys.readouterr().out)["zenoh_effective"]["listen"] == [
         "tcp/127.0.0.1:7447"
     ]
+
+
+def test_a_client_mode_override_drops_a_files_listeners(capsys: pytest.CaptureFixture) -> None:
+    """docker.json5 listens on 0.0.0.0:7447; `--mode client` over it (the documented
+    router setup) must not bind that port, where nothing would answer."""
+    from service.zconf import CONFIG_DIR, effective, zenoh_config
+
+    conf = zenoh_config(CONFIG_DIR / "docker.json5", mode="client", connect=["tcp/127.0.0.1:9"])
+    assert effective(conf)["listen"] == [] and effective(conf)["mode"] == "client"
+    assert effective(zenoh_config(CONFIG_DIR / "docker.json5"))["listen"] == ["tcp/0.0.0.0:7447"]
+    assert main(["--router-only", "--check"]) == 0  # --check shows what --router-only runs
+    assert json.loads(capsys.readouterr().out)["zenoh_effective"]["mode"] == "router"
