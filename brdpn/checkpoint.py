@@ -74,6 +74,7 @@ def save(
     stem = stem_of(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     weights, mpath = weights_path(stem), meta_path(stem)
+    _finish_cut_save(weights, mpath)  # its pending JSON is about to be overwritten
     flat = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     save_file(flat, str(_tmp(weights)))
     try:
@@ -85,10 +86,22 @@ def save(
         _tmp(mpath).write_text(text)
     except BaseException:
         _tmp(weights).unlink(missing_ok=True)
+        _tmp(mpath).unlink(missing_ok=True)
         raise
     os.replace(_tmp(weights), weights)
     os.replace(_tmp(mpath), mpath)  # the pair is committed here
     return stem
+
+
+def _finish_cut_save(weights: Path, mpath: Path) -> None:
+    """Commit the pending JSON of a save cut between its two renames (the writer's side;
+    `load` only reads it), so that the next save's temporary files cannot lose it."""
+    pending = _try_meta(_tmp(mpath))
+    if pending is None or not weights.is_file():
+        return
+    if pending.get("weights_sha256") == hashlib.sha256(weights.read_bytes()).hexdigest():
+        log.warning("%s: committing the JSON of a save cut before its last rename", mpath)
+        os.replace(_tmp(mpath), mpath)
 
 
 def _read_meta(path: Path) -> dict[str, Any]:

@@ -27,7 +27,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -86,12 +86,12 @@ def _matched(pub: zenoh.Publisher, wait_s: float) -> bool:
 @dataclass
 class _Publisher:
     """A session's cached frames publisher: its users now, whether it has left the cache
-    (then undeclared by its last user), whether no put has used it yet."""
+    (then undeclared by its last user), when it was declared."""
 
     pub: zenoh.Publisher
     users: int = 0
     retired: bool = False
-    fresh: bool = True
+    born: float = field(default_factory=time.monotonic)  # when it was declared
 
 
 def _undeclare(pub: zenoh.Publisher) -> None:
@@ -133,11 +133,14 @@ class BrdpnClient:
         self.z = session
         self._publishers: OrderedDict[str, _Publisher] = OrderedDict()  # by session id
         self._pub_lock = threading.Lock()
+        self._closed = False
 
     def close(self) -> None:
         with self._pub_lock:
+            self._closed = True
             entries, self._publishers = list(self._publishers.values()), OrderedDict()
-        for entry in entries:
+            done = [e for entry in entries for e in self._retire(entry)]
+        for entry in done:  # one still in a put is undeclared by it when it is done
             _undeclare(entry.pub)
         if self._own:
             self.z.close()
@@ -305,8 +308,9 @@ class BrdpnClient:
         """
         entry = self._acquire_publisher(session_id)
         try:
-            wait = PUT_MATCH_WAIT_S if entry.fresh else 0.0
-            entry.fresh = False
+            # a new publisher may take a moment to see the subscriber (through routers):
+            # every put in its first PUT_MATCH_WAIT_S waits for it, later ones check at once
+            wait = max(0.0, entry.born + PUT_MATCH_WAIT_S - time.monotonic())
             if not _matched(entry.pub, wait):
                 if not self.instances(timeout=1.0):
                     raise ServiceError(
@@ -330,6 +334,8 @@ class BrdpnClient:
         or forgotten meanwhile is undeclared only when its last user is done."""
         done: list[_Publisher] = []
         with self._pub_lock:
+            if self._closed:
+                raise RuntimeError("this BrdpnClient is closed")
             entry = self._publishers.get(session_id)
             if entry is None:
                 key = self.keys.session(session_id, "frames")

@@ -178,6 +178,10 @@ class Service:
         self._declared.append(z.liveliness().declare_token(k.liveliness(self.instance_id)))
         self._recovering = False  # everything declared: health says ok / degraded from now
         assert self._state_lock is not None
+        with self._lock:
+            recovered = list(self.sessions.values())
+        for sess in recovered:  # logs re-anchored to this start's clock, then the beat:
+            sess.anchor()  # a stop between the two under-counts idle time, never over
         self._state_lock.go_live()  # from here on the heartbeat counts as time served
         self._reaper = threading.Thread(target=self._reap_loop, name="brdpn-reaper", daemon=True)
         self._reaper.start()

@@ -161,12 +161,16 @@ class Session:
             self.log.mark_used()
 
     def set_idle(self, idle_s: float) -> None:
-        """Start the idle clock ``idle_s`` seconds ago (a restart carrying it over), and
-        mark the log as used then, so that the next restart counts from there (and not
-        the time no service ran)."""
-        idle_s = max(0.0, idle_s)
-        self.last_used = self._marked = time.monotonic() - idle_s
-        self.log.mark_used(time.time() - idle_s)
+        """Start the idle clock ``idle_s`` seconds ago (a restart carrying it over); the
+        log keeps its time until `anchor`."""
+        self.last_used = self._marked = time.monotonic() - max(0.0, idle_s)
+
+    def anchor(self) -> None:
+        """Set the log's mtime to the last use on this service's clock, so that the next
+        restart counts from there and not over the time no service ran (done once the
+        service is about to beat: a start stopped before that leaves the logs as found)."""
+        self._marked = self.last_used
+        self.log.mark_used(time.time() - (time.monotonic() - self.last_used))
 
     def advance(
         self, frames: wire.Frames, new_push: bool = False, max_grid_frames: int | None = None

@@ -386,6 +386,13 @@ def test_a_checkpoint_pair_is_never_mixed_from_two_saves(model: BRDPN, tmp_path:
     done = BRDPN.load(stem)  # takes the cut save's pending JSON, changing nothing on disk
     torch.testing.assert_close(done.physics.state_dict(), other.physics.state_dict())
     assert (tmp_path / "m.json.tmp").exists() and newer.name == "n"
+    # the next save commits that pending JSON before writing its own, so even when it
+    # fails the cut save's pair stays loadable
+    with pytest.raises(TypeError):
+        model.save(stem, note=np.float32(1))
+    again = BRDPN.load(stem)
+    torch.testing.assert_close(again.physics.state_dict(), other.physics.state_dict())
+    assert not (tmp_path / "m.json.tmp").exists()
     # the weights of some other save, no pending JSON: refused, not loaded as this one
     BRDPN.untrained(seed=5).save(tmp_path / "o")
     (tmp_path / "o.safetensors").replace(tmp_path / "m.safetensors")

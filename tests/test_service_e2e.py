@@ -287,6 +287,8 @@ def test_a_put_no_service_takes_is_refused_not_lost(client: BrdpnClient, tmp_pat
         with pytest.raises(ServiceError) as e:
             alone.put_frames(sid, push_frames(t))
         assert e.value.code == "unavailable"
+    with pytest.raises(RuntimeError, match="closed"):  # a put after close, not a ZError
+        alone.put_frames(sid, push_frames(t))
 
 
 def test_puts_from_threads_over_more_sessions_than_cached_publishers(

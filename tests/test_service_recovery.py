@@ -334,3 +334,28 @@ def test_a_failed_start_and_an_old_lock_do_not_count_as_time_served(
     with _running(state, backend) as (_, c):
         (info,) = c.list_sessions()
     assert info.idle_s < 60
+
+
+def test_concurrent_first_puts_through_a_router_all_go_out(
+    tmp_path: Path, backend: Backend
+) -> None:
+    """In client mode a new publisher takes a moment to see the service's subscriber:
+    every put in that moment waits for it (not only the first thread's), so two threads'
+    first puts to a new session are both sent."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from service.zconf import client_config
+
+    with _running(tmp_path / "st", backend, mode="router") as (svc, c0):
+        routed = client_config(connect=list(svc.config.listen), mode="client")
+        with BrdpnClient(routed, timeout=20) as c, ThreadPoolExecutor(2) as pool:
+            for _ in range(5):
+                sid = c0.create(_scene()).session.session_id
+                start = threading.Barrier(2)
+
+                def put(k: int, sid: str = sid, start: threading.Barrier = start) -> None:
+                    start.wait()
+                    c.put_frames(sid, _frames(10.0 * k))
+
+                list(pool.map(put, range(2)))  # re-raises a refused put
