@@ -249,6 +249,23 @@ MAX_ABS_VALUE: float = 1e6
 finite in float32 (1e20 turned the belief state to NaN for good)."""
 
 
+def _positive_number(name: str, x: Any) -> float:
+    """``x`` as a finite float > 0 (a number or a 0-d array; not a string or a bool).
+
+    Raises:
+        ValueError: naming ``name``.
+    """
+    try:
+        if isinstance(x, (str, bytes, bool, np.bool_)):
+            raise TypeError
+        v = float(x)
+    except (TypeError, ValueError):
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive number, got {x!r}")
+    return v
+
+
 def _net_id(net: torch.nn.Module) -> str:
     """16 hex digits of SHA-256 over a net's parameter names, shapes and float32 bytes."""
     h = hashlib.sha256()
@@ -509,14 +526,7 @@ class BRDPN:
             raise ValueError("diameters: need at least one object")
         if np.any(d <= 0):
             raise ValueError("diameters must be positive (metres)")
-        try:
-            if isinstance(hand_diameter, (str, bytes, bool, np.bool_)):
-                raise TypeError
-            hd = float(hand_diameter)  # a number or a 0-d array
-        except (TypeError, ValueError):
-            hd = math.nan
-        if not (math.isfinite(hd) and hd > 0):
-            raise ValueError(f"hand_diameter must be a positive number, got {hand_diameter!r}")
+        _positive_number("hand_diameter", hand_diameter)
         mask = np.zeros((N, N, NUM_JOINT_CLASSES), dtype=bool)
         mask[..., : self.model_classes] = True
         if allowed is not None:
@@ -827,14 +837,7 @@ class BRDPN:
             raise ValueError(f"hand_paths: need at least one path of one point, got {hp.shape}")
         if np.any(d <= 0):
             raise ValueError("diameters must be positive (metres)")
-        try:
-            if isinstance(hand_diameter, (str, bytes, bool, np.bool_)):
-                raise TypeError
-            hd = float(hand_diameter)  # a number or a 0-d array
-        except (TypeError, ValueError):
-            hd = math.nan
-        if not (math.isfinite(hd) and hd > 0):
-            raise ValueError(f"hand_diameter must be a positive number, got {hand_diameter!r}")
+        _positive_number("hand_diameter", hand_diameter)
         if r.shape[0] not in (1, K):
             raise ValueError(f"relations must have 1 or K={K} rows, got {r.shape[0]}")
         _check_relations(r)

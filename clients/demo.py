@@ -23,6 +23,7 @@ from clients.robot_cell import (
     CellConfig,
     CellReport,
     add_cell_options,
+    cell_config,
     format_table,
     run_cell,
 )
@@ -46,15 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        cfg = CellConfig(
-            n_objects=args.objects,
-            seed=args.seed,
-            n_pushes=args.pushes,
-            arm=not args.no_arm,
-            policy=args.policy,
-            plan_samples=args.plan_samples,
-            plot=out / "demo_robot_cell.png",
-        )
+        cfg = cell_config(args, plot=out / "demo_robot_cell.png")
     except (OSError, ValueError) as e:
         p.error(str(e))
     try:

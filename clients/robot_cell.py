@@ -30,6 +30,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -431,22 +432,29 @@ def add_cell_options(p: argparse.ArgumentParser, objects: int, pushes: int) -> N
     )  # fmt: skip
 
 
+def cell_config(args: argparse.Namespace, **more: Any) -> CellConfig:
+    """A `CellConfig` from the options of `add_cell_options`, plus ``more`` fields.
+
+    Raises:
+        ValueError: a value out of range (`CellConfig`).
+    """
+    return CellConfig(
+        n_objects=args.objects, seed=args.seed, n_pushes=args.pushes, arm=not args.no_arm,
+        policy=args.policy, plan_samples=args.plan_samples, **more,
+    )  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``brdpn-cell``: run against a running service, print the table."""
     p = _parser()
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     try:
-        cfg = CellConfig(
-            n_objects=args.objects,
+        cfg = cell_config(
+            args,
             variant=args.variant,
-            seed=args.seed,
-            n_pushes=args.pushes,
             push_length=args.length,
             speed=args.speed,
-            arm=not args.no_arm,
-            policy=args.policy,
-            plan_samples=args.plan_samples,
             plot=Path(args.plot) if args.plot else None,
             close_session=not args.keep_session,
         )
