@@ -297,9 +297,9 @@ class BrdpnClient:
         session's info (``put_errors``, ``last_put_error``). A put that no service would
         receive (the session is closed, expired, never created, or its instance is down)
         is refused here instead of vanishing: the session's publisher must have a
-        matching subscriber (Zenoh's matching status, waited for up to
-        `PUT_MATCH_WAIT_S` on the first put to a session; later puts check it at once).
-        Safe from several threads.
+        matching subscriber (Zenoh's matching status: every put within
+        `PUT_MATCH_WAIT_S` of the session's publisher being declared waits up to then for
+        it, later puts check it at once). Safe from several threads.
 
         Raises:
             ServiceError: ``not_found`` (field ``session``) when nothing subscribes to

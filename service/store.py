@@ -34,7 +34,8 @@ for the calls that read it), and the LOCK file's mtime when the service holding 
 directory was last alive (`StateLock.beat`), so that a restart can carry each session's
 idle time over: idle time counts only while a service runs (`Recovered.used_at`,
 `StateLock.last_alive`). Both are metadata only, never fsync'd: a power cut can make
-them older, which a restart reads as less idle time.
+them older; an older heartbeat reads as less idle time, an older last use as more (by at
+most one marking interval, `Session.mark_every_s`).
 
 Beside the log, ``checkpoint.bin`` (optional) holds one record: a session's whole state
 after a number of records, and the log's length then (`SessionLog.write_checkpoint`,
