@@ -23,7 +23,8 @@ RUN pip install . \
     && chown -R brdpn:brdpn /var/lib/brdpn
 
 USER brdpn
-# (the model is the service's default, default-mixed: set BRDPN_MODEL or --model to change it)
+# (the model is the service's default, default-mixed: set BRDPN_MODEL, --model, or `model`
+# in a --settings file to change it)
 ENV BRDPN_STATE_DIR=/var/lib/brdpn/state \
     BRDPN_ZENOH_CONFIG=/etc/brdpn/zenoh.json5 \
     BRDPN_HEALTH_ARGS="--connect tcp/127.0.0.1:7447"
