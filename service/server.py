@@ -896,18 +896,19 @@ def main(argv: list[str] | None = None) -> int:
     sigs = (signal.SIGTERM, signal.SIGINT)
     old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in sigs}
     try:
-        return _serve(args, cfg, stop)
+        return _serve(args, cfg, conf, stop)
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
 
 
-def _serve(args: argparse.Namespace, cfg: ServiceConfig, stop: threading.Event) -> int:
-    """Run the router or the service until ``stop``; the exit code."""
+def _serve(
+    args: argparse.Namespace, cfg: ServiceConfig, conf: zenoh.Config, stop: threading.Event
+) -> int:
+    """Run the router or the service until ``stop``; the exit code. ``conf`` is the Zenoh
+    config `main` built from ``cfg`` (router mode with ``--router-only``): the router runs
+    on it, and a service that cannot open its session names its endpoints."""
     if args.router_only:
-        conf = zenoh_config(
-            cfg.zenoh_config, mode=cfg.mode or "router", listen=cfg.listen, connect=cfg.connect
-        )
         with zenoh.open(conf):
             log.info("zenoh router running")
             stop.wait()
@@ -921,7 +922,6 @@ def _serve(args: argparse.Namespace, cfg: ServiceConfig, stop: threading.Event) 
         log.error("state directory %s unusable: %s", cfg.state_dir, e)
         return 2
     except zenoh.ZError as e:  # e.g. the listen port is taken
-        conf = zenoh_config(cfg.zenoh_config, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect)
         eff = effective(conf)
         log.error(
             "cannot open the Zenoh session (listen %s, connect %s): %s; choose another "
