@@ -2,12 +2,13 @@
 
     brdpn-client info
     brdpn-client health                       # exit 3 when no instance answers
-    brdpn-client instances
+    brdpn-client instances                    # exit 1 when none is found
     brdpn-client create --scene scene.json    # {"object_ids", "diameters", "positions", ...}
     brdpn-client observe SID --frames frames.json [--new-push]   # {"t", "positions", "pusher"}
     brdpn-client belief SID
     brdpn-client predict SID --straight 0,0,0.3,0,0.15 [--straight ...] [--path path.json]
                          [--n-hypotheses 8] [--seed 0] [--plot out/pred.png]
+                         [--scene scene.json]   # the create file: objects' outlines in the plot
     brdpn-client plan SID [--mode task|explore|auto] [--goal goal.json] [--q-start q0,...,q5]
                       [--sample-budget 32] [--time-budget 2] [--seed 0] [--pushes-left K]
                       [--n-pushes 1] [--n-hypotheses 8] [--n-alternatives 3]
@@ -277,6 +278,11 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--seed", type=int, default=0, help="the hypotheses' seed")
             s.add_argument("--plot", help="save a PNG of the prediction here")
             s.add_argument(
+                "--scene",
+                help="with --plot: the scene file the session was created from; its "
+                "diameters draw the objects' and the pusher's outlines",
+            )
+            s.add_argument(
                 "--summary", action="store_true", help="print final positions only, not every frame"
             )
     return p
@@ -320,12 +326,31 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
         cands.append(wire.TimedPath(_array(d, "t", "--path", 1), _array(d, "xy", "--path", 2)))
     if not cands:
         raise BadInputError("--straight", "predict: give at least one --straight or --path")
+    scene = None
+    if args.scene:  # read before asking, so that a bad file costs no query
+        if not args.plot:
+            raise BadInputError("--scene", "predict: --scene only draws outlines with --plot")
+        scene = _scene(_read_json(args.scene, "--scene", SCENE_FIELDS))
     reply = c.predict(args.session_id, cands, args.n_hypotheses, args.seed)
     plot = None
     if args.plot:
         from clients.plotting import plot_prediction
 
-        plot = str(plot_prediction(reply, args.plot, title=args.session_id[:8]))
+        if scene is not None and tuple(scene.object_ids) != tuple(reply.object_ids):
+            raise BadInputError(
+                "--scene",
+                f"object ids {list(scene.object_ids)} are not the session's "
+                f"{list(reply.object_ids)}",
+            )
+        plot = str(
+            plot_prediction(
+                reply,
+                args.plot,
+                diameters=None if scene is None else np.asarray(scene.diameters),
+                pusher_diameter=None if scene is None else scene.pusher_diameter,
+                title=args.session_id[:8],
+            )
+        )
     if args.summary:
         return {
             "session_id": reply.session_id,
@@ -470,6 +495,8 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(_jsonable(out), indent=1, allow_nan=False))
     if args.cmd == "health" and getattr(out, "status", "") not in ("ok", "degraded"):
         return 1
+    if args.cmd == "instances" and not out["instances"]:
+        return 1  # as grep: nothing found (scripts can test for a running service)
     return 0
 
 

@@ -231,6 +231,58 @@ def test_cli_plot_reports_the_file_it_wrote(
     assert (tmp_path / "noext.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_cli_plot_outlines_come_from_the_scene_file(
+    port: int, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """``--scene`` gives the plot its outlines; a file of another scene, or ``--scene``
+    without ``--plot``, is refused as this side's input (exit 2), and nothing is written."""
+    scene = {"object_ids": ["a", "b"], "diameters": [0.1, 0.06], "positions": [[0, 0], [0.2, 0]]}
+    (tmp_path / "s.json").write_text(json.dumps(scene))
+    _, out = cli(port, "create", "--scene", str(tmp_path / "s.json"), capsys=capsys)
+    sid = out["session"]["session_id"]
+    push = "--straight=-0.2,0,0.1,0,0.2"
+    rc, out = cli(port, "predict", sid, push, "--summary", "--plot", str(tmp_path / "p.png"),
+                  "--scene", str(tmp_path / "s.json"), capsys=capsys)  # fmt: skip
+    assert rc == 0 and (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    other = {**scene, "object_ids": ["a", "c"]}
+    (tmp_path / "o.json").write_text(json.dumps(other))
+    rc, out = cli(port, "predict", sid, push, "--plot", str(tmp_path / "q.png"),
+                  "--scene", str(tmp_path / "o.json"), capsys=capsys)  # fmt: skip
+    assert rc == 2 and out["error"]["field"] == "--scene" and "'c'" in out["error"]["message"]
+    assert not (tmp_path / "q.png").exists()
+    rc, out = cli(port, "predict", sid, push, "--scene", str(tmp_path / "s.json"), capsys=capsys)
+    assert rc == 2 and out["error"]["code"] == "bad_input" and "--plot" in out["error"]["message"]
+
+
+def test_plot_draws_an_outline_per_object_and_pusher_at_both_ends() -> None:
+    import matplotlib.pyplot as plt
+
+    from clients.plotting import _draw_prediction
+    from service import wire
+
+    T = 5
+    mean = np.zeros((T, 2, 2))
+    mean[:, 1, 0] = np.linspace(0.2, 0.3, T)
+    c = wire.CandidatePrediction(
+        np.stack([np.linspace(-0.2, 0.1, T + 1), np.zeros(T + 1)], 1), mean, 0 * mean, mean
+    )
+    fig, ax = plt.subplots()
+    _draw_prediction(ax, c, ("a", "b"), np.array([0.1, 0.06]), pusher_diameter=0.08)
+    circles = [(p.center, p.radius) for p in ax.patches]
+    plt.close(fig)
+    assert len(circles) == 6
+    assert ((0.3, 0.0), 0.03) in [(tuple(np.round(xy, 6)), round(r, 6)) for xy, r in circles]
+    assert ((0.1, 0.0), 0.04) in [(tuple(np.round(xy, 6)), round(r, 6)) for xy, r in circles]
+
+
+def test_cli_instances_exits_1_when_none_is_found(port: int, capsys: pytest.CaptureFixture) -> None:
+    rc, out = cli(port, "instances", capsys=capsys)
+    assert rc == 0 and len(out["instances"]) >= 1
+    rc = main(["--connect", endpoint(free_port()), "--timeout", "0.5", "instances"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 1 and out == {"instances": []}
+
+
 def test_session_commands_with_no_service_running_say_unavailable(
     capsys: pytest.CaptureFixture,
 ) -> None:
