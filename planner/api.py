@@ -252,7 +252,12 @@ class PushSpec:
 
 @dataclass(frozen=True)
 class Alternative:
-    """A ranked alternative push (rank 0 is the returned plan's first push)."""
+    """A ranked alternative push (rank 0 is the returned plan's first push).
+
+    Ranked best first among those scored under all the plan's hypotheses, then best
+    first among those the search scored under its first ``n_hypotheses`` only (their
+    numbers are over fewer hypotheses, so the two groups' scores do not compare).
+    """
 
     push: PushSpec
     score: float  # what the optimiser minimised (lower is better)
@@ -260,6 +265,7 @@ class Alternative:
     cost_std: float
     info_gain: float  # nats
     reachable: bool  # passed IK, joint limits and timing
+    n_hypotheses: int = 0  # how many of the plan's hypotheses the numbers above are over
 
 
 @dataclass(frozen=True)
@@ -281,7 +287,8 @@ class PlanResult:
         limits: the limits applied.
         pred_t: (T+1,) times of the predicted frames on the trajectory's clock, s (frame 0
             at the start of the contact phase, then every 50 ms).
-        pred_hand: (T+1, 2) pusher positions fed to the model.
+        pred_hand: (T+1, 2) pusher positions fed to the model (m, table frame; NaN in a
+            reply without a push).
         pred_mean, pred_std: (T+1, N, 2) predicted object positions (frame 0: now) and
             their spread across the belief's hypotheses.
         expected_cost, cost_std: task cost under the belief and its spread (without a
@@ -347,9 +354,16 @@ def _finite(name: str, values: tuple[float, ...] | list[float], n: int | None = 
         raise PlanRequestError(name, f"must be finite, got {values!r}")
 
 
+START_TIP_TOLERANCE_M: float = 0.005
+"""How far below the table top a start state's tool point may read (m): a pose measured
+on a real arm at the end of a push (5 mm above the table) with some calibration error."""
+
+
 def _arm_start(q: np.ndarray) -> None:
-    """Refuse a UR10 start state outside the joint limits or with the arm under the table
-    top (``q_start``); a pose of another arm (not 6 joints) is not checked."""
+    """Refuse a UR10 start state outside the joint limits, with an arm joint under the
+    table top, or with the tool point (the pusher's bottom) more than
+    `START_TIP_TOLERANCE_M` under it (``q_start``); a pose of another arm (not 6 joints)
+    is not checked."""
     from planner.ur10 import LIMITS, NUM_JOINTS, pose_margins
 
     if q.shape != (NUM_JOINTS,):
@@ -362,10 +376,18 @@ def _arm_start(q: np.ndarray) -> None:
             f"{q[j]:.4f} rad is outside the joint's limits [{LIMITS.q_min[j]:.4f},"
             f" {LIMITS.q_max[j]:.4f}]",
         )
-    lowest = float(pose_margins(q[None])[2][0])
+    tool, _, low = pose_margins(q[None])
+    lowest = float(low[0])
     if lowest < 0.0:
         raise PlanRequestError(
             "q_start", f"puts an arm joint {-lowest:.3f} m below the table top (forward kinematics)"
+        )
+    tip = float(tool[0, 2])
+    if tip < -START_TIP_TOLERANCE_M:
+        raise PlanRequestError(
+            "q_start",
+            f"puts the pusher's tip {-tip:.3f} m below the table top (forward kinematics; "
+            f"{START_TIP_TOLERANCE_M} m allowed)",
         )
 
 

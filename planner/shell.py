@@ -488,6 +488,7 @@ def _search_push(
         ),
         warm=warm,
     )
+    search.values["hypotheses"] = np.full(len(search.params), float(n_search))
     if n_search == len(stage.weights) or search.best < 0:
         return search
     H = len(stage.weights)
@@ -502,6 +503,7 @@ def _search_push(
         values[k][top] = v
     values["rescored"] = np.zeros(len(search.params))
     values["rescored"][top] = 1.0  # these rank first: scored under every hypothesis
+    values["hypotheses"][top] = float(H)
     best = int(top[np.argmin(values["score"][top])]) if np.isfinite(vals["score"]).any() else -1
     return replace(search, values=values, best=best)
 
@@ -603,20 +605,27 @@ def _verify(
         clock.add("model", t0)
     hand, traj = cache[key]  # (T+1, 2), (H, T+1, N, 2)
     status = PlanStatus.SUCCESS
-    alts = tuple(
-        Alternative(
-            push=PushSpec(tuple(map(float, search.params[order[r]])), paths[r], req.speed),
-            score=float(search.scores[order[r]]),
-            expected_cost=float(search.values["cost"][order[r]]),
-            cost_std=float(search.values["cost_std"][order[r]]),
-            info_gain=float(search.values["info"][order[r]]),
-            reachable=True,
-        )
-        for r, _ in chosen
-    )
     values = {k: float(v[i0]) for k, v in search.values.items()}
     if refreshed is not None:
         values.update({k: float(v[0]) for k, v in refreshed.items()})
+        values["hypotheses"] = float(len(stage.weights))
+
+    def numbers(r: int) -> dict[str, float]:  # the plan's own (refreshed) for rank 0
+        v = values if r == r0 else {k: float(x[order[r]]) for k, x in search.values.items()}
+        return {
+            "score": v["score"], "expected_cost": v["cost"], "cost_std": v["cost_std"],
+            "info_gain": v["info"],
+            "n_hypotheses": int(v.get("hypotheses", len(stage.weights))),
+        }  # fmt: skip
+
+    alts = tuple(
+        Alternative(
+            push=PushSpec(tuple(map(float, search.params[order[r]])), paths[r], req.speed),
+            reachable=True,
+            **numbers(r),
+        )
+        for r, _ in chosen
+    )
     return _Choice(search.params[i0], paths[r0], hand, traj, values, robot, alts), status, ""
 
 
@@ -730,7 +739,7 @@ def _empty_result(
         sequence=(),
         limits=_limits_applied(req, cfg),
         pred_t=np.zeros(1),
-        pred_hand=np.zeros((1, 2)),
+        pred_hand=np.full((1, 2), np.nan),  # no push: no pusher to feed the model
         pred_mean=scene.pos[None].copy(),
         pred_std=np.zeros((1, N, 2)),
         expected_cost=float("nan"),

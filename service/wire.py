@@ -1410,8 +1410,9 @@ class PlanReply:
 
     ``status`` is the planner's outcome code ("success", "no_reachable_candidate", ...): a
     plan that found nothing is still a reply, not an error. Arrays as in PlanResult:
-    trajectory t (S,), q/qd/qdd (S, D); pusher_xyz (S, 3); pred_t (T+1,), pred_hand
-    (T+1, 2), pred_mean/pred_std (T+1, N, 2) (frame 0: now); hypotheses (H, N, N).
+    trajectory t (S,), q/qd/qdd (S, D); pusher_xyz (S, 3); pred_t (T+1,) on the
+    trajectory's clock from the contact phase's start, pred_hand (T+1, 2),
+    pred_mean/pred_std (T+1, N, 2) (frame 0: the objects now); hypotheses (H, N, N).
     """
 
     body: dict[str, Any]

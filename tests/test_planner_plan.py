@@ -93,6 +93,28 @@ def test_task_plan_reaches_the_target_and_carries_what_a_controller_needs() -> N
     assert res.seed == 1
 
 
+def test_alternatives_say_how_many_hypotheses_their_numbers_are_over() -> None:
+    """Beyond the few candidates re-scored under every hypothesis, alternatives carry the
+    search's numbers over its first hypotheses only: they rank after the re-scored ones,
+    each group best first, and say so (``n_hypotheses``)."""
+    b = np.zeros((3, 3, 4))
+    b[..., 0] = 1.0
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        b[i, j] = b[j, i] = [0.4, 0.3, 0.3, 0.0]
+    scene = Scene(POS, np.zeros((3, 2)), D, 0.1, b)
+    res = plan_scene(DYN, scene, _req(n_hypotheses=8, n_alternatives=8, sample_budget=200))
+    H, n_search = len(res.hypothesis_weights), DEFAULT_CONFIG.opt.search_hypotheses
+    alts = res.alternatives
+    assert res.ok and n_search < H and len(alts) == 9
+    assert alts[0].push.params == res.push.params and alts[0].n_hypotheses == H
+    assert alts[0].expected_cost == res.expected_cost and alts[0].info_gain == res.info_gain
+    n = [a.n_hypotheses for a in alts[1:]]
+    assert n == sorted(n, reverse=True) and set(n) == {H, n_search}
+    for group in (H, n_search):
+        scores = [a.score for a in alts[1:] if a.n_hypotheses == group]
+        assert scores == sorted(scores)
+
+
 def test_same_seed_same_plan_and_another_seed_searches_differently() -> None:
     a = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(n_hypotheses=4))
     b = plan_scene(DYN, _scene([0.5, 0.5, 0, 0]), _req(n_hypotheses=4))
@@ -378,6 +400,24 @@ def test_bad_requests_raise_naming_the_field(change: dict, field: str) -> None:
         PlanStatus.INVALID_GOAL if field.startswith("goal") else PlanStatus.INVALID_REQUEST
     )
     assert isinstance(info.value, ValueError)
+
+
+@pytest.mark.parametrize("tip_z", [-0.03, -0.004])
+def test_a_start_with_the_pusher_tip_under_the_table_is_refused(tip_z: float) -> None:
+    """Every joint above the table, the tip under it: refused beyond 5 mm (the tolerance
+    for a real arm's reading at the end of a push), accepted within."""
+    from planner.ur10 import pose_margins, solve_point
+
+    q, err = solve_point(np.array([0.0, -0.2, tip_z]), REST_Q)
+    tool, _, lowest = pose_margins(q[None])
+    assert err < 1e-6 and lowest[0] > 0.05 and abs(tool[0, 2] - tip_z) < 1e-6
+    req = _req(q_start=tuple(q))
+    if tip_z < -0.005:
+        with pytest.raises(PlanRequestError, match=r"pusher's tip 0\.030 m below") as info:
+            plan_scene(DYN, _scene(), req)
+        assert info.value.field == "q_start"
+    else:
+        np.testing.assert_array_equal(plan_scene(DYN, _scene(), req).q_start, q)
 
 
 def test_validate_request_accepts_the_defaults() -> None:
