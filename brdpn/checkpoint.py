@@ -18,6 +18,7 @@ import hashlib
 import json
 import logging
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +85,9 @@ def save(
             indent=1, sort_keys=True,
         )  # fmt: skip
         _tmp(mpath).write_text(text)
+        # safetensors writes through a private temporary file (mode 0600): give the
+        # weights the JSON's mode (the umask's), so that another user (a service's) reads them
+        os.chmod(_tmp(weights), stat.S_IMODE(_tmp(mpath).stat().st_mode))
     except BaseException:
         _tmp(weights).unlink(missing_ok=True)
         _tmp(mpath).unlink(missing_ok=True)

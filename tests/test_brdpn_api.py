@@ -366,6 +366,21 @@ def test_dotted_checkpoint_names_keep_their_whole_name(model: BRDPN, tmp_path: P
     assert BRDPN.load(tmp_path / "m-alpha0.5.safetensors").prior_correction == 0.5
 
 
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_saved_weights_follow_the_umask_as_the_json_does(
+    model: BRDPN, tmp_path: Path, umask: int
+) -> None:
+    """A model saved by one user loads in a service running as another (umask 022)."""
+    old = os.umask(umask)
+    try:
+        stem = model.save(tmp_path / "m")
+    finally:
+        os.umask(old)
+    modes = {p.suffix: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()}
+    assert modes == {".json": 0o666 & ~umask, ".safetensors": 0o666 & ~umask}
+    assert BRDPN.load(stem).belief_net_id == model.belief_net_id
+
+
 def test_a_checkpoint_pair_is_never_mixed_from_two_saves(model: BRDPN, tmp_path: Path) -> None:
     """A save that fails on its metadata replaces nothing; a save cut between its two
     renames is completed by the next load; weights from another save are refused."""
