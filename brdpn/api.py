@@ -108,9 +108,10 @@ class BeliefState:
         recent_pos: (F, N, 2) the last F <= ``HISTORY_FRAMES`` observed object positions
             (None before any), for rescoring hypotheses by reconstruction.
         recent_hand: (F, 2) the hand positions of the same frames.
-        evidence: (N, N, C) log-evidence of the closed push segments (None before the
-            first ``new_push``): per pair, the sum over the segments in which an object
-            of the pair moved of ``log belief_at_segment_end - log belief_at_rest``.
+        evidence: (N, N, C) log-evidence of the closed push segments (None until a
+            ``new_push`` closes a segment in which some object moved): per pair, the sum
+            over the segments in which an object of the pair moved of
+            ``log belief_at_segment_end - log belief_at_rest``.
         segment_start: (N, 2) object positions where the current push segment began
             (None before any frame).
         segment_moved: (N,) bool, objects that moved more than `SEGMENT_MOVE_M` from
@@ -228,7 +229,10 @@ def _distance_track(
 
 
 def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndarray:
-    a = np.asarray(x, dtype=np.float64)
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as e:  # ragged lists, strings, objects
+        raise ValueError(f"{name} must be an array of numbers: {e}") from None
     if a.ndim != len(shape) or any(
         s is not None and s != d for s, d in zip(shape, a.shape, strict=True)
     ):
@@ -247,6 +251,34 @@ def _as_float_array(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndar
 MAX_ABS_VALUE: float = 1e6
 """Largest magnitude `BRDPN` takes in a position, size or path (m): squares of it stay
 finite in float32 (1e20 turned the belief state to NaN for good)."""
+
+
+def _rescore_config(name: str, config: Any) -> RescoreConfig | None:
+    """``config`` if it is a `RescoreConfig` or None (ValueError naming ``name``)."""
+    if config is not None and not isinstance(config, RescoreConfig):
+        raise ValueError(
+            f"{name} must be a RescoreConfig (brdpn.rescore) or None, got {type(config).__name__}"
+        )
+    return config
+
+
+MAX_DIAMETER_M: float = 1.0
+"""Largest object or pusher diameter `BRDPN` takes (m, as the service's wire limit):
+larger ones are sizes in centimetres or millimetres, which the nets would read as
+objects far apart that never touch."""
+
+
+def _diameters(name: str, x: Any, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Diameters in metres: positive and at most `MAX_DIAMETER_M` (ValueError naming ``name``)."""
+    d = _as_float_array(name, x, shape)
+    if np.any(d <= 0):
+        raise ValueError(f"{name} must be positive (metres)")
+    if np.any(d > MAX_DIAMETER_M):
+        raise ValueError(
+            f"{name}: {float(d.max()):g} m is more than {MAX_DIAMETER_M:g} m; are these "
+            "metres? (positions, sizes and paths are all in metres)"
+        )
+    return d
 
 
 def _positive_number(name: str, x: Any) -> float:
@@ -520,13 +552,11 @@ class BRDPN:
         Shapes:
             diameters (N,), allowed (N, N, C) bool or None -> BeliefState
         """
-        d = _as_float_array("diameters", diameters, (None,))
+        d = _diameters("diameters", diameters, (None,))
         N = d.shape[0]
         if N < 1:
             raise ValueError("diameters: need at least one object")
-        if np.any(d <= 0):
-            raise ValueError("diameters must be positive (metres)")
-        _positive_number("hand_diameter", hand_diameter)
+        _diameters("hand_diameter", _positive_number("hand_diameter", hand_diameter), ())
         mask = np.zeros((N, N, NUM_JOINT_CLASSES), dtype=bool)
         mask[..., : self.model_classes] = True
         if allowed is not None:
@@ -696,7 +726,13 @@ class BRDPN:
         return _readonly(total)
 
     def _check_state(self, state: BeliefState) -> None:
-        """Refuse a state made by another belief net (or for classes this model lacks)."""
+        """Refuse what is not a `BeliefState`, or one made by another belief net (or for
+        classes this model lacks)."""
+        if not isinstance(state, BeliefState):
+            raise ValueError(
+                f"state must be a BeliefState (from new_belief or observe), got "
+                f"{type(state).__name__}"
+            )
         if state.belief_net_id and state.belief_net_id != self.belief_net_id:
             raise ValueError(
                 f"state: made by another belief net ({state.belief_net_id}, this model's is "
@@ -760,12 +796,13 @@ class BRDPN:
         Shapes:
             -> (N, N, C)
         """
+        config = _rescore_config("config", config) or RescoreConfig()
         b = self.belief(state)
         if state.recent_pos is None:
             return b
         return pair_posterior(
             self.physics, b, state.recent_pos, state.recent_hand, state.diameters,
-            state.hand_diameter, config or RescoreConfig(),
+            state.hand_diameter, config,
         )  # fmt: skip
 
     def hypothesis_weights(
@@ -781,15 +818,25 @@ class BRDPN:
         Shapes:
             hypotheses (H, N, N) int classes -> (H,) summing to 1
         """
-        h = np.asarray(hypotheses)
+        self._check_state(state)
+        config = _rescore_config("config", config) or RescoreConfig()
         N = state.n_objects
-        if h.ndim != 3 or h.shape[0] < 1 or h.shape[1:] != (N, N):
-            raise ValueError(f"hypotheses must have shape (H, {N}, {N}), got {h.shape}")
+        h = _as_float_array("hypotheses", hypotheses, (None, N, N))
+        if h.shape[0] < 1:
+            raise ValueError(f"hypotheses must have shape (H, {N}, {N}) with H >= 1, got {h.shape}")
+        if np.any(h != np.round(h)) or np.any((h < 0) | (h >= self.model_classes)):
+            raise ValueError(
+                f"hypotheses must hold joint classes 0..{self.model_classes - 1} "
+                f"({', '.join(self.joint_classes[: self.model_classes])})"
+            )
+        h = h.astype(np.int64)
+        if np.any(h != h.transpose(0, 2, 1)):
+            raise ValueError("hypotheses must be symmetric: one class per unordered pair")
         if state.recent_pos is None:
             return np.full(h.shape[0], 1.0 / h.shape[0])
         return hypothesis_weights(
             self.physics, h, self.belief(state), state.recent_pos, state.recent_hand,
-            state.diameters, state.hand_diameter, config or RescoreConfig(),
+            state.diameters, state.hand_diameter, config,
         )  # fmt: skip
 
     # ----------------------------------------------------------------- physics
@@ -830,14 +877,12 @@ class BRDPN:
         N = p0.shape[0]
         v0 = _as_float_array("vel0", vel0, (N, 2))
         hp = _as_float_array("hand_paths", hand_paths, (None, None, 2))
-        d = _as_float_array("diameters", diameters, (N,))
+        d = _diameters("diameters", diameters, (N,))
         r = _as_float_array("relations", relations, (None, N, N, NUM_JOINT_CLASSES))
         K = hp.shape[0]
         if K < 1 or hp.shape[1] < 1:
             raise ValueError(f"hand_paths: need at least one path of one point, got {hp.shape}")
-        if np.any(d <= 0):
-            raise ValueError("diameters must be positive (metres)")
-        _positive_number("hand_diameter", hand_diameter)
+        _diameters("hand_diameter", _positive_number("hand_diameter", hand_diameter), ())
         if r.shape[0] not in (1, K):
             raise ValueError(f"relations must have 1 or K={K} rows, got {r.shape[0]}")
         _check_relations(r)
@@ -891,13 +936,19 @@ class BRDPN:
     ) -> Prediction:
         """Roll K candidate pushes out under H joint hypotheses sampled from the belief.
 
+        The objects start at ``state.last_pos`` with ``state.last_disp``; ``hand_paths[:,
+        0]`` is taken as the pusher's position at that frame, whatever ``state.last_hand``
+        was (a push planned from elsewhere starts where the pusher comes down), and frame
+        t+1 is predicted with the displacement ``hand_paths[:, t+1] - hand_paths[:, t]``.
         Hypotheses are drawn independently per unordered pair from ``belief(state)``
         (with ``rescore``: from ``rescored_belief(state, rescore)``); identical hypotheses
         are rolled out once. ``most_likely`` uses the per-pair argmax.
 
         Shapes:
-            hand_paths (K, T+1, 2) -> Prediction (see its attributes)
+            hand_paths (K, T+1, 2) -> Prediction (see its attributes; T frames)
         """
+        self._check_state(state)
+        rescore = _rescore_config("rescore", rescore)
         if state.last_pos is None:
             raise ValueError("state: observe at least one frame before predicting")
         if (

@@ -104,6 +104,49 @@ def test_bad_inputs_raise_value_errors_naming_the_field(model: BRDPN) -> None:
         model.hypothesis_weights(s, np.zeros((2, N + 1, N + 1), dtype=int))
 
 
+def test_likely_mistakes_get_value_errors_naming_the_argument(model: BRDPN) -> None:
+    """What a new user gets wrong: no state, a dict for the rescoring config, sizes in
+    centimetres, ragged lists, hypotheses that are not joint classes (also before the
+    first frame, where no rescoring happens)."""
+    from brdpn.rescore import RescoreConfig
+
+    d, pos, hand = _scene()
+    s = model.new_belief(d)
+    seen = model.observe(s, pos, hand)
+    paths, rng = np.zeros((1, 5, 2)) + hand[-1], np.random.default_rng(0)
+    for call in (
+        lambda: model.belief(None),
+        lambda: model.observe({}, pos, hand),
+        lambda: model.predict(None, paths, 2, rng),
+        lambda: model.hypothesis_weights("state", np.zeros((1, N, N), dtype=int)),
+    ):
+        with pytest.raises(ValueError, match="state must be a BeliefState"):
+            call()
+    with pytest.raises(ValueError, match="rescore must be a RescoreConfig"):
+        model.predict(seen, paths, 2, rng, rescore=True)
+    with pytest.raises(ValueError, match="config must be a RescoreConfig"):
+        model.rescored_belief(seen, {"window": 10})
+    assert model.rescored_belief(seen, RescoreConfig()).shape == (N, N, 4)
+    with pytest.raises(ValueError, match=r"diameters: 16 m .* are these metres"):
+        model.new_belief(d * 100)
+    with pytest.raises(ValueError, match="hand_diameter: 10 m"):
+        model.new_belief(d, 10.0)
+    rel = np.zeros((1, N, N, 4))
+    rel[..., 0] = 1.0
+    with pytest.raises(ValueError, match="diameters: 160 m"):
+        model.rollout(pos[-1], np.zeros((N, 2)), paths, d * 1000, rel)
+    with pytest.raises(ValueError, match="pos must be an array of numbers"):
+        model.observe(s, [[[0.0, 0.0]], [[0.0]]], hand[:2])
+    for state in (s, seen):
+        for bad, what in (
+            (np.full((2, N, N), 7), "joint classes"),
+            (np.full((2, N, N), 0.5), "joint classes"),
+            (np.triu(np.ones((N, N), dtype=int), 1)[None], "symmetric"),
+        ):
+            with pytest.raises(ValueError, match=what):
+                model.hypothesis_weights(state, bad)
+
+
 def test_a_belief_state_is_refused_by_another_belief_net() -> None:
     """A fixed model's state fed to the mixed model (whose LSTM has the same size) used to
     continue silently, giving prismatic/revolute mass to a fixed-only scene."""
