@@ -38,6 +38,13 @@ PUSH_Z: float = 0.005
 """Height of the tool point (bottom of the pusher) while pushing [m]."""
 SAFE_Z: float = 0.20
 """Tool-point height for moves above the objects [m]."""
+DESCENT_STEPS: int = 4
+"""IK points on the vertical of the lift approach's way down (and up): the pusher comes
+down onto the push's start from rest above it, near its vertical line."""
+MAX_PUSH_S: float = 600.0
+"""Longest push `execute_push` simulates (s of simulated time; path length / speed)."""
+PARK_Q: tuple[float, ...] = (0.0, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0)
+"""The arm straight up, its pusher far above everything (where a teleport starts)."""
 DEFAULT_FRICTION: float = 0.4
 """Object lateral friction; the table's is 1 and Bullet multiplies the two."""
 
@@ -59,8 +66,16 @@ class WorldConfig:
         if self.solver_iterations < 1:
             raise ValueError(f"solver_iterations: must be >= 1, got {self.solver_iterations}")
         for name in ("speed", "accel", "jerk", "pusher_diameter"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be a finite positive number, got {v}")
+        if not (math.isfinite(self.corner_radius) and self.corner_radius >= 0):
+            raise ValueError(f"corner_radius: must be finite and >= 0, got {self.corner_radius}")
+        if self.arm and self.pusher_diameter != ur10.PUSHER_DIAMETER:
+            raise ValueError(
+                f"pusher_diameter: the arm's pusher is {ur10.PUSHER_DIAMETER} m (its URDF); "
+                f"other diameters ({self.pusher_diameter}) need arm=False"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +102,15 @@ class Recording:
     ik_error_m: float
 
 
+def _frames_arg(frames: object) -> int | None:
+    """``frames`` as an int >= 1, or None (ValueError otherwise)."""
+    if frames is None:
+        return None
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise ValueError(f"frames: must be an integer >= 1 or None, got {frames!r}")
+    return int(frames)
+
+
 def _yaw_tilt(quat: tuple[float, float, float, float]) -> tuple[float, float]:
     x, y, z, w = quat
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
@@ -107,6 +131,7 @@ class World:
         self._pusher_cid: int | None = None
         self._handles: list[tuple[int, int]] = []  # object -> (body, link or -1)
         self._bodies: list[tuple[int, list[int], list[int]]] = []  # body, link ids, objects
+        self._pushed = False
 
     def close(self) -> None:
         if self.client >= 0:
@@ -135,6 +160,7 @@ class World:
         table = p.createMultiBody(0, plane, physicsClientId=c)
         p.changeDynamics(table, -1, lateralFriction=1.0, physicsClientId=c)
         self.scene = scene
+        self._pushed = False  # no push since the rebuild: no pusher contact to go stale
         self._build_objects(scene)
         if self.config.arm:
             self.arm = Arm(c)
@@ -331,11 +357,16 @@ class World:
             raise ValueError("path_xy: must be finite")
         if approach not in ("teleport", "lift"):
             raise ValueError(f"approach: expected 'teleport' or 'lift', got {approach!r}")
-        if frames is not None and frames < 1:
-            raise ValueError(f"frames: must be >= 1, got {frames}")
+        frames = _frames_arg(frames)
         speed = self.config.speed if speed is None else float(speed)
-        if not speed > 0:
-            raise ValueError(f"speed: must be positive, got {speed}")
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed: must be a finite positive number, got {speed}")
+        length = float(np.linalg.norm(np.diff(path_xy, axis=0), axis=1).sum())
+        if length / speed > MAX_PUSH_S:
+            raise ValueError(
+                f"speed: {speed} m/s over {length:.3f} m would take {length / speed:.0f} s of "
+                f"simulated time (at most {MAX_PUSH_S:.0f})"
+            )
         self._check_start(path_xy[0])
         cfg = self.config
         if self.arm is None:
@@ -359,11 +390,49 @@ class World:
         tp = timing.time_push(path_xy, PUSH_Z, seed, speed, cfg.accel, cfg.jerk,
                               1.0 / PHYSICS_HZ, cfg.corner_radius)  # fmt: skip
         if approach == "teleport":
+            self._drop_pusher_contacts()
             self.arm.reset(tp.waypoints_q[0])
         else:
-            W = np.vstack([q_now, above_here.q, above_start.q, tp.waypoints_q[:1]])
+            # up, across at SAFE_Z and stop above the start; then down from rest near the
+            # vertical (chained into the traverse, the descent kept its sideways velocity
+            # and swept the pusher up to 5 cm past the start at object height)
+            up = self._vertical(here[:2], here[2], SAFE_Z, q_now)
+            W = np.vstack([q_now, *up, above_here.q, above_start.q])
+            self._run_joint_moves(timing.chain_segments(W, ur10.LIMITS, 1.0 / PHYSICS_HZ))
+            down = self._vertical(path_xy[0], SAFE_Z, PUSH_Z, above_start.q[-1])
+            W = np.vstack([above_start.q[-1], *down, tp.waypoints_q[0]])
             self._run_joint_moves(timing.chain_segments(W, ur10.LIMITS, 1.0 / PHYSICS_HZ))
         return self._run_arm(tp, frames)
+
+    def _vertical(self, xy: np.ndarray, z0: float, z1: float, seed: np.ndarray) -> list:
+        """IK poses at the `DESCENT_STEPS` - 1 heights strictly between z0 and z1 above
+        ``xy`` (none when the two are within 1 cm). Shapes: xy (2,), seed (D,) -> [(D,)]"""
+        if abs(z1 - z0) < 0.01:
+            return []
+        out: list[np.ndarray] = []
+        for z in np.linspace(z0, z1, DESCENT_STEPS + 1)[1:-1]:
+            r = ur10.ik_path(np.asarray(xy, dtype=float)[None], float(z), out[-1] if out else seed)
+            if not r.ok:
+                raise ValueError(f"path_xy: no IK for the approach ({r.reason})")
+            out.append(r.q[-1])
+        return out
+
+    def _drop_pusher_contacts(self) -> None:
+        """Before a teleport of the pusher: park it far above everything and let Bullet
+        drop its contacts. Teleported along a contact's normal, the pusher kept the
+        contact point of the last push, read as a deep penetration at the new place, and
+        the next step threw the object (4 cm in 0.3 % of chained pushes). A no-op until
+        the first push after `reset`, so freshly built scenes replay as before."""
+        if not self._pushed:
+            return
+        if self.arm is not None:
+            for j, q in enumerate(PARK_Q):
+                p.resetJointState(self.arm.body, j, q, 0.0, physicsClientId=self.client)
+        else:
+            p.resetBasePositionAndOrientation(
+                self._pusher, [0.0, 0.0, 5.0], [0, 0, 0, 1], physicsClientId=self.client
+            )
+        p.performCollisionDetection(physicsClientId=self.client)
 
     def execute_trajectory(
         self,
@@ -409,9 +478,8 @@ class World:
         c0, c1 = (float(x) for x in contact)
         if not t[0] <= c0 <= c1 <= t[-1]:
             raise ValueError(f"contact: ({c0}, {c1}) must lie within [{t[0]}, {t[-1]}]")
-        if frames is not None and frames < 1:
-            raise ValueError(f"frames: must be >= 1, got {frames}")
-        T = int(np.floor((c1 - c0) / FRAME_DT + 1e-9)) + 1 if frames is None else int(frames)
+        frames = _frames_arg(frames)
+        T = int(np.floor((c1 - c0) / FRAME_DT + 1e-9)) + 1 if frames is None else frames
         rec_at = {round((c0 - t[0] + k * FRAME_DT) * PHYSICS_HZ): k for k in range(T)}
         steps = max(int(np.ceil((t[-1] - t[0]) * PHYSICS_HZ)), max(rec_at))
         buf = self._new_buffers(T)
@@ -502,6 +570,7 @@ class World:
         buf = self._new_buffers(T)
         buf["hand_cmd"][:] = pts[np.minimum(np.arange(T) * STEPS_PER_FRAME, S - 1)]
         z_c = PUSH_Z + 0.08
+        self._drop_pusher_contacts()
         p.resetBasePositionAndOrientation(self._pusher, [pts[0, 0], pts[0, 1], z_c],
                                           [0, 0, 0, 1], physicsClientId=self.client)  # fmt: skip
         p.changeConstraint(self._pusher_cid, [pts[0, 0], pts[0, 1], z_c], maxForce=2000,
@@ -521,6 +590,7 @@ class World:
         self, buf: dict[str, np.ndarray], T: int, arm_t: np.ndarray, arm_q: np.ndarray,
         ik_err: float,
     ) -> Recording:  # fmt: skip
+        self._pushed = True
         return Recording(
             t=np.arange(T) * FRAME_DT, pos=buf["pos"], z=buf["z"], yaw=buf["yaw"],
             tilt=buf["tilt"], hand=buf["hand"], hand_cmd=buf["hand_cmd"], arm_t=arm_t,

@@ -155,6 +155,54 @@ def test_lift_approach_moves_the_arm_over_the_objects(world: World) -> None:
     np.testing.assert_allclose(rec2.pos[0], rec.pos[-1], atol=0.002)
 
 
+@pytest.mark.parametrize("heading_deg", [-17.0, 0.0, 30.0])
+def test_lift_approach_comes_down_onto_the_start_without_sweeping_past_it(
+    world: World, heading_deg: float
+) -> None:
+    """An object 2 cm beyond the next push's start, on the side the arm comes from the
+    far end of the table, stays put: the descent starts from rest above the start (the
+    traverse's velocity carried into it used to sweep the pusher 5 cm past, moving the
+    object 1.4 / 8.4 / 3.2 cm)."""
+    a, b = np.array([-0.412, -0.061]), np.array([0.269, 0.168])
+    u = np.array([np.cos(np.deg2rad(heading_deg)), np.sin(np.deg2rad(heading_deg))])
+    world.reset(scenes.Scene(np.array([0.10]), (b + u * 0.12)[None]))
+    world.execute_push(np.stack([a + np.array([0.1, 0.0]), a]))  # the tool ends at a, far away
+    before = world.object_states()[0][0, :2].copy()
+    rec = world.execute_push(np.array([b, b - 0.10 * u]), approach="lift")
+    np.testing.assert_allclose(rec.hand[0], b, atol=0.005)
+    assert np.linalg.norm(rec.pos[0, 0] - before) < 1e-4
+
+
+@pytest.mark.parametrize("arm", [True, False])
+def test_a_teleport_after_a_push_leaves_the_last_contact_behind(arm: bool) -> None:
+    """Push 1 ends pressing on the object; push 2 starts 2 cm clear on its far side and
+    moves away. Bullet kept push 1's contact point across the teleport and threw the
+    object after the pusher (2.0 cm with the kinematic pusher)."""
+    with World(WorldConfig(arm=arm)) as w:
+        w.reset(scenes.Scene(np.array([0.12]), np.array([[0.0, 0.0]])))
+        w.execute_push(np.array([[0.25, 0.0], [0.03, 0.0]]))
+        before = w.object_states()[0][0, :2].copy()
+        start = before - [0.06 + 0.05 + 0.02, 0.0]
+        rec = w.execute_push(np.array([start, start - [0.10, 0.0]]), frames=10)
+    assert np.linalg.norm(rec.pos - before, axis=-1).max() < 1e-3
+
+
+def test_bad_world_settings_and_push_arguments_are_refused(world: World) -> None:
+    with pytest.raises(ValueError, match=r"pusher_diameter: the arm's pusher is 0\.1 m"):
+        WorldConfig(pusher_diameter=0.04)
+    assert WorldConfig(arm=False, pusher_diameter=0.04).pusher_diameter == 0.04
+    for bad in ({"corner_radius": float("nan")}, {"speed": float("inf")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            WorldConfig(**bad)
+    world.reset(_pair_scene(JointType.FIXED))
+    path = np.array([[-0.25, 0.0], [-0.15, 0.0]])
+    with pytest.raises(ValueError, match="would take"):
+        world.execute_push(path, speed=1e-9)  # used to simulate for ever
+    for frames in (2.5, float("inf"), 0):
+        with pytest.raises(ValueError, match="frames: must be an integer"):
+            world.execute_push(path, frames=frames)
+
+
 def test_kinematic_pusher_pushes() -> None:
     sc = _pair_scene(JointType.FIXED)
     with World(WorldConfig(arm=False)) as w:
