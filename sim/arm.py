@@ -8,6 +8,8 @@ pusher can touch the objects or the table. Masses are the published UR10 link ma
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -89,14 +91,25 @@ def urdf_text() -> str:
 
 
 def write_ur10_urdf(path: Path | None = None) -> Path:
-    """Write the URDF (default: the package's assets file, only if it differs)."""
+    """Write the URDF (default: the package's assets file, only if it differs).
+
+    Each writer goes through its own temporary file, renamed into place, so that parallel
+    workers (data generation) never see a half-written or missing file. The committed
+    asset equals `urdf_text` (a test checks it), so normally nothing is written.
+    """
     path = Path(path) if path is not None else ASSET_DIR / URDF_NAME
     text = urdf_text()
     if not path.exists() or path.read_text() != text:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
     return path
 
 

@@ -31,6 +31,32 @@ def test_fk_batch_equals_single() -> None:
         ur10.fk(np.zeros(5))
 
 
+def _committed_asset() -> str:
+    from sim.arm import ASSET_DIR, URDF_NAME
+
+    return (ASSET_DIR / URDF_NAME).read_text()
+
+
+_ASSET_AT_COLLECTION = _committed_asset()  # read before any test can rewrite it
+
+
+def test_the_committed_urdf_asset_is_the_one_the_dh_table_makes() -> None:
+    """So that no process writes it at run time (parallel generation workers raced on it)."""
+    from sim.arm import urdf_text
+
+    assert urdf_text() == _ASSET_AT_COLLECTION
+
+
+def test_a_stale_urdf_is_replaced_whole_with_no_temporary_file_left(tmp_path) -> None:
+    from sim.arm import urdf_text, write_ur10_urdf
+
+    path = tmp_path / "ur10.urdf"
+    path.write_text("<robot/>")
+    assert write_ur10_urdf(path) == path
+    assert path.read_text() == urdf_text() and sorted(tmp_path.iterdir()) == [path]
+    assert path.stat().st_mode & 0o777 == 0o644
+
+
 def test_fk_matches_pybullet_urdf_built_from_the_dh_table() -> None:
     from sim.arm import write_ur10_urdf
 
