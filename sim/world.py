@@ -228,7 +228,11 @@ class World:
                     axes.append([0, 0, 1])
                 else:
                     types.append(p.JOINT_PRISMATIC)
-                    axes.append([float(js.axis[0]), float(js.axis[1]), 0.0])
+                    # the axis points from the parent to b (JointSpec's is from i to j, and
+                    # the forest may make j the parent): the slide coordinate is then the
+                    # change of the centre distance, which `limits` bound
+                    ax = js.axis if js.j == b else -np.asarray(js.axis)
+                    axes.append([float(ax[0]), float(ax[1]), 0.0])
             body = p.createMultiBody(
                 baseMass=float(mass[root]),
                 baseCollisionShapeIndex=col[0],

@@ -97,6 +97,28 @@ def test_prismatic_joint_holds_its_line_and_limits(world: World) -> None:
     assert np.abs(rel_yaw - rel_yaw[0]).max() < 0.02
 
 
+def test_a_prismatic_joint_slides_the_same_whichever_object_is_named_first(
+    world: World,
+) -> None:
+    """JointSpec(1, 0) with the axis from 1 to 0 is the joint JointSpec(0, 1) describes
+    (the world used the axis unchanged under the other parent: it stopped at the gap)."""
+    d, x = np.array([0.12, 0.10]), np.array([[0.0, 0.0], [0.125, 0.0]])
+    gap, u = 0.015, np.array([1.0, 0.0])
+    push = np.array([np.cos(np.deg2rad(110)), np.sin(np.deg2rad(110))])
+    start = x[0] + push * 0.13
+    spans = []
+    for js in (
+        scenes.JointSpec(0, 1, JointType.PRISMATIC, x.mean(0), u, np.array([-gap, 0.06])),
+        scenes.JointSpec(1, 0, JointType.PRISMATIC, x.mean(0), -u, np.array([-gap, 0.06])),
+    ):
+        world.reset(scenes.Scene(d, x, (js,)))
+        rec = world.execute_push(np.stack([start, start - 0.3 * push]))
+        dist = np.linalg.norm(rec.pos[:, 1] - rec.pos[:, 0], axis=1) - 0.125
+        spans.append((dist.min(), dist.max()))
+    assert spans[0][1] > 0.05  # slid out to near its upper limit
+    np.testing.assert_allclose(spans[1], spans[0], atol=2e-3)
+
+
 def test_objects_stay_on_the_table_without_interpenetrating(world: World) -> None:
     sc = scenes.sparse_scene(np.random.default_rng(2), 9, "mixed")
     path = pushes.sparse_trajectory(sc, np.random.default_rng(2), 1.0, n_motions=4)
