@@ -40,9 +40,14 @@ def spawn_service(
     extra: Sequence[str] = (),
     log_path: Path | None = None,
 ) -> subprocess.Popen:
-    """Start ``brdpn-service`` as a subprocess listening on loopback ``port``."""
+    """Start ``brdpn-service`` as a subprocess listening on loopback ``port``.
+
+    ``-P`` (Python 3.11+) keeps the working directory off the child's ``sys.path``: a
+    folder there named like one of this project's packages (``service``, ``sim``, ...)
+    would be imported instead of the installed one."""
     cmd = [
         sys.executable,
+        *(["-P"] if sys.version_info >= (3, 11) else []),
         "-m",
         "service.server",
         "--state-dir",

@@ -247,6 +247,18 @@ def test_shipped_default_models_load_by_name(joints: str) -> None:
     np.testing.assert_allclose(b.sum(-1), 1.0, atol=1e-9)
 
 
+def test_a_bare_name_is_local_only_where_a_checkpoint_of_it_is(
+    model: BRDPN, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A folder named ``default-mixed`` in the working directory made the service serve
+    an untrained model; a checkpoint of that stem there is still taken over the shipped."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "default-mixed").mkdir()
+    assert str(BRDPN.load("default-mixed").version).startswith("default-mixed-")
+    model.save(tmp_path / "default-fixed")
+    assert BRDPN.load("default-fixed").belief_net_id == model.belief_net_id
+
+
 def _two_pushes(seed: int = 0) -> tuple[np.ndarray, tuple, tuple]:
     """Push A moves objects 0 and 1 (`_scene`); push B, from elsewhere, moves object 3."""
     d, pos_a, hand_a = _scene(seed)

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from clients.client import BrdpnClient, ServiceError
 from service import wire
@@ -211,5 +212,21 @@ def test_kill9_in_the_middle_of_a_long_observe_loses_only_that_call(tmp_path: Pa
             np.testing.assert_array_equal(after.probabilities, before.probabilities)
             again = c.observe(sid, _sweep(np.arange(10, 20) / 20))  # and it goes on
             assert again.frames_received == 20
+    finally:
+        stop(proc)
+
+
+def test_a_spawned_service_ignores_a_same_named_package_in_the_working_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``brdpn-demo`` from a folder holding a ``service`` package used to start that one
+    (``python -m`` puts the working directory first on ``sys.path``) and fail."""
+    (tmp_path / "cwd" / "service").mkdir(parents=True)
+    (tmp_path / "cwd" / "service" / "__init__.py").write_text("raise ImportError('not ours')\n")
+    monkeypatch.chdir(tmp_path / "cwd")
+    port = free_port()
+    proc = spawn_service(tmp_path / "state", port, log_path=tmp_path / "svc.log")
+    try:
+        assert wait_health(port, proc=proc)["status"] in ("ok", "degraded")
     finally:
         stop(proc)
