@@ -34,9 +34,10 @@ EXPOSE 7447
 # health: a real `health` query over Zenoh to this container's own instance (its id is
 # in the state directory's INSTANCE file), so that behind a router another instance
 # cannot answer for it. Set BRDPN_HEALTH_ARGS to "--zenoh-config FILE" when the service
-# needs credentials or TLS, and to "--connect tcp/<router>:7447" in client mode.
+# needs credentials or TLS, and to "--connect tcp/<router>:7447" in client mode. Any
+# failure exits 1 (Docker reserves 2; brdpn-client says 2 for bad input, 3 for no answer).
 HEALTHCHECK --interval=30s --timeout=15s --start-period=60s --retries=3 \
-    CMD brdpn-client --timeout 5 $BRDPN_HEALTH_ARGS --instance-of $BRDPN_STATE_DIR health
+    CMD brdpn-client --timeout 5 $BRDPN_HEALTH_ARGS --instance-of $BRDPN_STATE_DIR health || exit 1
 
 ENTRYPOINT ["brdpn-service"]
 CMD ["--no-untrained-fallback"]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shlex
 import shutil
 import subprocess
 import sys
@@ -101,20 +100,25 @@ def test_healthcheck_asks_the_containers_own_instance(tmp_path: Path) -> None:
     instance must not answer for a dead one (both client mode, as in docs/SERVICE.md)."""
     df = _dockerfile()
     hc = df["HEALTHCHECK"][0]
-    words = shlex.split(hc[hc.index("CMD") + 3 :])
+    shell_cmd = hc[hc.index("CMD") + 3 :].strip()  # shell form: Docker runs /bin/sh -c
     rport = free_port()
-    env = {**_env(df), "BRDPN_STATE_DIR": str(tmp_path / "a")}
+    env = {**os.environ, **_env(df), "BRDPN_STATE_DIR": str(tmp_path / "a")}
     env["BRDPN_HEALTH_ARGS"] = f"--connect {endpoint(rport)}"  # client mode: the router
-    cmd = [a for w in words for a in (shlex.split(env[w[1:]]) if w.startswith("$") else [w])]
-    exe = shutil.which(cmd[0])
-    base = [exe] if exe else [sys.executable, "-m", "clients.cli"]
+    if not shutil.which("brdpn-client"):  # not installed as a script: the module instead
+        shim = tmp_path / "bin" / "brdpn-client"
+        shim.parent.mkdir()
+        shim.write_text(f'#!/bin/sh\nexec {sys.executable} -m clients.cli "$@"\n')
+        shim.chmod(0o755)
+        env["PATH"] = f"{shim.parent}{os.pathsep}{env.get('PATH', '')}"
 
     def check() -> subprocess.CompletedProcess:
         return subprocess.run(
-            [*base, *cmd[1:]], capture_output=True, text=True, timeout=60, check=False
-        )
+            ["/bin/sh", "-c", shell_cmd], capture_output=True, text=True, timeout=60,
+            check=False, env=env,
+        )  # fmt: skip
 
-    assert check().returncode != 0  # nothing started there yet: unhealthy
+    # unhealthy is exit 1 exactly (Docker reserves 2): nothing started there yet
+    assert check().returncode == 1
     router = zenoh.open(zenoh_config(None, mode="router", listen=[endpoint(rport)]))
     backend = load_backend("untrained")
     via = (endpoint(rport),)
@@ -129,7 +133,7 @@ def test_healthcheck_asks_the_containers_own_instance(tmp_path: Path) -> None:
             assert json.loads(up.stdout)["instance_id"] == a.instance_id
         finally:
             a.close()
-        assert check().returncode != 0  # a is gone; b alone must not make it healthy
+        assert check().returncode == 1  # a is gone; b alone must not make it healthy
         b.close()
     finally:
         router.close()
