@@ -9,7 +9,7 @@ ENV PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1
 RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 
 WORKDIR /opt/brdpn
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md LICENSE ./
 COPY brdpn ./brdpn
 COPY sim ./sim
 COPY planner ./planner

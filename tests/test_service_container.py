@@ -52,6 +52,20 @@ def test_dockerfile_shape() -> None:
     assert {"state", "data", "runs", "out", ".git"} <= set(ignored)
 
 
+def test_the_image_copies_what_pip_install_dot_builds_from() -> None:
+    """Every COPY source exists, and the build's readme and license files are copied
+    (a license file missing from the image fails its ``pip install .``)."""
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    sources = {src for line in _dockerfile()["COPY"] for src in line.split()[:-1]}
+    assert all((ROOT / src).exists() for src in sources), sources
+    needed = {project["readme"], *project.get("license-files", [])}
+    assert needed <= sources, needed - sources
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert {p.rstrip("*") for p in packages["packages"]["find"]["include"]} <= sources
+
+
 def test_entrypoint_command_runs_and_reads_the_baked_config(tmp_path: Path) -> None:
     df = _dockerfile()
     env = _env(df)
