@@ -15,6 +15,7 @@ import logging
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from clients.client import BrdpnClient, ServiceError
@@ -38,10 +39,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--model", default="default-mixed",
         help="model the service serves: a shipped name (default-mixed, default-fixed) or a "
-        "checkpoint path stem",
+        "checkpoint path stem (default default-mixed); the scene's joints are of the types "
+        "it knows (a fixed-joint model gets fixed joints only)",
     )  # fmt: skip
     add_cell_options(p, objects=5, pushes=6)
-    p.add_argument("--out", default="out", help="folder for the plot and the service log")
+    p.add_argument(
+        "--out", default="out",
+        help="folder for the plot (demo_robot_cell.png) and the service log "
+        "(demo-service.log) (default out)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(message)s")
     out = Path(args.out)
@@ -89,6 +95,9 @@ def _run(model_name: str, out: Path, cfg: CellConfig) -> CellReport:
                         model_name,
                         model.version,
                     )
+                # a scene the model can describe: fixed joints only for a fixed-joint model
+                kinds = set(model.joint_classes) - {"none"}
+                cfg = replace(cfg, variant="fixed" if kinds <= {"fixed"} else "mixed")
                 report = run_cell(c, cfg)
         finally:
             stop(proc)

@@ -124,6 +124,7 @@ class CellReport:
     plot: Path | None = None
     goal: dict | None = None  # the task policy's goal (wire form)
     goal_met: bool = False
+    variant: str = "mixed"  # the scene's joint types (`CellConfig.variant`)
 
 
 def _belief_scores(b: wire.BeliefReply, truth: np.ndarray) -> tuple[float, float, float]:
@@ -249,7 +250,7 @@ def _run_cell(client: BrdpnClient, cfg: CellConfig, opened: list[str]) -> CellRe
             log.debug("push %d: %s", k, rows[-1])
             t_clock = float(t[-1]) + 0.05
     plot = _plot(rows, last_pred, scene.diameters, model, cfg.plot) if cfg.plot else None
-    return CellReport(sid, model, tuple(rows), plot, goal, met)
+    return CellReport(sid, model, tuple(rows), plot, goal, met, cfg.variant)
 
 
 def _close_quietly(client: BrdpnClient, sid: str) -> None:
@@ -327,7 +328,8 @@ pred_mean_cm: error of the service's prediction of the push (made before its fra
 sent) at its last frame / over its frames, over the moved objects; static_cm: the error of
 assuming nothing moves (what the prediction must beat); belief_acc: share of object pairs
 whose most likely joint type is the true one; p_true: mean probability of the true type;
-entropy_bits: mean pair entropy (at most 2 bits); goal_cm: goal object to target."""
+entropy_bits: mean pair entropy (at most log2 of the model's joint classes: 2 bits for a
+mixed model, 1 for a fixed one); goal_cm: goal object to target."""
 """What `format_table`'s columns mean (the mains print it after the table)."""
 
 
@@ -346,9 +348,10 @@ def _plot(
     k = [r.push for r in rows]
     axes[0].plot(k, [r.accuracy for r in rows], "o-", label="most likely = true")
     axes[0].plot(k, [r.p_true for r in rows], "s-", label="p(true joint)")
-    axes[0].plot(
-        k, [r.entropy_bits / 2 for r in rows], "^-", label="pair entropy / its 2-bit maximum"
-    )
+    top = float(np.log2(max(2, len(model.joint_classes))))  # the entropy's maximum, bits
+    ent = [r.entropy_bits / top for r in rows]
+    unit = "bit" if top == 1 else "bits"
+    axes[0].plot(k, ent, "^-", label=f"pair entropy / its maximum ({top:g} {unit})")
     axes[0].set_xlabel("pushes observed")
     axes[0].set_ylim(0, 1.05)
     axes[0].legend(fontsize=8)
@@ -356,7 +359,9 @@ def _plot(
     kp = [r.push for r in rows[1:]]
     axes[1].plot(kp, [100 * r.pred_final_err for r in rows[1:]], "o-", label="BRDPN, final")
     axes[1].plot(kp, [100 * r.pred_mean_err for r in rows[1:]], "s-", label="BRDPN, mean over push")
-    axes[1].plot(kp, [100 * r.static_final_err for r in rows[1:]], "x--", label="objects stay put")
+    axes[1].plot(
+        kp, [100 * r.static_final_err for r in rows[1:]], "x--", label="objects stay put, final"
+    )
     axes[1].set_xlabel("push (predicted before its frames were sent)")
     axes[1].set_ylabel("error of moved objects [cm]")
     axes[1].legend(fontsize=8)
@@ -364,7 +369,10 @@ def _plot(
     if last is not None:
         pred, actual = last
         _draw_prediction(axes[2], pred.candidates[0], pred.object_ids, diameters, actual[1:])
-        axes[2].set_title("last push: predicted (solid) vs actual (dotted)")
+        axes[2].set_title(
+            "last push: predicted (solid) vs actual (dotted)\n"
+            "outlines: predicted start (dashed) and end (solid)", fontsize=10,
+        )  # fmt: skip
         axes[2].legend(fontsize=7, loc="best")
     for ax in axes[:2]:
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -411,7 +419,7 @@ def add_cell_options(p: argparse.ArgumentParser, objects: int, pushes: int) -> N
     p.add_argument(
         "--objects", type=int, default=objects,
         help=f"objects on the table, 1 to {MAX_CELL_OBJECTS} (default {objects}; a sparse "
-        "scene with N - 3 random joints)",
+        "scene with max(N - 3, 0) random joints)",
     )  # fmt: skip
     p.add_argument(
         "--pushes", type=int, default=pushes, help=f"pushes to execute (default {pushes})"

@@ -36,3 +36,13 @@ def test_demo_with_a_model_that_does_not_load_fails_naming_it(
     assert main(["--model", "default-mixd", "--pushes", "1", "--out", str(tmp_path)]) == 2
     assert "cannot load 'default-mixd'" in (tmp_path / "demo-service.log").read_text()
     assert "service exited with 2" in caplog.text
+
+
+def test_demo_with_the_fixed_model_pushes_a_fixed_joint_scene(tmp_path: Path) -> None:
+    """A mixed scene's prismatic and revolute joints are beyond a fixed-joint model."""
+    from clients.demo import _run
+    from clients.robot_cell import CellConfig
+
+    report = _run("default-fixed", tmp_path, CellConfig(n_objects=4, n_pushes=1, plot=None))
+    assert report.variant == "fixed" and report.model.joint_classes == ("none", "fixed")
+    assert report.rows[-1].accuracy == 1.0  # after one push: what a fixed scene allows
