@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from brdpn import checkpoint
 from brdpn.belief_net import BeliefConfig, BeliefNet
-from brdpn.configio import config_from_dict, config_to_dict
+from brdpn.configio import coerce_fields, config_from_dict, config_to_dict
 from brdpn.configs import (
     n_model_classes,
     release_belief_config,
@@ -174,6 +174,8 @@ class TrainConfig:
             )
         if self.loss not in ("mse", "l1"):
             raise ValueError(f"TrainConfig.loss must be 'mse' or 'l1', got {self.loss!r}")
+        if self.seed < 0:
+            raise ValueError(f"TrainConfig.seed must be >= 0 (numpy's seeds are), got {self.seed}")
         for name in ("batch_size", "rollout_steps", "eval_every", "window", "val_horizon"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1")
@@ -201,16 +203,33 @@ class TrainConfig:
     def from_dict(cls, d: dict[str, Any], saved: bool = True) -> TrainConfig:
         """A config from a dict: ``saved`` (a checkpoint's config) fills fields added
         since with what older runs did (``_LEGACY_DEFAULTS``); otherwise (a new run's
-        settings) missing fields take the dataclass defaults."""
+        settings) missing fields take the dataclass defaults, every value is converted
+        to its field's declared type (``brdpn.configio.coerce_fields``: text such as
+        "false" or ".001" as from the command line, or JSON values), ``overrides`` to
+        the net config's field types, and the net config they give is built once, so
+        that a bad override is refused here rather than when training starts.
+
+        Raises:
+            ValueError: one line naming the unknown field or the ill-typed or invalid value.
+        """
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"TrainConfig: unknown fields {sorted(unknown)}")
-        # fields added later, with the value that runs saved before them actually used
-        d = {**(_LEGACY_DEFAULTS if saved else {}), **d}
-        if saved and d.get("max_steps") == 0:  # runs before session 15: 0 meant no limit
-            d["max_steps"] = None
-        return cls(**d)
+        if saved:
+            # fields added later, with the value that runs saved before them actually used
+            d = {**_LEGACY_DEFAULTS, **d}
+            if d.get("max_steps") == 0:  # runs before session 15: 0 meant no limit
+                d["max_steps"] = None
+            return cls(**d)
+        d = coerce_fields(cls, d)
+        net = d.get("net", cls.net)
+        if "overrides" in d and net in NETS:
+            net_cls = PhysicsConfig if net == "physics" else BeliefConfig
+            d["overrides"] = coerce_fields(net_cls, d["overrides"], "overrides")
+        tc = cls(**d)
+        net_config(tc, None)  # ValueError: overrides that make no valid net config
+        return tc
 
 
 _LEGACY_DEFAULTS: dict[str, Any] = {"augment": "none"}

@@ -467,3 +467,48 @@ def test_recipe_trains_all_four_packages_both_and_resumes(tmp_path: Path) -> Non
         run_recipe(Path("data"), out, cpu_min=0.2, seed=1, toy=8)
     with pytest.raises(ValueError, match="another budget, seed or data"):
         run_recipe(Path("elsewhere"), out, cpu_min=0.2, toy=8)
+
+
+# ---------------------------------------------------------------------- command line checks
+def test_settings_are_converted_to_their_field_types() -> None:
+    from brdpn.belief_net import BeliefConfig
+    from brdpn.configio import coerce_fields, parse_assignments
+    from brdpn.physics import PhysicsConfig
+
+    for text, want in (("true", True), ("True", True), ("1", True), ("false", False),
+                       ("False", False), ("0", False)):  # fmt: skip
+        assert parse_assignments(PhysicsConfig, [f"layernorm={text}"], "--override") == {
+            "layernorm": want
+        }
+    got = parse_assignments(
+        PhysicsConfig, ["relation_encoder=[8, 8]", "cutoff=.3", "steps=3"], "--override"
+    )
+    assert got == {"relation_encoder": (8, 8), "cutoff": 0.3, "steps": 3}
+    assert type(got["cutoff"]) is float and type(got["steps"]) is int
+    sets = parse_assignments(
+        TrainConfig,
+        ["lr=.001", "class_weighting=False", "max_steps=none", "init=release:/x", "augment=none"],
+        "--set",
+    )
+    assert sets == {"lr": 0.001, "class_weighting": False, "max_steps": None,
+                    "init": "release:/x", "augment": "none"}  # fmt: skip
+    bad = {
+        "layernorm=maybe": "layernorm", "steps=abc": "steps", "state_size=1.5": "state_size",
+        "relation_encoder=[8.5]": "relation_encoder", "nosuch=1": "nosuch",
+        "dropout=nan": "dropout", "scaler={\"bogus\": 1}": "scaler", "steps": "key=value",
+    }  # fmt: skip
+    for item, key in bad.items():
+        with pytest.raises(ValueError, match=key):
+            parse_assignments(BeliefConfig if "bogus" in item else PhysicsConfig, [item], "--o")
+    # a new run's dict settings are converted too, overrides by the net's config
+    tc = TrainConfig.from_dict(
+        {"net": "belief", "lr": "0.01", "overrides": {"layernorm": "false", "steps": 3}},
+        saved=False,
+    )
+    assert tc.lr == 0.01 and tc.overrides == {"layernorm": False, "steps": 3}
+    for d in ({"overrides": {"nosuch": 1}}, {"overrides": {"steps": 0}}, {"seed": "x"}):
+        with pytest.raises(ValueError):
+            TrainConfig.from_dict(d, saved=False)
+    assert coerce_fields(TrainConfig, {"max_steps": 5, "budget_min": 2}) == {
+        "max_steps": 5, "budget_min": 2.0,
+    }  # fmt: skip
