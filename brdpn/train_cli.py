@@ -9,6 +9,10 @@ Examples::
     brdpn-train package --physics runs/physics-mixed/best --belief runs/belief-mixed/best \\
         --out brdpn/models/default-mixed
     brdpn-train recipe --data data --out runs/recipe --cpu-min 88 --seed 0   # all four, resumable
+
+``--set``/``--override`` values are converted to the declared type of their field
+(``brdpn.configio.parse_assignments``). Bad arguments (a setting, a path, a device, a
+count) exit 2 with one line on stderr before any data set is read.
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,26 +31,98 @@ import torch
 
 from brdpn import checkpoint
 from brdpn.api import BRDPN, loss_weighting_prior, prior_correction_factor
-from brdpn.belief_net import BeliefNet
+from brdpn.belief_net import BeliefConfig, BeliefNet
+from brdpn.configio import parse_assignments
 from brdpn.data import TrajectorySet, load_dataset
-from brdpn.physics import PhysicsNet
+from brdpn.physics import PhysicsConfig, PhysicsNet
 from brdpn.toy import toy_set
 from brdpn.train import ResumeError, TrainConfig, load_trained_net, train
 
 log = logging.getLogger("brdpn.train_cli")
 
 
-def _parse_assignments(items: list[str], what: str) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"{what}: expected key=value, got {item!r}")
-        k, v = item.split("=", 1)
+class UsageError(Exception):
+    """A bad argument found before the work starts: one line, exit status 2."""
+
+
+def _int_at_least(lo: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= ``lo``."""
+
+    def parse(text: str) -> int:
         try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
+            value = int(text)
+        except ValueError:
+            value = lo - 1
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {text!r}")
+        return value
+
+    parse.__name__ = f"integer >= {lo}"
+    return parse
+
+
+def _device(text: str) -> str:
+    """``--device``: a torch device this machine has (cpu, cuda, cuda:N or mps)."""
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise argparse.ArgumentTypeError(
+            f"not a torch device: {text!r} (cpu, cuda, cuda:N or mps)"
+        ) from None
+    if dev.type == "cpu":
+        return text
+    if dev.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0:
+            raise argparse.ArgumentTypeError(f"{text}: CUDA is not available on this machine")
+        if dev.index is not None and dev.index >= n:
+            raise argparse.ArgumentTypeError(f"{text}: this machine has {n} CUDA device(s)")
+        return text
+    if dev.type == "mps" and torch.backends.mps.is_available():
+        return text
+    raise argparse.ArgumentTypeError(f"{text}: not available on this machine (cpu, cuda or mps)")
+
+
+def output_problem(path: str | os.PathLike, directory: bool) -> str | None:
+    """Why ``path`` cannot be written as an output file (``directory`` False: its parent
+    folders are created as needed) or as an output directory, or None if it can: an
+    existing path of the other kind, or a nearest existing ancestor that is not a
+    writable directory. Nothing is created."""
+    p = Path(path)
+    if directory and p.exists() and not p.is_dir():
+        return "exists and is not a directory"
+    if not directory and p.is_dir():
+        return "is a directory"
+    if not directory and p.exists() and not os.access(p, os.W_OK):
+        return "is not writable"
+    folder = p if directory else p.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        return f"{folder} is not a directory"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"{folder} is not writable"
+    return None
+
+
+def _check_output(path: str | os.PathLike, flag: str, directory: bool) -> None:
+    problem = output_problem(path, directory)
+    if problem:
+        raise UsageError(f"{flag} {path}: {problem}")
+
+
+def _check_sets(paths: list[str], flag: str) -> None:
+    """Each data set path has a readable manifest of the simulator's format (cheap; the
+    set is read later)."""
+    from sim.dataset import DatasetError, read_manifest  # training-time only
+
+    for p in paths:
+        if not Path(p).is_dir():
+            raise UsageError(f"{flag} {p}: no such data set directory")
+        try:
+            read_manifest(Path(p))
+        except DatasetError as e:  # names the path
+            raise UsageError(f"{flag} {e}") from None
 
 
 def _load_sets(paths: list[str], allow_partial: bool) -> TrajectorySet:
@@ -71,7 +149,15 @@ def _row(s: TrajectorySet, m: int, n: int, L: int) -> Any:
     )
 
 
-def _train(args: argparse.Namespace) -> int:
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    """The run's `TrainConfig` from the flags, ``--set`` (TrainConfig fields) and
+    ``--override`` (net config fields), each value converted to its field's declared type.
+
+    Raises:
+        ValueError: one line naming the flag and key of a bad setting.
+    """
+    sets = parse_assignments(TrainConfig, args.set, "--set")
+    net_cls = PhysicsConfig if sets.get("net", args.net) == "physics" else BeliefConfig
     fields = {
         "net": args.net,
         "joints": args.joints,
@@ -79,21 +165,21 @@ def _train(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "budget_min": args.budget_min,
         "max_steps": args.max_steps,
-        "overrides": _parse_assignments(args.override, "--override"),
-        **_parse_assignments(args.set, "--set"),
+        "overrides": parse_assignments(net_cls, args.override, "--override"),
+        **sets,
     }
+    return TrainConfig.from_dict(fields, saved=False)
+
+
+def _train(args: argparse.Namespace) -> int:
     try:
-        tc = TrainConfig.from_dict(fields, saved=False)
+        tc = _train_config(args)
     except (TypeError, ValueError) as e:
         print(f"brdpn-train: invalid configuration: {e}", file=sys.stderr)
         return 2
-    if args.toy:
-        train_set = TrajectorySet.from_trajectories(toy_set(args.toy, seed=args.seed))
-        val_set = TrajectorySet.from_trajectories(
-            toy_set(max(4, args.toy // 4), seed=args.seed + 1)
-        )
-        recipe: dict[str, Any] = {"toy": args.toy}
-    else:
+    out = Path(args.out)
+    _check_output(out, "--out", directory=True)
+    if not args.toy:
         if not args.data or not (args.val or args.val_split > 0):
             print("brdpn-train: --data and --val (or --val-split) are required", file=sys.stderr)
             return 2
@@ -101,6 +187,15 @@ def _train(args: argparse.Namespace) -> int:
             print(f"brdpn-train: --val-split must be in (0, 1), got {args.val_split}",
                   file=sys.stderr)  # fmt: skip
             return 2
+        _check_sets(args.data, "--data")
+        _check_sets([args.val] if args.val else [], "--val")
+    if args.toy:
+        train_set = TrajectorySet.from_trajectories(toy_set(args.toy, seed=args.seed))
+        val_set = TrajectorySet.from_trajectories(
+            toy_set(max(4, args.toy // 4), seed=args.seed + 1)
+        )
+        recipe: dict[str, Any] = {"toy": args.toy}
+    else:
         train_set = _load_sets(args.data, args.allow_partial)
         recipe = {"train": args.data, "val": args.val, "allow_partial": args.allow_partial}
         if args.val:
@@ -119,7 +214,7 @@ def _train(args: argparse.Namespace) -> int:
         recipe["n_train_trajectories"] = len(train_set)
     try:
         result = train(
-            tc, train_set, val_set, args.out, resume=args.resume, data_recipe=recipe,
+            tc, train_set, val_set, out, resume=args.resume, data_recipe=recipe,
             device=args.device,
         )  # fmt: skip
     except ResumeError as e:  # a --resume with other settings than the run's
@@ -135,7 +230,7 @@ def _net_source(spec: str, kind: str, joints: str | None) -> tuple[Any, dict[str
         from brdpn.keras_import import import_belief, import_physics, read_scaler
 
         if joints is None:
-            raise SystemExit("brdpn-train package: --joints is needed with release: sources")
+            raise UsageError("--joints is needed with release: sources")
         root = Path(spec.split(":", 1)[1])
         scaler = read_scaler(root / "scalers.json", joints)
         if kind == "physics":
@@ -180,6 +275,9 @@ def _class_scale(meta: dict[str, Any], net: BeliefNet, alpha: float | None) -> n
 
 
 def _package(args: argparse.Namespace) -> int:
+    _check_output(checkpoint.meta_path(args.out), "--out", directory=False)
+    if args.val:
+        _check_sets([args.val], "--val")
     physics, pinfo = _net_source(args.physics, "physics", args.joints)
     belief, binfo = _net_source(args.belief, "belief", args.joints)
     if not isinstance(physics, PhysicsNet) or not isinstance(belief, BeliefNet):
@@ -259,6 +357,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+POSITIVE = _int_at_least(1)
+NON_NEGATIVE = _int_at_least(0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="brdpn-train", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -272,18 +374,29 @@ def build_parser() -> argparse.ArgumentParser:
             "--val-split", type=float, default=0.0,
             help="without --val: hold out this fraction of the training scenes (the last ones)",
         )  # fmt: skip
-        s.add_argument("--toy", type=int, default=0, help="train on N toy trajectories instead")
+        s.add_argument(
+            "--toy", type=NON_NEGATIVE, default=0, help="train on N toy trajectories instead"
+        )
         s.add_argument("--out", required=True, help="run directory (checkpoints, metrics)")
         s.add_argument("--budget-min", type=float, default=10.0)
         s.add_argument("--max-steps", type=int, default=None)
-        s.add_argument("--seed", type=int, default=0)
+        s.add_argument("--seed", type=NON_NEGATIVE, default=0)
         s.add_argument("--arch", choices=("session", "release"), default="session")
         s.add_argument("--resume", action="store_true", help="continue from OUT/last")
         s.add_argument("--allow-partial", action="store_true", help="use incomplete data sets")
-        s.add_argument("--threads", type=int, default=1, help="torch threads")
-        s.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
-        s.add_argument("--set", nargs="*", default=[], help="TrainConfig fields key=value")
-        s.add_argument("--override", nargs="*", default=[], help="net config fields key=value")
+        s.add_argument("--threads", type=POSITIVE, default=1, help="torch threads")
+        s.add_argument(
+            "--device", type=_device, default="cpu",
+            help="torch device: cpu (default), cuda, cuda:N or mps",
+        )  # fmt: skip
+        s.add_argument(
+            "--set", nargs="*", default=[],
+            help="TrainConfig fields key=value (bool: true/false/1/0; lists: [64,64])",
+        )  # fmt: skip
+        s.add_argument(
+            "--override", nargs="*", default=[],
+            help="net config fields key=value, e.g. layernorm=false relation_encoder=[64,64]",
+        )  # fmt: skip
     s = sub.add_parser("evaluate", help="validation figures of checkpoints or models")
     s.add_argument("checkpoint", nargs="+", help="stems, model stems, or release:DIR")
     s.add_argument("--val", required=True)
@@ -291,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--horizon", type=int, default=100)
     s.add_argument("--max-traj", type=int, default=10_000)
     s.add_argument("--allow-partial", action="store_true")
-    s.add_argument("--threads", type=int, default=1)
+    s.add_argument("--threads", type=POSITIVE, default=1, help="torch threads")
     s.add_argument(
         "--prior-correction", type=_alphas, default=None,
         help="comma-separated BRDPN.prior_correction values: belief figures for each "
@@ -305,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="recipe directory")
     s.add_argument("--cpu-min", type=float, default=88.0, help="process-minutes, all four runs")
     s.add_argument("--parallel", type=int, default=2, help="runs at a time (1 thread each)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=NON_NEGATIVE, default=0)
     s.add_argument("--toy", type=int, default=0, help="toy trajectories instead of --data")
     s = sub.add_parser("package", help="combine a physics and a belief checkpoint into a model")
     s.add_argument("--physics", required=True)
@@ -325,9 +438,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Console entry point (``brdpn-train``); a bad argument or an unreadable or
+    unwritable path exits 2 with one line on stderr."""
+    from sim.dataset import DatasetError
+
     args = build_parser().parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    where = "brdpn-train"
+    if args.command not in ("physics", "belief"):
+        where += f" {args.command}"
+    try:
+        return _run(args)
+    except (UsageError, DatasetError, OSError) as e:  # OSError: FileNotFoundError included
+        print(f"{where}: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.command == "package":
         return _package(args)
     if args.command == "recipe":

@@ -470,6 +470,37 @@ def test_recipe_trains_all_four_packages_both_and_resumes(tmp_path: Path) -> Non
 
 
 # ---------------------------------------------------------------------- command line checks
+@pytest.fixture(scope="module")
+def val_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A one-trajectory data set made with the real simulator (fixed joints)."""
+    from sim.generate import GenConfig, generate
+
+    root = tmp_path_factory.mktemp("val") / "sparse-fixed-3"
+    generate(GenConfig("sparse", "fixed", objects=3, scenes=1, seed=1, trajectories=1, frames=20),
+             root, workers=1)  # fmt: skip
+    return root
+
+
+TINY = ["--joints", "fixed", "--toy", "4", "--max-steps", "2", "--budget-min", "2",
+        "--set", "eval_every=1", "val_horizon=5", "batch_size=2", "val_max_traj=2"]  # fmt: skip
+
+
+def _refused(capsys: pytest.CaptureFixture[str], argv: list[str], *words: str) -> None:
+    """``argv`` exits 2 with a message naming ``words``: one line on stderr (an argparse
+    refusal: its usage, then one line)."""
+    capsys.readouterr()
+    try:
+        rc = train_main(argv)
+        usage = False
+    except SystemExit as e:
+        rc, usage = e.code, True
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2, (argv, err)
+    assert err and all(w in err[-1] for w in words), (argv, err)
+    if not usage:
+        assert len(err) == 1, err  # no traceback
+
+
 def test_settings_are_converted_to_their_field_types() -> None:
     from brdpn.belief_net import BeliefConfig
     from brdpn.configio import coerce_fields, parse_assignments
@@ -512,3 +543,60 @@ def test_settings_are_converted_to_their_field_types() -> None:
     assert coerce_fields(TrainConfig, {"max_steps": 5, "budget_min": 2}) == {
         "max_steps": 5, "budget_min": 2.0,
     }  # fmt: skip
+
+
+def test_cli_settings_reach_the_run_with_their_types(tmp_path: Path) -> None:
+    """`--override layernorm=False` turns LayerNorm off (the string "False" turned it on);
+    `--set class_weighting=False lr=.001` are a bool and a float."""
+    argv = ["belief", *TINY, "window=8", "loss_from=2", "class_weighting=False", "lr=.001",
+            "--override", "layernorm=False", "relation_encoder=[16,16]", "--out",
+            str(tmp_path / "b")]  # fmt: skip
+    assert train_main(argv) == 0
+    meta = json.loads((tmp_path / "b" / "last.json").read_text())
+    assert meta["net_config"]["layernorm"] is False
+    assert meta["net_config"]["relation_encoder"] == [16, 16]
+    assert meta["train_config"]["class_weighting"] is False
+    assert meta["train_config"]["lr"] == 0.001
+
+
+def test_cli_refuses_bad_settings_before_loading_data(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = ["--out", str(tmp_path / "r"), "--data", "/nope", "--val", "/nope"]
+    for argv, key in (
+        (["--override", "layernorm=maybe"], "--override layernorm"),
+        (["--override", "steps=abc"], "--override steps"),
+        (["--override", "state_size=1.5"], "--override state_size"),
+        (["--override", "nosuch=1"], "--override nosuch"),
+        (["--override", "steps=0"], "steps"),
+        (["--set", "lr=abc"], "--set lr"),
+        (["--set", "batch_size"], "--set"),
+    ):
+        _refused(capsys, ["physics", *out, *argv], key)
+    assert not (tmp_path / "r").exists()
+
+
+def test_cli_refuses_bad_arguments_up_front(
+    tmp_path: Path, val_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    run = ["physics", *TINY]
+    out = ["--out", str(tmp_path / "r")]
+    _refused(capsys, ["physics", *out, "--data", "/nope", "--val", str(val_dir)], "--data /nope")
+    _refused(capsys, ["physics", *out, "--data", str(val_dir), "--val", "/nope"], "--val /nope")
+    _refused(capsys, ["physics", *out, "--data", str(tmp_path), "--val", str(val_dir)],
+             "--data", "not a data set")  # fmt: skip
+    for threads in ("0", "-2"):
+        _refused(capsys, [*run, *out, "--threads", threads], "--threads")
+    _refused(capsys, [*run, *out, "--device", "gpu0"], "--device")
+    if not torch.cuda.is_available():
+        _refused(capsys, [*run, *out, "--device", "cuda"], "--device", "CUDA")
+    _refused(capsys, ["physics", "--toy", "-3", *out], "--toy")
+    _refused(capsys, ["physics", "--toy", "4", "--seed", "-1", *out], "--seed")
+    _refused(capsys, [*run, "--out", str(afile)], "--out", "not a directory")
+    _refused(capsys, [*run, "--out", str(afile / "sub")], "--out", "not a directory")
+    pkg = ["package", "--physics", "/nope", "--belief", "/nope", "--out", str(tmp_path / "m")]
+    _refused(capsys, pkg, "package", "/nope")
+    _refused(capsys, [*pkg[:-1], str(afile / "m")], "package", "--out")
+    assert not (tmp_path / "r").exists()
