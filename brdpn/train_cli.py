@@ -316,29 +316,43 @@ def _package(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluated_nets(spec: str, joints: str) -> tuple[list[Any], dict[str, Any]]:
+    """The nets of an ``evaluate`` argument and the metadata that says how the belief net
+    was trained: ``release:DIR`` (both released nets of ``joints``), a model stem or a
+    shipped model's name (both nets; names resolved by ``BRDPN.load``, e.g.
+    ``default-mixed``), or a training checkpoint stem (its net).
+
+    Raises:
+        FileNotFoundError: if there is no such checkpoint or model.
+    """
+    if spec.startswith("release:"):
+        from brdpn.keras_import import import_release
+
+        root = Path(spec.split(":", 1)[1])
+        m = import_release(
+            root / f"PN_{joints}.hdf5", root / f"TPN_{joints}.hdf5", root / "scalers.json"
+        )
+        return [m.physics, m.belief_net], m.meta
+    meta_file = checkpoint.meta_path(spec)
+    local = meta_file.is_file()
+    if not local or "physics_config" in json.loads(meta_file.read_text()):
+        # a model: this stem (absolute, so that BRDPN.load reads this one and not a
+        # shipped model of the same name), else a name BRDPN.load resolves
+        m = BRDPN.load(Path(spec).absolute() if local else spec)
+        return [m.physics, m.belief_net], m.meta
+    net, cmeta = load_trained_net(spec)
+    return [net], {"belief_training": cmeta}
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from brdpn.train import evaluate_belief, evaluate_physics
 
+    _check_sets([args.val], "--val")
+    # the nets first: a bad name fails before the data set is read
+    loaded = {spec: _evaluated_nets(spec, args.joints) for spec in args.checkpoint}
     val = _load_sets([args.val], args.allow_partial)
     out: dict[str, Any] = {"val": args.val, "n_val": len(val)}
-    for stem in args.checkpoint:
-        if stem.startswith("release:"):
-            from brdpn.keras_import import import_release
-
-            root = Path(stem.split(":", 1)[1])
-            j = args.joints
-            m = import_release(root / f"PN_{j}.hdf5", root / f"TPN_{j}.hdf5", root / "scalers.json")
-            nets: list[Any] = [m.physics, m.belief_net]
-            bmeta = m.meta
-        elif checkpoint.meta_path(stem).is_file() and "physics_config" in json.loads(
-            checkpoint.meta_path(stem).read_text()
-        ):
-            m = BRDPN.load(stem)
-            nets = [m.physics, m.belief_net]
-            bmeta = m.meta
-        else:
-            net, cmeta = load_trained_net(stem)
-            nets, bmeta = [net], {"belief_training": cmeta}
+    for stem, (nets, bmeta) in loaded.items():
         res: dict[str, Any] = {}
         for net in nets:
             if isinstance(net, PhysicsNet):
@@ -359,6 +373,14 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 POSITIVE = _int_at_least(1)
 NON_NEGATIVE = _int_at_least(0)
+
+
+def _add_validation_flags(s: argparse.ArgumentParser) -> None:
+    """``--horizon`` and ``--max-traj`` of ``evaluate`` and ``package``."""
+    s.add_argument("--horizon", type=POSITIVE, default=100)
+    s.add_argument(
+        "--max-traj", type=POSITIVE, default=10_000, help="first N validation trajectories"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -398,11 +420,14 @@ def build_parser() -> argparse.ArgumentParser:
             help="net config fields key=value, e.g. layernorm=false relation_encoder=[64,64]",
         )  # fmt: skip
     s = sub.add_parser("evaluate", help="validation figures of checkpoints or models")
-    s.add_argument("checkpoint", nargs="+", help="stems, model stems, or release:DIR")
+    s.add_argument(
+        "checkpoint", nargs="+",
+        help="training checkpoint stems, model stems, shipped model names (default-mixed) "
+        "or release:DIR",
+    )  # fmt: skip
     s.add_argument("--val", required=True)
     s.add_argument("--joints", choices=("fixed", "mixed"), default="mixed", help="for release:")
-    s.add_argument("--horizon", type=int, default=100)
-    s.add_argument("--max-traj", type=int, default=10_000)
+    _add_validation_flags(s)
     s.add_argument("--allow-partial", action="store_true")
     s.add_argument("--threads", type=POSITIVE, default=1, help="torch threads")
     s.add_argument(
@@ -432,8 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--prior-correction", type=_alpha, default=None,
         help="BRDPN.prior_correction written into the model (0-1; default: none written)",
     )  # fmt: skip
-    s.add_argument("--horizon", type=int, default=100)
-    s.add_argument("--max-traj", type=int, default=10_000, help="first N validation trajectories")
+    _add_validation_flags(s)
     return p
 
 

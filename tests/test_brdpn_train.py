@@ -600,3 +600,17 @@ def test_cli_refuses_bad_arguments_up_front(
     _refused(capsys, pkg, "package", "/nope")
     _refused(capsys, [*pkg[:-1], str(afile / "m")], "package", "--out")
     assert not (tmp_path / "r").exists()
+
+
+def test_evaluate_reads_shipped_models_and_refuses_bad_numbers(
+    val_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    capsys.readouterr()
+    argv = ["evaluate", "default-fixed", "--val", str(val_dir), "--horizon", "5"]
+    assert train_main(argv) == 0
+    res = json.loads(capsys.readouterr().out)["default-fixed"]
+    assert res["physics"]["horizon"] == 5.0 and 0.0 <= res["belief"]["acc_mean"] <= 1.0
+    for flag, value in (("--horizon", "0"), ("--horizon", "-5"), ("--max-traj", "0")):
+        _refused(capsys, [*argv, flag, value], flag)
+    _refused(capsys, ["evaluate", "no-such-model", "--val", str(val_dir)], "no-such-model")
+    _refused(capsys, ["evaluate", "default-fixed", "--val", "/nope"], "--val /nope")
