@@ -4,7 +4,8 @@ Examples::
 
     brdpn-train physics --joints mixed --data data/train/sparse-mixed-9 \\
         --val data/val/sparse-mixed-9 --out runs/physics-mixed --budget-min 20 --seed 0
-    brdpn-train belief --joints fixed ... --resume
+    brdpn-train belief --joints fixed ... --resume   # continue the run in --out
+    brdpn-train belief --joints fixed ... --force    # replace it (else: refused, exit 2)
     brdpn-train physics ... --set rollout_steps=3 --override layernorm=false   # ablation
     brdpn-train package --physics runs/physics-mixed/best --belief runs/belief-mixed/best \\
         --out brdpn/models/default-mixed
@@ -43,6 +44,12 @@ log = logging.getLogger("brdpn.train_cli")
 
 class UsageError(Exception):
     """A bad argument found before the work starts: one line, exit status 2."""
+
+
+RUN_FILES: tuple[str, ...] = (
+    "last.safetensors", "last.json", "best.safetensors", "best.json", "metrics.jsonl",
+)  # fmt: skip
+"""What a training run writes in its ``--out`` (``--force`` removes them first)."""
 
 
 def _int_at_least(lo: int) -> Callable[[str], int]:
@@ -171,6 +178,32 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig.from_dict(fields, saved=False)
 
 
+def _check_out(out: Path, resume: bool, force: bool) -> bool:
+    """Refuse an ``--out`` that cannot be written, or that holds a run (``last.json``)
+    without ``--resume`` or ``--force``; returns whether it holds one."""
+    _check_output(out, "--out", directory=True)
+    has_run = checkpoint.meta_path(out / "last").is_file()
+    if has_run and not (resume or force):
+        raise UsageError(
+            f"--out {out} already holds a run (last.json): pass --resume to continue it "
+            "or --force to replace it"
+        )
+    return has_run
+
+
+def _start_out(out: Path, resume: bool, force: bool, has_run: bool) -> None:
+    """Just before training: say that a ``--resume`` finds nothing to resume, and remove
+    the run that ``--force`` replaces (so that its history is not mixed into the new)."""
+    if resume and not has_run:
+        log.warning("no run to resume in %s; starting fresh", out)
+    if force and has_run:
+        for name in RUN_FILES:
+            for f in (out / name, out / f"{name}.tmp"):
+                if f.is_file():
+                    f.unlink()
+        log.warning("--force: removed the run in %s; starting a new one", out)
+
+
 def _train(args: argparse.Namespace) -> int:
     try:
         tc = _train_config(args)
@@ -178,7 +211,7 @@ def _train(args: argparse.Namespace) -> int:
         print(f"brdpn-train: invalid configuration: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    _check_output(out, "--out", directory=True)
+    has_run = _check_out(out, args.resume, args.force)
     if not args.toy:
         if not args.data or not (args.val or args.val_split > 0):
             print("brdpn-train: --data and --val (or --val-split) are required", file=sys.stderr)
@@ -212,6 +245,7 @@ def _train(args: argparse.Namespace) -> int:
             val_set, train_set = train_set.subset(idx[-n_val:]), train_set.subset(idx[:-n_val])
             recipe["val"] = f"last {n_val} trajectories of the training set (held out)"
         recipe["n_train_trajectories"] = len(train_set)
+    _start_out(out, args.resume, args.force, has_run)
     try:
         result = train(
             tc, train_set, val_set, out, resume=args.resume, data_recipe=recipe,
@@ -399,12 +433,24 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument(
             "--toy", type=NON_NEGATIVE, default=0, help="train on N toy trajectories instead"
         )
-        s.add_argument("--out", required=True, help="run directory (checkpoints, metrics)")
+        s.add_argument(
+            "--out", required=True,
+            help="run directory (checkpoints, metrics); one that holds a run needs --resume "
+            "or --force",
+        )  # fmt: skip
         s.add_argument("--budget-min", type=float, default=10.0)
         s.add_argument("--max-steps", type=int, default=None)
         s.add_argument("--seed", type=NON_NEGATIVE, default=0)
         s.add_argument("--arch", choices=("session", "release"), default="session")
-        s.add_argument("--resume", action="store_true", help="continue from OUT/last")
+        again = s.add_mutually_exclusive_group()
+        again.add_argument(
+            "--resume", action="store_true",
+            help="continue the run in OUT (OUT/last); with none there, start fresh",
+        )  # fmt: skip
+        again.add_argument(
+            "--force", action="store_true",
+            help="replace the run in OUT (its last/best checkpoints and metrics.jsonl)",
+        )  # fmt: skip
         s.add_argument("--allow-partial", action="store_true", help="use incomplete data sets")
         s.add_argument("--threads", type=POSITIVE, default=1, help="torch threads")
         s.add_argument(

@@ -596,10 +596,36 @@ def test_cli_refuses_bad_arguments_up_front(
     _refused(capsys, ["physics", "--toy", "4", "--seed", "-1", *out], "--seed")
     _refused(capsys, [*run, "--out", str(afile)], "--out", "not a directory")
     _refused(capsys, [*run, "--out", str(afile / "sub")], "--out", "not a directory")
+    _refused(capsys, [*run, *out, "--resume", "--force"], "--force")
     pkg = ["package", "--physics", "/nope", "--belief", "/nope", "--out", str(tmp_path / "m")]
     _refused(capsys, pkg, "package", "/nope")
     _refused(capsys, [*pkg[:-1], str(afile / "m")], "package", "--out")
     assert not (tmp_path / "r").exists()
+
+
+def test_a_run_is_kept_unless_resume_or_force(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    run, out = tmp_path / "run", ["--out", str(tmp_path / "run")]
+
+    def step() -> int:
+        return json.loads((run / "last.json").read_text())["step"]
+
+    def evaluations() -> int:
+        return len((run / "metrics.jsonl").read_text().splitlines())
+
+    assert train_main(["physics", *TINY, *out]) == 0
+    assert step() == 2 and evaluations() == 2
+    _refused(capsys, ["physics", *TINY, *out], "already holds a run", "--resume", "--force")
+    assert step() == 2 and evaluations() == 2  # untouched
+    assert train_main(["physics", *TINY, *out, "--resume", "--max-steps", "3"]) == 0
+    assert step() == 3 and evaluations() == 3
+    assert train_main(["physics", *TINY, *out, "--force"]) == 0
+    assert step() == 2 and evaluations() == 2  # a new run, its own history only
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="brdpn.train_cli"):
+        assert train_main(["physics", *TINY, "--out", str(tmp_path / "empty"), "--resume"]) == 0
+    assert f"no run to resume in {tmp_path / 'empty'}; starting fresh" in caplog.text
 
 
 def test_evaluate_reads_shipped_models_and_refuses_bad_numbers(
