@@ -405,20 +405,27 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+DESCRIPTION = "train the physics or belief net, or package two trained nets as a model"
+
 POSITIVE = _int_at_least(1)
 NON_NEGATIVE = _int_at_least(0)
 
 
 def _add_validation_flags(s: argparse.ArgumentParser) -> None:
     """``--horizon`` and ``--max-traj`` of ``evaluate`` and ``package``."""
-    s.add_argument("--horizon", type=POSITIVE, default=100)
     s.add_argument(
-        "--max-traj", type=POSITIVE, default=10_000, help="first N validation trajectories"
-    )
+        "--horizon", type=POSITIVE, default=100,
+        help="frames of each physics validation rollout, from frame 1 (at most the "
+        "trajectory's length - 2; default 100)",
+    )  # fmt: skip
+    s.add_argument(
+        "--max-traj", type=POSITIVE, default=10_000,
+        help="validate on the first N trajectories of --val (default 10000: all)",
+    )  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="brdpn-train", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="brdpn-train", description=DESCRIPTION)
     sub = p.add_subparsers(dest="command", required=True)
     for net in ("physics", "belief"):
         s = sub.add_parser(net, help=f"train the {net} net")
@@ -431,16 +438,28 @@ def build_parser() -> argparse.ArgumentParser:
             help="without --val: hold out this fraction of the training scenes (the last ones)",
         )  # fmt: skip
         s.add_argument(
-            "--toy", type=NON_NEGATIVE, default=0, help="train on N toy trajectories instead"
-        )
+            "--toy", type=NON_NEGATIVE, default=0,
+            help="train on N toy trajectories instead of --data (default 0: off)",
+        )  # fmt: skip
         s.add_argument(
             "--out", required=True,
             help="run directory (checkpoints, metrics); one that holds a run needs --resume "
             "or --force",
         )  # fmt: skip
-        s.add_argument("--budget-min", type=float, default=10.0)
-        s.add_argument("--max-steps", type=int, default=None)
-        s.add_argument("--seed", type=NON_NEGATIVE, default=0)
+        s.add_argument(
+            "--budget-min", type=float, default=10.0,
+            help="wall-clock budget in minutes, counted from the start of training in this "
+            "invocation (a resumed run gets this much more; default 10)",
+        )  # fmt: skip
+        s.add_argument(
+            "--max-steps", type=int, default=None,
+            help="stop at this many optimiser steps in all, those of a resumed run included "
+            "(default: no limit, the budget alone)",
+        )  # fmt: skip
+        s.add_argument(
+            "--seed", type=NON_NEGATIVE, default=0,
+            help="seeds numpy, torch and the toy data (default 0)",
+        )  # fmt: skip
         s.add_argument("--arch", choices=("session", "release"), default="session")
         again = s.add_mutually_exclusive_group()
         again.add_argument(
@@ -452,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
             help="replace the run in OUT (its last/best checkpoints and metrics.jsonl)",
         )  # fmt: skip
         s.add_argument("--allow-partial", action="store_true", help="use incomplete data sets")
-        s.add_argument("--threads", type=POSITIVE, default=1, help="torch threads")
+        s.add_argument("--threads", type=POSITIVE, default=1, help="torch threads (default 1)")
         s.add_argument(
             "--device", type=_device, default="cpu",
             help="torch device: cpu (default), cuda, cuda:N or mps",
@@ -475,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--joints", choices=("fixed", "mixed"), default="mixed", help="for release:")
     _add_validation_flags(s)
     s.add_argument("--allow-partial", action="store_true")
-    s.add_argument("--threads", type=POSITIVE, default=1, help="torch threads")
+    s.add_argument("--threads", type=POSITIVE, default=1, help="torch threads (default 1)")
     s.add_argument(
         "--prior-correction", type=_alphas, default=None,
         help="comma-separated BRDPN.prior_correction values: belief figures for each "
@@ -489,7 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="recipe directory")
     s.add_argument("--cpu-min", type=float, default=88.0, help="process-minutes, all four runs")
     s.add_argument("--parallel", type=int, default=2, help="runs at a time (1 thread each)")
-    s.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    s.add_argument("--seed", type=NON_NEGATIVE, default=0, help="seed of every run (default 0)")
     s.add_argument("--toy", type=int, default=0, help="toy trajectories instead of --data")
     s = sub.add_parser("package", help="combine a physics and a belief checkpoint into a model")
     s.add_argument("--physics", required=True)

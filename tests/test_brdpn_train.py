@@ -640,3 +640,34 @@ def test_evaluate_reads_shipped_models_and_refuses_bad_numbers(
         _refused(capsys, [*argv, flag, value], flag)
     _refused(capsys, ["evaluate", "no-such-model", "--val", str(val_dir)], "no-such-model")
     _refused(capsys, ["evaluate", "default-fixed", "--val", "/nope"], "--val /nope")
+
+
+def test_train_help_gives_units_and_a_plain_description(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import argparse
+
+    from brdpn.train_cli import build_parser
+
+    with pytest.raises(SystemExit):
+        train_main(["--help"])
+    top = capsys.readouterr().out
+    assert "``" not in top and "train the physics or belief net" in top
+    subs = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+
+    def help_of(command: str, flag: str) -> str:
+        action = next(a for a in subs.choices[command]._actions if flag in a.option_strings)
+        return action.help or ""
+
+    for flag, words in (
+        ("--budget-min", "minutes"),
+        ("--max-steps", "optimiser steps"),
+        ("--seed", "seeds"),
+        ("--force", "replace"),
+        ("--resume", "continue"),
+        ("--out", "--force"),
+    ):
+        assert words in help_of("physics", flag), flag
+    for command in ("evaluate", "package"):
+        assert "frames" in help_of(command, "--horizon")
+        assert "first N trajectories" in help_of(command, "--max-traj")
