@@ -951,9 +951,26 @@ def _run_job(config: EvalConfig, spec: str, s: TestSet) -> tuple[str, str, int, 
     return spec, s.name, len(data), result
 
 
+def check_outputs(outputs: Sequence[tuple[Path, str, bool]]) -> None:
+    """Refuse, before any work, outputs that could not be written at the end: each
+    (path, name, is_directory) must be creatable where it is missing and writable where it
+    exists (``brdpn.train_cli.output_problem``). Nothing is created.
+
+    Raises:
+        ValueError: naming the first output that cannot be written and why.
+    """
+    from brdpn.train_cli import output_problem
+
+    for path, name, directory in outputs:
+        problem = output_problem(path, directory)
+        if problem:
+            raise ValueError(f"{name}: {path}: {problem}")
+
+
 def run_eval(config: EvalConfig) -> Run:
     """Evaluate every model on every matching set, write the figures and the report."""
     t_start = time.time()
+    check_outputs(((config.out, "out", False), (config.figures, "figures", True)))
     sets = discover_sets(config.data, config.sets)
     if not sets:
         raise ValueError(f"data: no test sets (named like sparse-fixed-9) under {config.data}")
@@ -1152,13 +1169,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             variants=tuple(x.strip() for x in a.variants.split(",") if x.strip()),
             command="brdpn-eval " + shlex.join(args),
         )
+        if a.json is not None:
+            check_outputs(((a.json, "json", False),))
         run = run_eval(config)
-    except (ValueError, FileNotFoundError) as e:
+        if a.json is not None:
+            a.json.parent.mkdir(parents=True, exist_ok=True)
+            a.json.write_text(json.dumps(summary(run), indent=1, sort_keys=True))
+    except (ValueError, OSError) as e:  # OSError: FileNotFoundError and unwritable outputs
         print(f"brdpn-eval: error: {e}", file=sys.stderr)
         return 2
-    if a.json is not None:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(summary(run), indent=1, sort_keys=True))
     print(f"wrote {config.out} and {len(run.figures)} figures in {run.seconds:.0f} s")
     return 0
 

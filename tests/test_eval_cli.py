@@ -262,3 +262,34 @@ def test_regenerating_keeps_the_planner_block_and_reports_rescoring(
     )
     # an unterminated block is not copied (nothing half-written is carried along)
     assert "planner" not in eval_cli.keep_preserved_blocks(PLANNER_BLOCK[:-30], "new\n")
+
+
+def test_unwritable_outputs_are_refused_before_any_model_loads(
+    test_sets: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """--out, --figures and --json are checked first: a path under a file exits 2 with
+    one line (it used to run the whole evaluation, then fail with a traceback)."""
+
+    def no_load(*args: object) -> None:
+        raise AssertionError("a model was loaded before the outputs were checked")
+
+    monkeypatch.setattr(eval_cli, "load_model", no_load)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    base = ["--models", "untrained-fixed", "--data", str(test_sets), "--quick"]
+    report, figures = str(tmp_path / "R.md"), str(tmp_path / "f")
+    for extra, name in (
+        (["--out", str(afile / "RESULTS.md"), "--figures", figures], "out"),
+        (["--out", report, "--figures", str(afile)], "figures"),
+        (["--out", report, "--figures", str(afile / "f")], "figures"),
+        (["--out", str(tmp_path), "--figures", figures], "out"),  # a directory
+        (["--out", report, "--figures", figures, "--json", str(afile / "s.json")], "json"),
+    ):
+        capsys.readouterr()
+        assert eval_cli.main([*base, *extra]) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"brdpn-eval: error: {name}: "), err
+    assert not (tmp_path / "R.md").exists() and not (tmp_path / "f").exists()
