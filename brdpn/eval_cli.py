@@ -1099,8 +1099,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="brdpn-eval", description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", required=True, help="comma-separated model specs")
     ap.add_argument("--data", type=Path, required=True, help="directory of test sets")
-    ap.add_argument("--out", type=Path, default=Path("docs/RESULTS.md"))
-    ap.add_argument("--figures", type=Path, default=Path("docs/figures"))
+    ap.add_argument("--out", type=Path, default=Path("docs/RESULTS.md"),
+                    help="the Markdown report to write (default: docs/RESULTS.md, relative "
+                    "to the current directory)")  # fmt: skip
+    ap.add_argument("--figures", type=Path, default=Path("docs/figures"),
+                    help="directory for the PNG/GIF figures (default: docs/figures, relative "
+                    "to the current directory)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-trajectories", default="12",
                     help='per set (seeded subsample): "8" or "8,dense=16,shifted=24"')  # fmt: skip
@@ -1121,7 +1125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer query frames (tests)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
     ap.add_argument("--workers", type=int, default=1, help="parallel evaluation processes")
-    ap.add_argument("--json", type=Path, default=None, help="also write headline numbers here")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="also write headline numbers here (default: none)")  # fmt: skip
     ap.add_argument("--physics-ablation", default="",
                     help="comma-separated LABEL=STEM physics training checkpoints measured "
                     "with true joints for the ablation section")  # fmt: skip

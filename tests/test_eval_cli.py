@@ -293,3 +293,11 @@ def test_unwritable_outputs_are_refused_before_any_model_loads(
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith(f"brdpn-eval: error: {name}: "), err
     assert not (tmp_path / "R.md").exists() and not (tmp_path / "f").exists()
+
+
+def test_help_gives_the_default_output_paths(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        eval_cli.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: docs/RESULTS.md, relative to the current directory)" in text
+    assert "(default: docs/figures, relative to the current directory)" in text
