@@ -344,6 +344,19 @@ def read_shard(path: Path, load_arm: bool = True) -> list[Trajectory]:
         return out
 
 
+def read_shard_attrs(path: Path) -> dict[str, Any]:
+    """The attributes of one shard (no schema check; see `read_shard`).
+
+    Raises:
+        DatasetError: not a readable HDF5 file.
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            return dict(f.attrs)
+    except (OSError, ValueError) as e:
+        raise _fail(Path(path), f"not a readable HDF5 shard (truncated or corrupt?): {e}") from None
+
+
 def read_manifest(root: Path) -> dict[str, Any]:
     """The manifest of a data set directory.
 

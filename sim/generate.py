@@ -5,8 +5,9 @@ Every scene is a pure function of (base seed, scene index): its generator is
 world is rebuilt before each trajectory, so the output does not depend on the number of
 workers or on interruptions (with `GenConfig.chain` the world is reset once per scene and
 its pushes follow each other). A run writes the manifest ("in_progress") first, then one
-shard per scene atomically; re-running the same command skips the shards present
-(never duplicates them) and marks the manifest "complete" after re-reading every shard.
+shard per scene atomically; re-running the same command skips the shards present that
+belong to the set (`_shard_ok`; never duplicates them) and marks the manifest "complete"
+after re-reading every shard.
 
 Shapes: N objects, T frames.
 """
@@ -242,15 +243,51 @@ def _work(scene_id: int) -> tuple[int, int, float, float]:
     return scene_id, len(trajs), time.perf_counter() - t0, time.process_time() - c0
 
 
-def _shard_ok(path: Path) -> bool:
+def _shard_ok(path: Path, cfg: GenConfig, scene_id: int) -> bool:
+    """Whether `path` is a whole, schema-valid shard of scene `scene_id` of `cfg`'s set.
+
+    The shard's config (read as the manifest's is: a key it lacks was added later and
+    has its default), seed, scene id and trajectory count must be `cfg`'s; its scene count
+    may differ, so a smaller set's shards of the same recipe are kept. Anything else is
+    logged and the scene regenerated (a hard-linked foreign shard is replaced, not
+    written through).
+    """
     if not path.exists():
         return False
     try:
-        ds.read_shard(path, load_arm=False)
-        return True
+        n_traj = len(ds.read_shard(path, load_arm=False))
+        attrs = ds.read_shard_attrs(path)
     except ds.DatasetError as e:
         log.warning("regenerating %s: %s", path.name, e)
         return False
+    why = _shard_mismatch(attrs, n_traj, cfg, scene_id)
+    if why:
+        log.warning("regenerating %s: not a shard of this set: %s", path.name, why)
+        return False
+    return True
+
+
+def _shard_mismatch(attrs: dict[str, Any], n_traj: int, cfg: GenConfig, scene_id: int) -> str:
+    """Why a shard with these attrs and `n_traj` trajectories is not scene `scene_id` of
+    `cfg`'s set ("" when it is)."""
+    try:
+        made = json.loads(attrs["config"])
+    except (KeyError, TypeError, ValueError):
+        return "config: missing or unreadable attribute"
+    if not isinstance(made, dict):
+        return "config: not a JSON object"
+    fields = {f.name: f.default for f in dataclasses.fields(GenConfig)}
+    for k, v in cfg.to_json().items():
+        was = made.get(k, fields[k])
+        if k != "scenes" and was != v:
+            return f"{k}: made with {k}={was!r}, this run asks for {v!r}"
+    if int(attrs["seed"]) != cfg.seed:
+        return f"seed: the shard's is {int(attrs['seed'])}, this run's {cfg.seed}"
+    if int(attrs["scene_id"]) != scene_id:
+        return f"scene_id: the shard holds scene {int(attrs['scene_id'])}, not {scene_id}"
+    if n_traj != cfg.n_trajectories:
+        return f"n_trajectories: the shard has {n_traj}, this run makes {cfg.n_trajectories}"
+    return ""
 
 
 def _check_manifest(out: Path, cfg: GenConfig) -> dict[str, Any] | None:
@@ -341,7 +378,7 @@ def _generate(
         "created": (m or {}).get("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())),
     }  # fmt: skip
     ds.write_json_atomic(out / ds.MANIFEST, manifest)
-    missing = [i for i in range(cfg.scenes) if not _shard_ok(ds.shard_path(out, i))]
+    missing = [i for i in range(cfg.scenes) if not _shard_ok(ds.shard_path(out, i), cfg, i)]
     todo = missing if max_scenes is None else missing[:max_scenes]
     total = cfg.scenes
     done = total - len(missing)
@@ -376,7 +413,8 @@ def _generate(
                             "worker_s": round(t_sim, 2), "worker_cpu_s": round(t_cpu, 2),
                             "workers": workers}  # fmt: skip
     present = [i for i in range(cfg.scenes) if ds.shard_path(out, i).exists()]
-    if len(present) == cfg.scenes and all(_shard_ok(ds.shard_path(out, i)) for i in present):
+    if len(present) == cfg.scenes and all(_shard_ok(ds.shard_path(out, i), cfg, i)
+                                          for i in present):  # fmt: skip
         manifest["status"] = "complete"
         manifest["shards"] = [ds.shard_path(out, i).name for i in present]
         manifest["n_trajectories"] = cfg.scenes * cfg.n_trajectories

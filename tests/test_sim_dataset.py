@@ -219,3 +219,37 @@ def test_two_runs_never_write_one_folder(tmp_path: Path) -> None:
     finally:
         os.close(fd)
     assert generate(TINY, out, workers=1)["status"] == "complete"
+
+
+def test_a_shard_of_another_set_is_not_kept(tiny_set: Path, tmp_path: Path) -> None:
+    """A shard copied in from another set (seed 7 into a seed-8 folder without manifest)
+    is regenerated, not kept; a smaller set's shard of the same recipe is kept."""
+    out = tmp_path / "other"
+    (out / ds.SHARD_DIR).mkdir(parents=True)
+    src = ds.shard_path(tiny_set, 0)
+    (out / ds.SHARD_DIR / src.name).write_bytes(src.read_bytes())
+    m = generate(GenConfig(**{**TINY.to_json(), "seed": 8}), out, workers=1)
+    assert m["status"] == "complete" and m["last_run"]["new_scenes"] == 2
+    assert {t.seed for t in ds.load(out)} == {8}
+    # scene 1 in the place of scene 0, and another trajectory count, are not kept either
+    out1 = tmp_path / "swapped"
+    (out1 / ds.SHARD_DIR).mkdir(parents=True)
+    ds.shard_path(out1, 0).write_bytes(ds.shard_path(tiny_set, 1).read_bytes())
+    ds.shard_path(out1, 1).write_bytes(ds.shard_path(tiny_set, 1).read_bytes())
+    m = generate(TINY, out1, workers=1)
+    assert m["last_run"]["new_scenes"] == 1
+    assert [t.scene_id for t in ds.load(out1)] == [0, 0, 1, 1]
+    three = GenConfig(**{**TINY.to_json(), "trajectories": 3, "scenes": 1})
+    out3 = tmp_path / "three"
+    (out3 / ds.SHARD_DIR).mkdir(parents=True)
+    ds.shard_path(out3, 0).write_bytes(src.read_bytes())
+    assert generate(three, out3, workers=1, max_scenes=0)["status"] == "in_progress"
+    # the same recipe with more scenes (the hard-link recipe of DATA.md) keeps the shards
+    big = GenConfig(**{**TINY.to_json(), "scenes": 3})
+    out4 = tmp_path / "bigger"
+    (out4 / ds.SHARD_DIR).mkdir(parents=True)
+    for k in (0, 1):
+        ds.shard_path(out4, k).write_bytes(ds.shard_path(tiny_set, k).read_bytes())
+    m = generate(big, out4, workers=1)
+    assert m["status"] == "complete" and m["last_run"]["new_scenes"] == 1
+    assert ds.shard_path(out4, 0).read_bytes() == src.read_bytes()
