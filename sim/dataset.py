@@ -223,6 +223,16 @@ def write_shard(path: Path, meta: dict[str, Any], scene: dict[str, np.ndarray],
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
+    try:
+        _write_shard_file(tmp, meta, scene, trajs)
+        fsync_replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # no half-written shard left behind
+        raise
+
+
+def _write_shard_file(tmp: Path, meta: dict[str, Any], scene: dict[str, np.ndarray],
+                      trajs: list[dict[str, Any]]) -> None:  # fmt: skip
     comp = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
     with h5py.File(tmp, "w") as f:
         f.attrs["format"] = SHARD_FORMAT
@@ -242,7 +252,6 @@ def write_shard(path: Path, meta: dict[str, Any], scene: dict[str, np.ndarray],
                 else:
                     g.attrs[k] = v
         f.attrs["complete"] = True  # written last
-    fsync_replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------- reading

@@ -36,6 +36,9 @@ from sim.world import World, WorldConfig
 
 log = logging.getLogger(__name__)
 
+SEED_LIMIT: int = 2**63
+"""Seeds are below this: a shard stores its seed as an HDF5 integer and
+`Dataset.to_arrays` packs it as int64."""
 DEFAULTS = {  # family -> (trajectories per scene, frames per trajectory)
     "sparse": (4, 240),
     "dense": (4, 50),
@@ -89,17 +92,28 @@ class GenConfig:
             raise ValueError(f"scenes: must be >= 1, got {self.scenes}")
         if self.trajectories < 0 or self.frames < 0:
             raise ValueError("trajectories, frames: must be >= 0")
-        if self.seed < 0:
-            raise ValueError(f"seed: must be >= 0, got {self.seed}")
+        if not 0 <= self.seed < SEED_LIMIT:
+            raise ValueError(f"seed: must be in [0, 2**63), got {self.seed}")
         if self.solver_iterations < 1:
             raise ValueError(f"solver_iterations: must be >= 1, got {self.solver_iterations}")
         if not (math.isfinite(self.speed) and 0.0 < self.speed <= 2.0):
             raise ValueError(f"speed: must be in (0, 2] m/s, got {self.speed}")
+        if self.joints_per_scene < -1:
+            raise ValueError(
+                f"joints_per_scene: must be >= 0, or -1 for N - 3, got {self.joints_per_scene}"
+            )
         if self.family == "sparse" and self.joints_per_scene > self.objects - 1:
             raise ValueError(
                 f"joints_per_scene: at most objects - 1 = {self.objects - 1} (a forest), "
                 f"got {self.joints_per_scene}"
             )
+        if self.family == "dense":
+            n = math.prod(scenes.DENSE_GRIDS[self.grid])
+            if self.joints_per_scene > n - 1:
+                raise ValueError(
+                    f"joints_per_scene: at most {n - 1} on a {self.grid} grid (a forest), "
+                    f"got {self.joints_per_scene}"
+                )
 
     @property
     def n_trajectories(self) -> int:
@@ -325,9 +339,16 @@ def generate(
     stays "in_progress". `progress(done, total)` is called after each scene.
 
     Raises:
-        DatasetError: the directory holds a set made with another config.
+        DatasetError: the directory holds a set made with another config, `out` is not
+        a directory, or another run is writing it.
+        ValueError: `workers` below 1.
+        OSError: `out` cannot be created.
     """
+    if workers < 1:
+        raise ValueError(f"workers: must be >= 1, got {workers}")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ds.DatasetError(f"{out}: out: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     with _folder_lock(out):
         return _generate(cfg, out, workers, progress, max_scenes)

@@ -253,3 +253,32 @@ def test_a_shard_of_another_set_is_not_kept(tiny_set: Path, tmp_path: Path) -> N
     m = generate(big, out4, workers=1)
     assert m["status"] == "complete" and m["last_run"]["new_scenes"] == 1
     assert ds.shard_path(out4, 0).read_bytes() == src.read_bytes()
+
+
+def test_seeds_beyond_int64_are_refused_up_front() -> None:
+    GenConfig(seed=2**63 - 1)
+    for seed in (2**63, 2**64):
+        with pytest.raises(ValueError, match=r"seed: must be in \[0, 2\*\*63\)"):
+            GenConfig(seed=seed)
+
+
+def test_a_failed_shard_write_leaves_no_tmp_file(tmp_path: Path) -> None:
+    path = tmp_path / "shards" / "scene_000000.h5"
+    with pytest.raises(TypeError):  # h5py cannot store an int above 2**64 - 1
+        ds.write_shard(path, {"seed": 2**64}, {"diameters": np.ones(2)}, [])
+    assert not path.exists() and not list(path.parent.iterdir())
+
+
+def test_bad_generate_calls_are_refused_before_anything_is_written(tmp_path: Path) -> None:
+    for w in (0, -3):
+        with pytest.raises(ValueError, match="workers: must be >= 1"):
+            generate(TINY, tmp_path / "w", workers=w)
+    assert not (tmp_path / "w").exists()
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(ds.DatasetError, match="not a directory"):
+        generate(TINY, tmp_path / "afile", workers=1)
+    with pytest.raises(ValueError, match="joints_per_scene: must be >= 0, or -1"):
+        GenConfig(**{**TINY.to_json(), "joints_per_scene": -7})
+    with pytest.raises(ValueError, match="joints_per_scene: at most 5 on a 2x3 grid"):
+        GenConfig(family="dense", grid="2x3", joints_per_scene=6)
+    GenConfig(family="dense", grid="2x3", joints_per_scene=5)
