@@ -182,9 +182,10 @@ def _chained_push(
 
     Shapes: path (2, 2).
     """
-    now = dataclasses.replace(scene, positions=world.object_states()[0][:, :2])
+    now = world.object_states()[0][:, :2]  # (N, 2); contacts may interpenetrate a little
     try:
-        path = pushes.straight_push(now, rng, float(rng.uniform(*CHAIN_LENGTHS)))
+        path = pushes.straight_push(scene, rng, float(rng.uniform(*CHAIN_LENGTHS)),
+                                    positions=now)  # fmt: skip
     except ValueError:
         log.info("no pushable object left in the workspace: the chain starts over")
         world.reset(scene)

@@ -14,6 +14,8 @@ Shapes: N objects, M path points.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from planner.ur10 import PUSHER_DIAMETER
@@ -65,8 +67,10 @@ def sparse_trajectory(
 
     Shapes: -> (n_motions + 1, 2).
     """
-    if n_motions < 1 or motion_length <= 0:
-        raise ValueError("n_motions, motion_length: must be positive")
+    if n_motions < 1 or not (math.isfinite(motion_length) and motion_length > 0):
+        raise ValueError("n_motions, motion_length: must be positive (and finite)")
+    if not math.isfinite(approach):
+        raise ValueError(f"approach: must be finite, got {approach}")
     x = scene.positions.copy()
     reach = scene.diameters / 2 + PUSHER_R
     pts = [_start_point(scene, approach, rng)]
@@ -119,6 +123,10 @@ def dense_push(
 
     Shapes: -> (2, 2).
     """
+    if not math.isfinite(approach):
+        raise ValueError(f"approach: must be finite, got {approach}")
+    if not (math.isfinite(length) and length > 0):
+        raise ValueError(f"length: must be positive and finite, got {length}")
     c = scene.positions.mean(axis=0)
     r = scene.diameters / 2
     u = np.array([np.cos(approach), np.sin(approach)])  # from the centre towards the start
@@ -138,17 +146,35 @@ def dense_push(
 
 
 def straight_push(
-    scene: Scene, rng: np.random.Generator, length: float, target: int | None = None
+    scene: Scene,
+    rng: np.random.Generator,
+    length: float,
+    target: int | None = None,
+    positions: np.ndarray | None = None,
 ) -> np.ndarray:
     """A straight push of `length` m towards object `target` (random by default), from a
     random bearing, starting 2-5 cm before contact. With a random target, objects that
     cannot be pushed from inside the workspace (e.g. pushed out of it) are skipped.
 
-    Raises:
-        ValueError: no clear start for `target` (or for any object).
+    `positions` are where the objects are now (default: the scene's initial positions),
+    e.g. a state read back from the simulator, whose contacts may interpenetrate by more
+    than `Scene` accepts of a layout.
 
-    Shapes: -> (2, 2).
+    Raises:
+        ValueError: no clear start for `target` (or for any object); `length` not positive
+        and finite; `target` not an object index (0 to N - 1); `positions` not finite or
+        of another shape.
+
+    Shapes: positions (N, 2) -> (2, 2).
     """
+    if not (math.isfinite(length) and length > 0):
+        raise ValueError(f"length: must be positive and finite, got {length}")
+    if target is not None and not 0 <= target < scene.n:
+        raise ValueError(f"target: must be an object index in [0, {scene.n - 1}], got {target}")
+    x = scene.positions if positions is None else np.asarray(positions, dtype=float)
+    if x.shape != (scene.n, 2) or not np.all(np.isfinite(x)):
+        raise ValueError(f"positions: expected finite values of shape ({scene.n}, 2), "
+                         f"got shape {x.shape}")  # fmt: skip
     first = int(rng.integers(scene.n)) if target is None else target
     others = [] if target is not None else [k for k in range(scene.n) if k != first]
     r = scene.diameters / 2
@@ -156,9 +182,9 @@ def straight_push(
         for _ in range(100):
             ang = rng.uniform(0, 2 * np.pi)
             u = np.array([np.cos(ang), np.sin(ang)])
-            p0 = scene.positions[k] + u * (r[k] + PUSHER_R + rng.uniform(0.02, 0.05))
+            p0 = x[k] + u * (r[k] + PUSHER_R + rng.uniform(0.02, 0.05))
             p0 = p0 + np.array([-u[1], u[0]]) * rng.uniform(-0.5, 0.5) * r[k]
-            gap = np.linalg.norm(scene.positions - p0, axis=1) - r - PUSHER_R
+            gap = np.linalg.norm(x - p0, axis=1) - r - PUSHER_R
             if np.linalg.norm(p0) < WORKSPACE_RADIUS - 0.02 and np.all(gap > 0.005):
                 return _clip_to_workspace(np.stack([p0, p0 - length * u]))
     raise ValueError(f"target: no clear straight push found for object {first}"

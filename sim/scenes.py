@@ -32,6 +32,11 @@ WORKSPACE_RADIUS: float = 0.45
 JOINT_VARIANTS: tuple[str, ...] = ("fixed", "mixed")
 FAMILIES: tuple[str, ...] = ("sparse", "dense", "shifted")
 DENSE_GRIDS: dict[str, tuple[int, int]] = {"2x3": (2, 3), "2x4": (2, 4), "3x3": (3, 3)}
+OVERLAP_TOL: float = 0.01
+"""`Scene` refuses two objects that are not joined and overlap by more than this [m]
+(surface to surface). The generators keep every pair at least 5 mm apart; states read
+back from the simulator interpenetrate by up to about 4 mm at their contacts (measured
+between the pushes of chained dense scenes), so a scene built from one is accepted."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,6 +48,10 @@ class JointSpec:
     j's; otherwise zeros. limits (2,): prismatic: min and max change of the centre distance
     from its initial value [m]; revolute: min and max relative rotation [rad]; fixed: 0.
     All at the scene's initial state, in the table frame.
+
+    Raises ValueError (naming the field) for equal or negative indices, type none,
+    non-finite or misshapen pivot/axis/limits, limits whose lower end is above the upper,
+    or a prismatic axis that is not a unit vector.
     """
 
     i: int
@@ -62,8 +71,17 @@ class JointSpec:
             v = np.asarray(getattr(self, name), dtype=float).reshape(-1)
             if v.shape != (2,):
                 raise ValueError(f"{name}: expected shape (2,), got {v.shape}")
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"{name}: must be finite, got {v.tolist()}")
             v.setflags(write=False)
             object.__setattr__(self, name, v)
+        if self.limits[0] > self.limits[1]:
+            raise ValueError(f"limits: lower above upper, got {self.limits.tolist()}")
+        if self.type == JointType.PRISMATIC and abs(np.linalg.norm(self.axis) - 1.0) > 1e-6:
+            raise ValueError(
+                f"axis: a prismatic joint needs a unit axis, got {self.axis.tolist()} "
+                f"(norm {np.linalg.norm(self.axis):.3g})"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,7 +104,12 @@ class Physics:
 
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """Objects and joints. Shapes: diameters (N,), positions (N, 2)."""
+    """Objects and joints. Shapes: diameters (N,), positions (N, 2).
+
+    Raises ValueError (naming the field) for diameters that are not positive and finite,
+    positions that are not finite, a joint index out of range, a joint graph that is not
+    a forest, or two objects that are not joined and overlap by more than `OVERLAP_TOL`.
+    """
 
     diameters: np.ndarray
     positions: np.ndarray
@@ -101,12 +124,16 @@ class Scene:
         x = np.asarray(self.positions, dtype=float)
         if x.shape != (len(d), 2):
             raise ValueError(f"positions: expected shape ({len(d)}, 2), got {x.shape}")
-        if len(d) == 0 or np.any(d <= 0):
-            raise ValueError("diameters: need at least one object, all diameters positive")
+        if len(d) == 0 or not np.all(np.isfinite(d) & (d > 0)):
+            raise ValueError("diameters: need at least one object, all diameters positive and "
+                             f"finite, got {d.tolist()}")  # fmt: skip
+        if not np.all(np.isfinite(x)):
+            raise ValueError("positions: must be finite")
         for jt in self.joints:
             if max(jt.i, jt.j) >= len(d):
                 raise ValueError(f"joints: index out of range in joint ({jt.i}, {jt.j})")
         _check_forest(len(d), [(jt.i, jt.j) for jt in self.joints])
+        _check_overlap(d, x, {frozenset((jt.i, jt.j)) for jt in self.joints})
         d.setflags(write=False)
         x.setflags(write=False)
         object.__setattr__(self, "diameters", d)
@@ -134,6 +161,20 @@ class Scene:
             ax[s.i, s.j], ax[s.j, s.i] = s.axis, -s.axis
             lim[s.i, s.j] = lim[s.j, s.i] = s.limits
         return jt, piv, ax, lim
+
+
+def _check_overlap(d: np.ndarray, x: np.ndarray, joined: set[frozenset[int]]) -> None:
+    """Refuse two objects that are not joined and overlap by more than `OVERLAP_TOL`.
+
+    Shapes: d (N,), x (N, 2).
+    """
+    gap = np.linalg.norm(x[:, None] - x[None], axis=-1) - (d[:, None] + d[None]) / 2  # (N, N)
+    for i, j in zip(*np.nonzero(np.triu(gap < -OVERLAP_TOL, k=1)), strict=True):
+        if frozenset((int(i), int(j))) not in joined:
+            raise ValueError(
+                f"positions: objects {i} and {j} overlap by {-gap[i, j] * 100:.1f} cm (more "
+                f"than {OVERLAP_TOL * 100:.1f} cm) and are not joined"
+            )
 
 
 def _check_forest(n: int, edges: list[tuple[int, int]]) -> None:
@@ -239,8 +280,9 @@ def sparse_scene(
     """Objects scattered at random; jointed pairs placed next to each other (gap 0.5-3 cm).
 
     The joint forest is drawn first; each tree grows from a random root position, every
-    child at a random bearing from its parent; positions are redrawn until no two objects
-    are closer than 1 cm surface to surface and all centres lie within `radius`.
+    child at a random bearing from its parent. A root is placed at least 1 cm (surface to
+    surface) from every object placed before it, a child at least 0.5 cm, so two objects
+    that are not joined can be as close as 0.5 cm; all centres lie within `radius`.
     """
     _check_variant(variant)
     if n_objects < 1:
@@ -319,6 +361,8 @@ def dense_scene(
     rows, cols = DENSE_GRIDS[grid]
     n = rows * cols
     n_joints = max(n - 3, 0) if n_joints is None else n_joints
+    if not 0 <= n_joints <= n - 1:
+        raise ValueError(f"n_joints: must be in [0, {n - 1}] for a {grid} grid, got {n_joints}")
     d = rng.uniform(*DIAMETER_RANGE, size=n)
     pitch = DIAMETER_RANGE[1] + rng.uniform(0.01, 0.02)
     gx, gy = np.meshgrid(np.arange(cols) - (cols - 1) / 2, np.arange(rows) - (rows - 1) / 2)

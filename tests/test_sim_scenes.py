@@ -125,3 +125,82 @@ def test_straight_push_skips_objects_out_of_reach() -> None:
         assert np.linalg.norm(path[0] - x[1]) < 0.16  # aimed at the reachable object
     with pytest.raises(ValueError, match="object 0"):
         pushes.straight_push(sc, np.random.default_rng(0), 0.3, target=0)
+
+
+def test_non_finite_and_overlapping_scenes_are_refused() -> None:
+    d = np.array([0.12, 0.10])
+    with pytest.raises(ValueError, match="positions: must be finite"):
+        scenes.Scene(d, [[np.nan, 0.0], [0.3, 0.0]])
+    with pytest.raises(ValueError, match="diameters"):
+        scenes.Scene([np.inf, 0.1], [[0.0, 0.0], [0.3, 0.0]])
+    with pytest.raises(ValueError, match=r"positions: objects 0 and 1 overlap by 11\.0 cm"):
+        scenes.Scene(d, [[0.0, 0.0], [0.0, 0.0]])
+    # contacts as the simulator leaves them (a few mm deep) are accepted
+    scenes.Scene(d, [[0.0, 0.0], [0.11 - scenes.OVERLAP_TOL + 1e-4, 0.0]])
+    with pytest.raises(ValueError, match="overlap"):
+        scenes.Scene(d, [[0.0, 0.0], [0.11 - scenes.OVERLAP_TOL - 1e-4, 0.0]])
+    # joined objects are not checked: the joint fixes how they sit
+    fixed = scenes.JointSpec(0, 1, JointType.FIXED, np.zeros(2), np.zeros(2))
+    scenes.Scene(d, [[0.0, 0.0], [0.05, 0.0]], (fixed,))
+
+
+def test_generated_scenes_keep_their_objects_apart() -> None:
+    """Every family's scenes pass Scene's overlap check with room to spare (measured: no
+    pair of objects closer than 5 mm surface to surface)."""
+    for s in range(30):
+        rng = np.random.default_rng(s)
+        for sc in (scenes.sparse_scene(rng, 12, "mixed"), scenes.dense_scene(rng, "2x4"),
+                   scenes.shifted_scene(rng)):  # fmt: skip
+            assert _no_overlap(sc, 0.005 - 1e-9)
+
+
+def test_bad_joint_specs_are_refused() -> None:
+    P = JointType.PRISMATIC
+    with pytest.raises(ValueError, match="axis: must be finite"):
+        scenes.JointSpec(0, 1, P, [0.06, 0], [np.nan, 0], [-0.015, 0.06])
+    with pytest.raises(ValueError, match="pivot: must be finite"):
+        scenes.JointSpec(0, 1, JointType.REVOLUTE, [np.nan, 0], [0, 0], [-3, 3])
+    with pytest.raises(ValueError, match="axis: a prismatic joint needs a unit axis"):
+        scenes.JointSpec(0, 1, P, [0.06, 0], [0, 0], [-0.015, 0.06])
+    with pytest.raises(ValueError, match="limits: lower above upper"):
+        scenes.JointSpec(0, 1, P, [0.06, 0], [1, 0], [0.05, -0.05])
+    with pytest.raises(ValueError, match="limits: must be finite"):
+        scenes.JointSpec(0, 1, JointType.REVOLUTE, [0.06, 0], [0, 0], [-np.inf, 1])
+    scenes.JointSpec(0, 1, P, [0.06, 0], [0.6, 0.8], [-0.015, 0.06])  # a valid one
+
+
+def test_bad_family_arguments_are_refused() -> None:
+    rng = np.random.default_rng(0)
+    for n_joints in (-1, -4, 6):
+        with pytest.raises(ValueError, match=r"n_joints: must be in \[0, 5\]"):
+            scenes.dense_scene(rng, "2x3", "mixed", n_joints=n_joints)
+    assert len(scenes.dense_scene(rng, "2x3", "mixed", n_joints=5).joints) == 5
+    s5 = scenes.sparse_scene(np.random.default_rng(1), 5)
+    for target in (7, 5, -1):
+        with pytest.raises(ValueError, match=r"target: must be an object index in \[0, 4\]"):
+            pushes.straight_push(s5, rng, 0.2, target=target)
+    for length in (-0.3, 0.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="length: must be positive and finite"):
+            pushes.straight_push(s5, rng, length)
+        with pytest.raises(ValueError, match="length: must be positive and finite"):
+            pushes.dense_push(s5, rng, 0.0, length=length)
+    with pytest.raises(ValueError, match="approach: must be finite"):
+        pushes.sparse_trajectory(s5, rng, np.nan)
+    with pytest.raises(ValueError, match="approach: must be finite"):
+        pushes.dense_push(s5, rng, np.inf)
+
+
+def test_straight_push_from_a_simulated_state() -> None:
+    """`positions` replaces the scene's layout (same draws, same path), and may hold
+    contacts deeper than a Scene accepts, as a state read back from the simulator can."""
+    sc = scenes.sparse_scene(np.random.default_rng(2), 5)
+    a = pushes.straight_push(sc, np.random.default_rng(9), 0.2)
+    b = pushes.straight_push(sc, np.random.default_rng(9), 0.2, positions=sc.positions.copy())
+    np.testing.assert_array_equal(a, b)
+    x = sc.positions.copy()
+    x[1] = x[0] + [(sc.diameters[0] + sc.diameters[1]) / 2 - 0.015, 0.0]  # 1.5 cm deep
+    path = pushes.straight_push(sc, np.random.default_rng(9), 0.2, positions=x)
+    assert path.shape == (2, 2) and np.all(np.isfinite(path))
+    assert np.all(np.linalg.norm(x - path[0], axis=1) - sc.diameters / 2 > pushes.PUSHER_R)
+    with pytest.raises(ValueError, match="positions: expected finite values of shape"):
+        pushes.straight_push(sc, np.random.default_rng(9), 0.2, positions=x[:3])
