@@ -28,14 +28,19 @@ def _generate(a: argparse.Namespace) -> int:
         joints_per_scene=a.joints_per_scene, solver_iterations=a.solver_iterations,
         speed=a.speed, chain=a.chain,
     )  # fmt: skip
-    bar = tqdm(total=cfg.scenes, unit="scene", desc=Path(a.out).name, disable=a.quiet)
+    bars: list[tqdm] = []  # made at the first progress call: none for a refused run
 
     def progress(done: int, total: int) -> None:
-        bar.n = done
-        bar.refresh()
+        if not bars:
+            bars.append(tqdm(total=total, unit="scene", desc=Path(a.out).name, disable=a.quiet))
+        bars[0].n = done
+        bars[0].refresh()
 
-    m = generate(cfg, a.out, workers=a.workers, progress=progress)
-    bar.close()
+    try:
+        m = generate(cfg, a.out, workers=a.workers, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
     print(json.dumps({k: m.get(k) for k in ("status", "n_scenes", "n_trajectories",
                                             "last_run")}, indent=1))  # fmt: skip
     return 0 if m["status"] == "complete" else 1
@@ -54,10 +59,15 @@ def _show(a: argparse.Namespace) -> int:
     from sim import dataset as ds
     from sim.show import render_gif, render_scene
 
+    if a.stride < 1:
+        raise ValueError(f"stride: must be >= 1, got {a.stride}")
     data = ds.load(a.path, allow_partial=True, load_arm=False)
     trajs = [t for t in data if t.scene_id == a.scene]
     if not trajs:
         raise ValueError(f"scene: no scene {a.scene} in {a.path}")
+    if not 0 <= a.trajectory < len(trajs):
+        raise ValueError(f"trajectory: scene {a.scene} has trajectories 0 to {len(trajs) - 1}, "
+                         f"got {a.trajectory}")  # fmt: skip
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     png = render_scene(trajs, out / f"scene_{a.scene:06d}.png")
@@ -81,10 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--scenes", type=int, required=True)
     g.add_argument("--seed", type=int, required=True)
     g.add_argument("--out", required=True)
-    g.add_argument("--workers", type=int, default=2)
+    g.add_argument("--workers", type=int, default=2, help=">= 1; 1 = in this process")
     g.add_argument("--trajectories", type=int, default=0, help="per scene; 0 = family default")
     g.add_argument("--frames", type=int, default=0, help="per trajectory; 0 = family default")
-    g.add_argument("--joints-per-scene", type=int, default=-1, help="-1 = N - 3")
+    g.add_argument("--joints-per-scene", type=int, default=-1, help=">= 0; -1 = N - 3")
     g.add_argument("--solver-iterations", type=int, default=10)
     g.add_argument("--speed", type=float, default=0.2, help="pusher speed [m/s]")
     g.add_argument("--chain", action="store_true",
@@ -107,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
     try:
         return int(a.func(a))
-    except ValueError as e:
+    except (ValueError, OSError) as e:  # bad arguments, a data set or a path that is wrong
         print(f"brdpn-sim: error: {e}", file=sys.stderr)
         return 2
 
