@@ -17,8 +17,10 @@ joint trajectory is the bulk and can be skipped), and because any HDF5 tool can 
 Shard contents (float64 unless noted; frames are FRAME_DT = 0.05 s apart):
 
     attrs: format="brdpn-sim-shard", format_version, generator_version, family, variant,
-           grid, seed (the scene's derived seed), base_seed, scene_id, n_objects,
-           n_trajectories, physics (JSON)
+           grid, seed (the set's base seed; the scene's generator is derived from
+           (seed, scene_id), see sim.generate), scene_id, n_objects, n_trajectories,
+           physics (JSON), config (the sim.generate.GenConfig, JSON), complete (written
+           last)
     scene/diameters (N,), scene/positions (N, 2)           initial state, table frame [m]
     scene/joint_type (N, N) int8 symmetric (brdpn.joints.JointType: 0 none, 1 fixed,
           2 prismatic, 3 revolute), scene/joint_pivot (N, N, 2), scene/joint_axis (N, N, 2),

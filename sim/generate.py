@@ -357,8 +357,13 @@ def generate(
 
 @contextlib.contextmanager
 def _folder_lock(out: Path) -> Iterator[None]:
-    """An exclusive flock on ``out/.lock`` while a run writes the set (released on exit,
-    also on kill -9), so two runs never write one folder at once.
+    """An exclusive flock on ``out/.lock`` while a run writes the set, so two runs never
+    write one folder at once.
+
+    The lock is released when the run exits, and on kill -9 when the last process holding
+    the lock's file descriptor ends: pool workers inherit it, so after kill -9 of a run
+    with workers >= 2 the orphaned workers hold it until each has finished (and written)
+    the scene it was on, and a resume started at once is refused until then.
 
     Raises:
         DatasetError: another run holds it.
