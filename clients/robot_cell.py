@@ -163,7 +163,7 @@ def run_cell(client: BrdpnClient, cfg: CellConfig) -> CellReport:
 def _run_cell(client: BrdpnClient, cfg: CellConfig, opened: list[str]) -> CellReport:
     """`run_cell`'s body; appends the session it creates to ``opened``."""
     from sim.pushes import straight_push
-    from sim.scenes import Scene, sparse_scene
+    from sim.scenes import sparse_scene
     from sim.world import World, WorldConfig
 
     rng = np.random.default_rng(cfg.seed)
@@ -192,8 +192,9 @@ def _run_cell(client: BrdpnClient, cfg: CellConfig, opened: list[str]) -> CellRe
         met = False
         for k in range(1, cfg.n_pushes + 1):
             xyz, _, _ = world.object_states()
-            now = Scene(scene.diameters, xyz[:, :2], scene.joints, scene.physics)
-            path = straight_push(now, rng, cfg.push_length)
+            # where the objects are now (settled contacts may interpenetrate by more than
+            # a Scene layout accepts): the same draws as a Scene at these positions
+            path = straight_push(scene, rng, cfg.push_length, positions=xyz[:, :2])
             chosen = "random"
             if cfg.policy != "random":
                 plan = _ask_plan(client, sid, cfg, k, goal, world.arm.joint_positions())
