@@ -454,12 +454,15 @@ def test_recipe_trains_all_four_packages_both_and_resumes(tmp_path: Path) -> Non
     again = run_recipe(Path("data"), out, cpu_min=0.2, toy=8, package=False)
     assert {n: r["minutes"] for n, r in again["runs"].items()} == before  # nothing re-ran
     # an interrupted run: resumed from its last checkpoint with the rest of its budget
-    state["runs"]["belief-mixed"] = {"minutes": 0.2 / 4 - 0.06, "done": False}
+    # 0.3 min of wall clock left: enough for a new evaluation on a loaded machine too (with
+    # 0.06 min the resumed process could spend all of it starting up)
+    used = 0.2 / 4 - 0.3
+    state["runs"]["belief-mixed"] = {"minutes": used, "done": False}
     (out / "recipe.json").write_text(json.dumps(state))
     evals = len((out / "belief-mixed" / "metrics.jsonl").read_text().splitlines())
     resumed = run_recipe(Path("data"), out, cpu_min=0.2, toy=8, package=False, poll_s=0.2)
     assert resumed["runs"]["belief-mixed"]["done"]
-    assert resumed["runs"]["belief-mixed"]["minutes"] > 0.2 / 4 - 0.06
+    assert resumed["runs"]["belief-mixed"]["minutes"] > used
     assert len((out / "belief-mixed" / "metrics.jsonl").read_text().splitlines()) > evals
     others = {n: r["minutes"] for n, r in resumed["runs"].items() if n != "belief-mixed"}
     assert others == {n: m for n, m in before.items() if n != "belief-mixed"}
