@@ -229,7 +229,7 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         f"{meta['wall_s_episodes'] / 60:.1f} min summed over episodes "
         f"({meta['wall_s_this_call'] / 60:.1f} min in the last call, which resumes from "
         f"`{meta['episodes']}`){dirty}; the last call ran {meta.get('workers', 1)} process(es) "
-        f"of {meta.get('threads', 1)} torch thread(s) on the shared 2-core machine. "
+        f"of {meta.get('threads', 1)} torch thread(s) on a {os.cpu_count()}-core machine. "
         f"Models (`BRDPN.version`) of the episodes: {ep_models} (loaded as {models}). "
         f"Raw per-episode results: `{meta['results_json']}` "
         "(git-ignored).",
@@ -324,7 +324,8 @@ def markdown(summary: dict, meta: dict, figures: dict[str, str]) -> str:
         L.append(
             f"- Explorer reaches {ACCURACY_TARGET:.0%} joint accuracy (mean over scenes) with at "
             f"most half the pushes random pushes need: explorer {ketxt}, random {rtxt}: "
-            f"{verdict}."
+            f"{verdict} on these {cfg['explore_scenes']} scenes per family (docs/PLANNER.md "
+            "says whether it holds on more)."
         )
         for fam, rows in explore.items():
             if fam == ALL or not {"explore", "random"} <= set(rows):
