@@ -866,8 +866,12 @@ def main(argv: list[str] | None = None) -> None:
     from planner.eval_report import write_report
 
     d = EvalConfig()
-    ap = argparse.ArgumentParser(prog="python -m planner.evaluate", description=__doc__.split(
-        "\n")[0])  # fmt: skip
+    ap = argparse.ArgumentParser(
+        prog="brdpn-planner-eval",
+        description=__doc__.split("\n")[0] + " (also python -m planner.evaluate; paths are "
+        "relative to the working directory)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--scenes", type=int, default=d.scenes, help="task scenes per family/variant")
     ap.add_argument("--families", default=",".join(d.families))
