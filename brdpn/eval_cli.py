@@ -1102,7 +1102,9 @@ def summary(run: Run) -> dict[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point (``brdpn-eval``)."""
-    ap = argparse.ArgumentParser(prog="brdpn-eval", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="brdpn-eval", description=__doc__.split("\n\n")[0].replace("``", "")
+    )
     ap.add_argument("--models", required=True, help="comma-separated model specs")
     ap.add_argument("--data", type=Path, required=True, help="directory of test sets")
     ap.add_argument("--out", type=Path, default=Path("docs/RESULTS.md"),
