@@ -494,16 +494,15 @@ class BRDPN:
         """Load a shipped model by name (``default-mixed``, ``default-fixed``) or a path stem.
 
         A bare name (no folder, no suffix) is a shipped model unless a checkpoint of that
-        stem (``name.safetensors`` or ``name.json``) is in the working directory; any
-        other file or folder of that name there does not count.
+        stem is in the working directory (its weights, ``name.safetensors``); any other
+        file or folder there, a stray ``name.json`` included, does not count.
 
         Raises:
             FileNotFoundError: if no such checkpoint exists.
             ValueError: if the checkpoint does not hold both nets.
         """
         p = Path(name_or_path)
-        local = checkpoint.weights_path(p).exists() or checkpoint.meta_path(p).exists()
-        if p.parent == Path(".") and not p.suffix and not local:
+        if p.parent == Path(".") and not p.suffix and not checkpoint.weights_path(p).is_file():
             p = MODELS_DIR / p.name
         tensors, meta = checkpoint.load(p)
         return cls.from_checkpoint(tensors, meta, device)

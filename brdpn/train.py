@@ -656,9 +656,14 @@ def train(
         old = TrainConfig.from_dict(meta["train_config"])
         if (old.net, old.joints, old.arch) != (tc.net, tc.joints, tc.arch):
             raise ResumeError(f"resume: {last_stem} is a {old.net}/{old.joints}/{old.arch} run")
+
+        def as_saved(v: Any) -> Any:  # as the checkpoint's JSON holds it: tuples are lists
+            return json.loads(json.dumps(v))
+
         changed = [
             f.name for f in dataclasses.fields(TrainConfig)
-            if f.name not in RESUME_MAY_CHANGE and getattr(old, f.name) != getattr(tc, f.name)
+            if f.name not in RESUME_MAY_CHANGE
+            and as_saved(getattr(old, f.name)) != as_saved(getattr(tc, f.name))
         ]  # fmt: skip
         if changed:
             k = changed[0]

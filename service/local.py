@@ -44,7 +44,8 @@ def spawn_service(
 
     ``-P`` (Python 3.11+) keeps the working directory off the child's ``sys.path``: a
     folder there named like one of this project's packages (``service``, ``sim``, ...)
-    would be imported instead of the installed one."""
+    would be imported instead of ours. The tree this module is in goes first on the
+    child's ``PYTHONPATH``, so the child runs the parent's code."""
     cmd = [
         sys.executable,
         *(["-P"] if sys.version_info >= (3, 11) else []),
@@ -59,7 +60,11 @@ def spawn_service(
         *extra,
     ]
     out = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL  # noqa: SIM115
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # the child runs this very tree's code (a second checkout or worktree too, where -P
+    # alone would fall back on the installed one)
+    root = str(Path(__file__).resolve().parents[1])
+    path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path}
     return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
 
 

@@ -254,6 +254,7 @@ def test_a_bare_name_is_local_only_where_a_checkpoint_of_it_is(
     an untrained model; a checkpoint of that stem there is still taken over the shipped."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "default-mixed").mkdir()
+    (tmp_path / "default-mixed.json").write_text("{}")  # e.g. brdpn-client info > it
     assert str(BRDPN.load("default-mixed").version).startswith("default-mixed-")
     model.save(tmp_path / "default-fixed")
     assert BRDPN.load("default-fixed").belief_net_id == model.belief_net_id

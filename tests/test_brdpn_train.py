@@ -631,6 +631,16 @@ def test_a_run_is_kept_unless_resume_or_force(
     assert f"no run to resume in {tmp_path / 'empty'}; starting fresh" in caplog.text
 
 
+def test_a_run_with_a_list_valued_override_resumes(tmp_path: Path) -> None:
+    """``--override relation_encoder=[32,32]`` (``--help``'s own example) comes back from
+    the checkpoint as a JSON list: the resume check compared it with the parsed tuple and
+    refused every such run."""
+    out = ["--out", str(tmp_path / "run"), "--override", "relation_encoder=[32,32]"]
+    assert train_main(["physics", *TINY, *out]) == 0
+    assert train_main(["physics", *TINY, *out, "--resume", "--max-steps", "3"]) == 0
+    assert json.loads((tmp_path / "run" / "last.json").read_text())["step"] == 3
+
+
 def test_evaluate_reads_shipped_models_and_refuses_bad_numbers(
     val_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

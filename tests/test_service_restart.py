@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from pathlib import Path
@@ -228,5 +229,9 @@ def test_a_spawned_service_ignores_a_same_named_package_in_the_working_directory
     proc = spawn_service(tmp_path / "state", port, log_path=tmp_path / "svc.log")
     try:
         assert wait_health(port, proc=proc)["status"] in ("ok", "degraded")
+        # and it runs this tree's code, whatever is installed (a worktree's tests, say)
+        env = Path(f"/proc/{proc.pid}/environ").read_bytes().split(b"\0")
+        path = next(e for e in env if e.startswith(b"PYTHONPATH=")).decode()[len("PYTHONPATH=") :]
+        assert path.split(os.pathsep)[0] == str(Path(__file__).resolve().parents[1])
     finally:
         stop(proc)
