@@ -273,7 +273,12 @@ def _net_source(spec: str, kind: str, joints: str | None) -> tuple[Any, dict[str
             net = import_belief(root / f"TPN_{joints}.hdf5", scaler, joints)
         name = f"{'PN' if kind == 'physics' else 'TPN'}_{joints}.hdf5"
         return net, {"source": f"original release weights {name} (Keras import, unchanged)"}
-    net, meta = load_trained_net(spec)
+    try:
+        net, meta = load_trained_net(spec)
+    except ValueError as e:  # e.g. a packaged model, not a training run's checkpoint
+        raise UsageError(
+            f"--{kind}: {e}; give a run's best/last checkpoint (or release:DIR)"
+        ) from None
     keys = ("train_config", "recipe", "metrics", "step")
     return net, {"source": spec, **{k: meta.get(k) for k in keys}}
 

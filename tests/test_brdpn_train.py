@@ -603,6 +603,11 @@ def test_cli_refuses_bad_arguments_up_front(
     pkg = ["package", "--physics", "/nope", "--belief", "/nope", "--out", str(tmp_path / "m")]
     _refused(capsys, pkg, "package", "/nope")
     _refused(capsys, [*pkg[:-1], str(afile / "m")], "package", "--out")
+    from brdpn.api import MODELS_DIR
+
+    shipped = str(MODELS_DIR / "default-mixed")  # a packaged model, not a training run
+    pkg = ["package", "--physics", shipped, "--belief", shipped, "--out", str(tmp_path / "m")]
+    _refused(capsys, pkg, "--physics", "not a training checkpoint")
     assert not (tmp_path / "r").exists()
 
 
