@@ -632,6 +632,34 @@ RESUME_MAY_CHANGE: tuple[str, ...] = ("budget_min", "max_steps")
 (how much longer to go); any other difference is refused."""
 
 
+def check_resumable(tc: TrainConfig, saved: dict[str, Any], stem: Path) -> None:
+    """Refuse to continue the run saved at ``stem`` (its ``train_config`` JSON) with
+    settings other than its own, but `RESUME_MAY_CHANGE`.
+
+    Raises:
+        ResumeError: naming the first setting that differs.
+    """
+    old = TrainConfig.from_dict(saved)
+    if (old.net, old.joints, old.arch) != (tc.net, tc.joints, tc.arch):
+        raise ResumeError(f"resume: {stem} is a {old.net}/{old.joints}/{old.arch} run")
+
+    def as_saved(v: Any) -> Any:  # as the checkpoint's JSON holds it: tuples are lists
+        return json.loads(json.dumps(v))
+
+    changed = [
+        f.name for f in dataclasses.fields(TrainConfig)
+        if f.name not in RESUME_MAY_CHANGE
+        and as_saved(getattr(old, f.name)) != as_saved(getattr(tc, f.name))
+    ]  # fmt: skip
+    if changed:
+        k = changed[0]
+        raise ResumeError(
+            f"resume: {stem} was trained with {k}={getattr(old, k)!r}, this run asks "
+            f"for {getattr(tc, k)!r}; resume with the run's settings (only "
+            f"{', '.join(RESUME_MAY_CHANGE)} may change) or start a new --out"
+        )
+
+
 def train(
     tc: TrainConfig,
     train_set: TrajectorySet,
@@ -653,25 +681,7 @@ def train(
     step, best_score, best_metrics = 0, math.inf, {}
     if resume and checkpoint.meta_path(last_stem).is_file():
         tensors, meta = checkpoint.load(last_stem)
-        old = TrainConfig.from_dict(meta["train_config"])
-        if (old.net, old.joints, old.arch) != (tc.net, tc.joints, tc.arch):
-            raise ResumeError(f"resume: {last_stem} is a {old.net}/{old.joints}/{old.arch} run")
-
-        def as_saved(v: Any) -> Any:  # as the checkpoint's JSON holds it: tuples are lists
-            return json.loads(json.dumps(v))
-
-        changed = [
-            f.name for f in dataclasses.fields(TrainConfig)
-            if f.name not in RESUME_MAY_CHANGE
-            and as_saved(getattr(old, f.name)) != as_saved(getattr(tc, f.name))
-        ]  # fmt: skip
-        if changed:
-            k = changed[0]
-            raise ResumeError(
-                f"resume: {last_stem} was trained with {k}={getattr(old, k)!r}, this run asks "
-                f"for {getattr(tc, k)!r}; resume with the run's settings (only "
-                f"{', '.join(RESUME_MAY_CHANGE)} may change) or start a new --out"
-            )
+        check_resumable(tc, meta["train_config"], last_stem)
         cfg_cls = PhysicsConfig if tc.net == "physics" else BeliefConfig
         net = build_net(config_from_dict(cfg_cls, meta["net_config"]))
         net.load_state_dict(checkpoint.unprefixed("net", tensors))

@@ -37,7 +37,7 @@ from brdpn.configio import parse_assignments
 from brdpn.data import TrajectorySet, load_dataset
 from brdpn.physics import PhysicsConfig, PhysicsNet
 from brdpn.toy import toy_set
-from brdpn.train import ResumeError, TrainConfig, load_trained_net, train
+from brdpn.train import ResumeError, TrainConfig, check_resumable, load_trained_net, train
 
 log = logging.getLogger("brdpn.train_cli")
 
@@ -212,6 +212,15 @@ def _train(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out)
     has_run = _check_out(out, args.resume, args.force)
+    if args.resume and has_run:  # other settings than the run's: refused before the data
+        try:
+            saved = json.loads(checkpoint.meta_path(out / "last").read_text())["train_config"]
+            check_resumable(tc, saved, out / "last")
+        except ResumeError as e:
+            print(f"brdpn-train: {e}", file=sys.stderr)
+            return 2
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # unreadable here: train's own load says why (or repairs a cut save)
     if not args.toy:
         if not args.data or not (args.val or args.val_split > 0):
             print("brdpn-train: --data and --val (or --val-split) are required", file=sys.stderr)

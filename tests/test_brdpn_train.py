@@ -646,6 +646,20 @@ def test_a_run_with_a_list_valued_override_resumes(tmp_path: Path) -> None:
     assert json.loads((tmp_path / "run" / "last.json").read_text())["step"] == 3
 
 
+def test_a_resume_with_other_settings_is_refused_before_any_data_loads(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The settings check ran only after the data sets had loaded (minutes for real sets):
+    here the data do not even exist, and the refusal still names the setting."""
+    out = ["--out", str(tmp_path / "run")]
+    assert train_main(["physics", *TINY, *out]) == 0
+    real = [a for a in TINY if a not in ("--toy", "4")]
+    again = ["physics", *real, "lr=0.5", "--data", str(tmp_path / "nope"), "--val",
+             str(tmp_path / "nope"), *out, "--resume"]  # fmt: skip
+    _refused(capsys, again, "was trained with lr=")
+    assert json.loads((tmp_path / "run" / "last.json").read_text())["step"] == 2
+
+
 def test_evaluate_reads_shipped_models_and_refuses_bad_numbers(
     val_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
