@@ -10,6 +10,7 @@
                          [--n-hypotheses 8] [--seed 0] [--plot out/pred.png]
                          [--scene scene.json]   # the create file: objects' outlines in the plot
     brdpn-client plan SID [--mode task|explore|auto] [--goal goal.json] [--q-start q0,...,q5]
+                      [--qd-start v0,...,v5] [--qdd-start a0,...,a5]
                       [--sample-budget 32] [--time-budget 2] [--seed 0] [--pushes-left K]
                       [--n-pushes 1] [--n-hypotheses 8] [--n-alternatives 3]
                       [--risk-aversion 0.5] [--speed 0.2] [--full]   # prints a summary
@@ -249,6 +250,13 @@ def _parser() -> argparse.ArgumentParser:
             )
             s.add_argument("--q-start", help="arm joints, radians, comma-separated (default: rest)")
             s.add_argument(
+                "--qd-start", help="arm joint velocities, rad/s, comma-separated (default: 0)"
+            )
+            s.add_argument(
+                "--qdd-start",
+                help="arm joint accelerations, rad/s^2, comma-separated (default: 0)",
+            )
+            s.add_argument(
                 "--sample-budget", type=int, help="candidates to score (with or without a time)"
             )
             s.add_argument(
@@ -362,13 +370,17 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
     return reply
 
 
+def _joint_values(text: str, flag: str, unit: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        msg = f"expected {unit}, comma-separated, got {text!r}"
+        raise BadInputError(flag, msg) from None
+
+
 def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
     if args.q_start:
-        try:
-            q0 = tuple(float(x) for x in args.q_start.split(","))
-        except ValueError:
-            msg = f"expected radians, comma-separated, got {args.q_start!r}"
-            raise BadInputError("--q-start", msg) from None
+        q0 = _joint_values(args.q_start, "--q-start", "radians")
     else:
         from planner.ur10 import REST_Q
 
@@ -389,6 +401,10 @@ def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
         risk_aversion=args.risk_aversion,
         speed=args.speed,
         pushes_left=args.pushes_left,
+        qd_start=_joint_values(args.qd_start, "--qd-start", "rad/s") if args.qd_start else None,
+        qdd_start=(
+            _joint_values(args.qdd_start, "--qdd-start", "rad/s^2") if args.qdd_start else None
+        ),
     )
     reply = (c.explore if args.cmd == "explore" else c.plan)(args.session_id, q)
     if args.full:

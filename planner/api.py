@@ -152,8 +152,8 @@ class PlanRequest:
     """One planning query.
 
     Attributes:
-        q_start: (D,) current joint positions of the arm, radians (at rest); the returned
-            trajectory starts here.
+        q_start: (D,) current joint positions of the arm, radians; the returned trajectory
+            starts here.
         goal: what the task should achieve; required for mode "task" and "auto", optional
             for "explore" (there it focuses the exploration on the goal's objects).
         mode: "task", "explore" or "auto" (plan the task push under the belief, and explore
@@ -179,6 +179,10 @@ class PlanRequest:
         pushes_left: how many pushes the caller may still execute for this goal, this one
             included (None: unknown). "auto" never explores with fewer than
             ``ScoreConfig.explore_min_pushes_left`` left.
+        qd_start, qdd_start: (D,) current joint velocities (rad/s) and accelerations
+            (rad/s^2) of the arm, within its limits (None: at rest). The trajectory starts
+            in this state (its first sample's qd and qdd) and brakes into the approach, so
+            a controller can re-plan while the arm is still moving.
     """
 
     q_start: tuple[float, ...]
@@ -194,6 +198,8 @@ class PlanRequest:
     speed: float = 0.2
     warm_start: tuple[tuple[float, ...], ...] = ()
     pushes_left: int | None = None
+    qd_start: tuple[float, ...] | None = None
+    qdd_start: tuple[float, ...] | None = None
 
 
 # --------------------------------------------------------------------------- result
@@ -391,6 +397,22 @@ def _arm_start(q: np.ndarray) -> None:
         )
 
 
+def _within_limit(name: str, v: np.ndarray, limit: str, what: str) -> None:
+    """Refuse a UR10 start velocity or acceleration above the arm's ``limit`` (an
+    `ArmLimits` field) in any joint; another arm's (not 6 joints) is not checked."""
+    from planner.ur10 import LIMITS, NUM_JOINTS
+
+    bound = np.asarray(getattr(LIMITS, limit), dtype=float)
+    if v.shape != (NUM_JOINTS,):
+        return
+    over = np.flatnonzero(np.abs(v) > bound + 1e-9)
+    if len(over):
+        j = int(over[0])
+        raise PlanRequestError(
+            f"{name}[{j}]", f"|{v[j]:.4f}| is above the joint's {what} limit {bound[j]:.4f}"
+        )
+
+
 def _index(name: str, i: object, n_objects: int) -> None:
     if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
         raise PlanRequestError(name, f"must be an object index (int), got {i!r}")
@@ -446,6 +468,12 @@ def validate_request(req: PlanRequest, n_objects: int, n_joints: int = 6) -> Non
         raise PlanRequestError("mode", msg) from None
     _finite("q_start", req.q_start, n_joints)
     _arm_start(np.asarray(req.q_start, dtype=float))
+    for name, limit, what in (
+        ("qd_start", "qd_max", "velocity"), ("qdd_start", "qdd_max", "acceleration"),
+    ):  # fmt: skip
+        if getattr(req, name) is not None:
+            _finite(name, getattr(req, name), n_joints)
+            _within_limit(name, np.asarray(getattr(req, name), dtype=float), limit, what)
     if req.time_budget_s is None and req.sample_budget is None:
         raise PlanRequestError("time_budget_s", "set a time budget, a sample budget or both")
     if req.time_budget_s is not None and not (

@@ -173,9 +173,11 @@ class _Clock:
 
 @dataclass(frozen=True)
 class _Stage:
-    """The inputs of one push's search (start state per hypothesis, the belief's hypotheses).
+    """The inputs of one push's search (start state per hypothesis, the belief's hypotheses,
+    the arm's start state: None velocities and accelerations for at rest).
 
-    Shapes: pos0 (H, N, 2), vel0 (H, N, 2), hyps (H, N, N), weights (H,).
+    Shapes: pos0 (H, N, 2), vel0 (H, N, 2), hyps (H, N, N), weights (H,), q_start, qd_start,
+    qdd_start (D,).
     """
 
     pos0: np.ndarray
@@ -183,6 +185,8 @@ class _Stage:
     hyps: np.ndarray
     weights: np.ndarray
     q_start: np.ndarray
+    qd_start: np.ndarray | None = None
+    qdd_start: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -579,6 +583,7 @@ def _verify(
             robot = build_trajectory(
                 paths[r], stage.q_start, req.speed, space, cfg.traj_dt,
                 keep_out=keep_out, pusher_radius=layout.hand_radius,
+                qd_start=stage.qd_start, qdd_start=stage.qdd_start,
             )  # fmt: skip
         except UnreachableError as err:
             failures.append(str(err))
@@ -865,7 +870,9 @@ def _plan_sequence(
             stage,
             pos0=choice.traj[:, -1],  # (H, N, 2): the next push starts from this outcome
             vel0=(choice.traj[:, -1] - choice.traj[:, -2]) / FRAME_DT,
-            q_start=choice.robot.trajectory.q[-1],
+            q_start=choice.robot.trajectory.q[-1],  # a push ends at rest
+            qd_start=None,
+            qdd_start=None,
         )
     return choices, status, message
 
@@ -1034,6 +1041,8 @@ def plan_scene(
         hyps=hyps,
         weights=weights,
         q_start=np.asarray(req.q_start, dtype=float),
+        qd_start=None if req.qd_start is None else np.asarray(req.qd_start, dtype=float),
+        qdd_start=None if req.qdd_start is None else np.asarray(req.qdd_start, dtype=float),
     )
     clock.add("other", t0)
     if mode is not PlanMode.EXPLORE and _goal_met_at_rest(dynamics, scene, stage, req.goal, clock):

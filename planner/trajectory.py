@@ -12,8 +12,9 @@
          retreat   lift straight up                                      (time-optimal)
       -> one JointTrajectory at a fixed step, with phase markers and the pusher's path (FK)
 
-Each part starts and ends at rest; a part's end state is held to the next step of the
-common clock, so the parts join continuously on one fixed-step grid.
+Each part ends at rest, and every part but the approach starts at rest (the approach
+starts in the request's state, which may be moving); a part's end state is held to the
+next step of the common clock, so the parts join continuously on one fixed-step grid.
 
 Shapes: M path points, S trajectory samples, D arm joints (6).
 """
@@ -71,7 +72,8 @@ class RobotPlan:
 
 
 def concat_at_rest(parts: list[JointTrajectory], dt: float) -> tuple[JointTrajectory, list[int]]:
-    """Join trajectories that each start and end at rest on one clock of step ``dt``.
+    """Join trajectories that each end at rest (and, but the first, start at rest) on one
+    clock of step ``dt``.
 
     The end state of each part (at rest) is moved to the next multiple of dt, and the next
     part's first sample (the same state) is dropped.
@@ -165,8 +167,15 @@ def build_trajectory(
     limits: ArmLimits = LIMITS,
     keep_out: tuple[np.ndarray, np.ndarray] | None = None,
     pusher_radius: float = 0.0,
+    qd_start: np.ndarray | None = None,
+    qdd_start: np.ndarray | None = None,
 ) -> RobotPlan:
-    """The full joint trajectory of one push, from ``q_start`` (at rest) back to rest.
+    """The full joint trajectory of one push, from the start state (``q_start``,
+    ``qd_start``, ``qdd_start``; None: at rest) back to rest.
+
+    A moving start brakes into the approach: Ruckig's first segment runs from that state to
+    the approach's first waypoint within the limits, and every check below applies to it
+    (a low, moving pusher that drifts away from where it was is refused).
 
     ``keep_out`` (lo, hi), each (R, 2): boxes the pusher's disc (``pusher_radius``) must
     not overlap at any low sample of the trajectory (below half the approach height),
@@ -175,13 +184,14 @@ def build_trajectory(
 
     Raises:
         UnreachableError: an IK point fails (unreachable, joint limits, branch flip), Ruckig
-            cannot time a segment, the contact phase leaves the path by more than 6 mm,
+            cannot time a segment (e.g. a start velocity that overshoots a joint limit while
+            braking), the contact phase leaves the path by more than 6 mm,
             the approach or retreat dips low away from the push's start or end point, an
             arm joint comes lower than `LINK_CLEARANCE_M` above the table (or lower than
             in ``q_start``; "arm_too_low"), the low tool tilts ("tool_not_down"), or the
             low pusher overlaps a keep-out box (message starting "pusher_in_keep_out").
 
-    Shapes: path_xy (M, 2), q_start (D,) -> RobotPlan.
+    Shapes: path_xy (M, 2), q_start, qd_start, qdd_start (D,) -> RobotPlan.
     """
     timings = {"ik": 0.0, "ruckig": 0.0}
     q_start = np.asarray(q_start, dtype=float)
@@ -228,7 +238,9 @@ def build_trajectory(
         up.append(_ik(end, float(z), up[-1], "retreat", limits)[0])
     t0 = _lap(timings, "ik", t0)
     try:
-        approach = chain_segments(np.asarray(down), limits, dt, q0=q_start)
+        approach = chain_segments(
+            np.asarray(down), limits, dt, q0=q_start, qd0=qd_start, qdd0=qdd_start
+        )
         retreat = chain_segments(np.asarray(up), limits, dt)
     except ValueError as err:
         raise UnreachableError(f"timing: {err}") from err

@@ -50,7 +50,7 @@ def to_planner(q: wire.PlanQuery, object_ids: tuple[str, ...], explore: bool) ->
         time_budget_s=q.time_budget_s, sample_budget=q.sample_budget, seed=q.seed,
         n_hypotheses=q.n_hypotheses, n_pushes=q.n_pushes, n_alternatives=q.n_alternatives,
         risk_aversion=q.risk_aversion, speed=q.speed, pushes_left=q.pushes_left,
-        warm_start=q.warm_start,
+        warm_start=q.warm_start, qd_start=q.qd_start, qdd_start=q.qdd_start,
     )  # fmt: skip
 
 

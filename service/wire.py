@@ -1290,6 +1290,8 @@ class PlanQuery:
         warm_start: (W, P) push parameter rows (``push.params`` / ``sequence[k].params``
             of an earlier reply) the optimiser starts from, e.g. the rest of the last
             plan's sequence after executing its first push; () for none.
+        qd_start, qdd_start: (D,) current arm joint velocities (rad/s) and accelerations
+            (rad/s^2), within the arm's limits; None (absent): at rest.
         the rest: as in `planner.api.PlanRequest`.
     """
 
@@ -1306,11 +1308,18 @@ class PlanQuery:
     speed: float = _PlannerRequest.speed
     pushes_left: int | None = None
     warm_start: tuple[tuple[float, ...], ...] = ()
+    qd_start: tuple[float, ...] | None = None
+    qdd_start: tuple[float, ...] | None = None
 
     def to_wire(self) -> dict[str, Any]:
         out = {"schema_version": SCHEMA_VERSION}
         out.update({f.name: getattr(self, f.name) for f in fields(self)})
         out["warm_start"] = [list(map(float, row)) for row in self.warm_start]
+        for name in ("qd_start", "qdd_start"):
+            if out[name] is None:
+                del out[name]  # absent: at rest (older services refuse unknown fields)
+            else:
+                out[name] = list(map(float, out[name]))
         return out
 
     @classmethod
@@ -1388,7 +1397,17 @@ class PlanQuery:
             f.float("speed", 0.01, 0.5, default=_PlannerRequest.speed),
             f.int("pushes_left", 1, 10_000) if f.has("pushes_left") else None,
             _warm_start(f),
+            *(_start_rates(f, name, len(q)) for name in ("qd_start", "qdd_start")),
         )
+
+
+def _start_rates(f: Fields, name: str, n: int) -> tuple[float, ...] | None:
+    """``qd_start`` / ``qdd_start``: None when absent or nil, else as many finite numbers
+    as ``q_start`` has (their limits are the planner's to check: it names the joint)."""
+    if not f.has(name):
+        return None
+    v = f.array(name, (n,), max_abs=1e3)
+    return tuple(float(x) for x in v)
 
 
 def _warm_start(f: Fields) -> tuple[tuple[float, ...], ...]:

@@ -94,6 +94,10 @@ def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.Captur
     rc, out = cli(port, "plan", sid, "--goal", str(goal), "--speed", "0.1", "--full",
                   capsys=capsys)  # fmt: skip
     assert rc == 0 and out["status"] == "success" and out["push"]["speed"] == 0.1
+    rc, out = cli(port, "plan", sid, "--goal", str(goal), "--sample-budget", "8", "--full",
+                  "--qd-start", "0.2,0,0,0,0,-0.3", capsys=capsys)  # fmt: skip
+    assert rc == 0 and out["status"] == "success", out
+    np.testing.assert_allclose(out["trajectory"]["qd"][0], [0.2, 0, 0, 0, 0, -0.3], atol=1e-9)
     rc, out = cli(port, "list", capsys=capsys)
     assert [s["session_id"] for s in out["sessions"]] == [sid]
     rc, out = cli(port, "close", sid, capsys=capsys)
@@ -185,6 +189,8 @@ def test_cli_refuses_malformed_files_naming_the_option(
         (["predict", "0" * 32, "--straight", "0,0,0.1"], "--straight"),
         (["predict", "0" * 32], "--straight"),
         (["plan", "0" * 32, "--q-start", "a,b"], "--q-start"),
+        (["plan", "0" * 32, "--qd-start", "0,x"], "--qd-start"),
+        (["explore", "0" * 32, "--qdd-start", "0;1"], "--qdd-start"),
         (["--zenoh-config", "/nonexistent.json5", "info"], "--zenoh-config"),
     ],
 )

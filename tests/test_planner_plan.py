@@ -27,7 +27,7 @@ from planner.config import OptimiserConfig
 from planner.hypotheses import relevant_entropy
 from planner.shell import DEFAULT_CONFIG, Scene, plan_scene
 from planner.toy import toy_dynamics
-from planner.ur10 import JOINT_NAMES, REST_Q
+from planner.ur10 import JOINT_NAMES, LIMITS, REST_Q
 
 POS = np.array([[0.0, 0.0], [0.2, 0.05], [-0.2, 0.1]])
 D = np.full(3, 0.1)
@@ -388,6 +388,10 @@ def test_warm_start_seeds_the_search() -> None:
         ({"mode": "dance"}, "mode"),
         ({"speed": 3.0}, "speed"),
         ({"pushes_left": 0}, "pushes_left"),
+        ({"qd_start": (0.0,) * 5}, "qd_start"),
+        ({"qd_start": (0.0, 0.0, float("nan"), 0.0, 0.0, 0.0)}, "qd_start"),
+        ({"qd_start": (0.0, 0.0, 0.0, 4.0, 0.0, 0.0)}, "qd_start[3]"),  # above pi rad/s
+        ({"qdd_start": (0.0, -50.0, 0.0, 0.0, 0.0, 0.0)}, "qdd_start[1]"),
     ],
 )
 def test_bad_requests_raise_naming_the_field(change: dict, field: str) -> None:
@@ -418,6 +422,40 @@ def test_a_start_with_the_pusher_tip_under_the_table_is_refused(tip_z: float) ->
         assert info.value.field == "q_start"
     else:
         np.testing.assert_array_equal(plan_scene(DYN, _scene(), req).q_start, q)
+
+
+def test_a_moving_start_brakes_into_the_plan_within_the_limits() -> None:
+    """A controller re-planning while the arm still moves gets a trajectory whose first
+    sample is that state, which stays within the limits and joins the same approach."""
+    qd = np.array([0.4, -0.3, 0.2, 0.0, 0.1, -0.5])
+    qdd = np.array([0.5, 0.0, -0.5, 0.2, 0.0, 0.3])
+    rest = plan_scene(DYN, _scene(), _req())
+    res = plan_scene(DYN, _scene(), _req(qd_start=tuple(qd), qdd_start=tuple(qdd)))
+    assert res.status is PlanStatus.SUCCESS
+    traj = res.trajectory
+    np.testing.assert_array_equal(traj.q[0], REST_Q)
+    np.testing.assert_allclose(traj.qd[0], qd, atol=1e-9)
+    np.testing.assert_allclose(traj.qdd[0], qdd, atol=1e-9)
+    assert not np.allclose(traj.q[:50], rest.trajectory.q[:50])  # it does not start at rest
+    assert (np.abs(traj.qd) <= LIMITS.qd_max + 1e-6).all()
+    assert (np.abs(traj.qdd) <= LIMITS.qdd_max + 1e-6).all()
+    assert (np.abs(np.diff(traj.qd, axis=0)) <= LIMITS.qdd_max * traj.dt + 1e-6).all()
+    # the same push, reached from the moving start
+    assert res.push.params == rest.push.params
+    c = res.phases[1]
+    np.testing.assert_allclose(res.pusher_xyz[c.i0, :2], res.push.path_xy[0], atol=1e-3)
+    assert np.abs(traj.qd[-1]).max() < 1e-9
+
+
+def test_a_start_moving_into_a_joint_limit_gives_no_plan_and_says_why() -> None:
+    """Braking from 2 rad/s, 0.02 rad short of a joint's limit, overshoots it."""
+    q = np.array(REST_Q, dtype=float)
+    q[0] = LIMITS.q_max[0] - 0.02
+    qd = np.zeros(6)
+    qd[0] = 2.0
+    res = plan_scene(DYN, _scene(), _req(q_start=tuple(q), qd_start=tuple(qd)))
+    assert res.status is PlanStatus.NO_REACHABLE_CANDIDATE
+    assert res.trajectory is None and "timing" in res.message
 
 
 def test_validate_request_accepts_the_defaults() -> None:

@@ -136,6 +136,44 @@ def test_a_low_start_lifts_straight_up_before_moving_over() -> None:
     assert not away[:first_high].any()  # it rose straight up from where it was
 
 
+def test_a_moving_start_is_the_first_sample_and_brakes_within_the_limits() -> None:
+    path = _path([0.0, -0.15, np.pi / 2, 0.2, 0.0, 0.0])
+    qd0 = np.array([0.5, -0.4, 0.3, 0.2, -0.2, 0.6])
+    qdd0 = np.array([-0.5, 0.3, 0.0, 0.0, 0.4, -0.3])
+    plan = build_trajectory(path, REST_Q, 0.2, SPACE, DT, qd_start=qd0, qdd_start=qdd0)
+    traj = plan.trajectory
+    np.testing.assert_array_equal(traj.q[0], REST_Q)
+    np.testing.assert_allclose(traj.qd[0], qd0, atol=1e-9)
+    np.testing.assert_allclose(traj.qdd[0], qdd0, atol=1e-9)
+    rest = build_trajectory(path, REST_Q, 0.2, SPACE, DT).trajectory
+    assert not np.allclose(traj.q[1], rest.q[1])
+    tol = 1e-6  # _check_limits_and_continuity but for the start at rest
+    assert np.allclose(np.diff(traj.t), DT)
+    assert (np.abs(traj.qd) <= LIMITS.qd_max + tol).all()
+    assert (np.abs(traj.qdd) <= LIMITS.qdd_max + tol).all()
+    assert (np.abs(np.diff(traj.q, axis=0)) <= LIMITS.qd_max * DT + tol).all()
+    assert (np.abs(np.diff(traj.qd, axis=0)) <= LIMITS.qdd_max * DT + tol).all()
+    assert (np.abs(np.diff(traj.qdd, axis=0)) / DT <= LIMITS.qddd_max * 1.01 + tol).all()
+    assert np.abs(traj.qd[-1]).max() < 1e-9
+    c = plan.phases[1]
+    np.testing.assert_allclose(plan.pusher_xyz[c.i0, :2], path[0], atol=1e-3)
+
+
+def test_a_low_start_moving_sideways_lifts_in_place_or_is_refused() -> None:
+    """After a push the pusher is low; a slow base rotation brakes within 1 cm of where it
+    was, a fast one (0.5 rad/s, about 0.4 m/s at the pusher) would sweep the table."""
+    low = ik_path(np.array([[0.2, 0.2]]), SPACE.push_z, REST_Q).q[0]
+    path = _path([-0.2, 0.0, 0.0, 0.15, 0.0, 0.0])
+    slow = build_trajectory(path, low, 0.2, SPACE, DT, qd_start=np.array([0.1, 0, 0, 0, 0, 0]))
+    xyz = slow.pusher_xyz[: slow.phases[1].i0]
+    low_part = xyz[:, 2] < SPACE.push_z + 0.5 * SPACE.approach_height
+    drift = np.linalg.norm(xyz[:, :2] - [0.2, 0.2], axis=-1)
+    near_push = np.linalg.norm(xyz[:, :2] - [-0.2, 0.0], axis=-1) < 0.01
+    assert (drift[low_part & ~near_push] <= 0.01).all() and drift[: len(xyz) // 4].max() > 0
+    with pytest.raises(UnreachableError, match="dips low away"):
+        build_trajectory(path, low, 0.2, SPACE, DT, qd_start=np.array([0.5, 0, 0, 0, 0, 0]))
+
+
 def test_the_low_pusher_keeps_its_disc_out_of_keep_out_boxes() -> None:
     """Starting low inside a box, the lift out of it is allowed; every other low sample of
     the executed pusher keeps its 5 cm disc out of the box, or the push is refused."""

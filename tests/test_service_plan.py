@@ -106,6 +106,9 @@ def test_explore_needs_no_goal(session) -> None:
         ({"speed": 3.0}, "out_of_range", "speed"),
         ({"goal": None}, "invalid_field", "goal"),  # mode task needs a goal
         ({"time_budget_s": 1e4}, "out_of_range", "time_budget_s"),
+        ({"qd_start": (0.0,) * 5}, "invalid_field", "qd_start"),
+        ({"qd_start": (0.0, 0.0, 9.0, 0.0, 0.0, 0.0)}, "invalid_field", "qd_start[2]"),
+        ({"qdd_start": (0.0, 0.0, 0.0, 0.0, 0.0, 1e4)}, "out_of_range", "qdd_start[5]"),
     ],
 )
 def test_bad_plan_requests_name_the_field(session, q: dict, code: str, field: str) -> None:
@@ -113,6 +116,18 @@ def test_bad_plan_requests_name_the_field(session, q: dict, code: str, field: st
     with pytest.raises(ServiceError) as e:
         c.plan(sid, _q(**q))
     assert (e.value.code, e.value.field) == (code, field)
+
+
+def test_a_plan_from_a_moving_arm_starts_in_its_state(session) -> None:
+    c, sid = session
+    qd, qdd = (0.3, -0.2, 0.1, 0.0, 0.2, -0.4), (0.4, 0.0, -0.3, 0.0, 0.1, 0.0)
+    r = c.plan(sid, _q(qd_start=qd, qdd_start=qdd))
+    assert r.status == "success", r.body["message"]
+    tr = r.body["trajectory"]
+    np.testing.assert_allclose(tr["q"][0], REST_Q)
+    np.testing.assert_allclose(tr["qd"][0], qd, atol=1e-9)
+    np.testing.assert_allclose(tr["qdd"][0], qdd, atol=1e-9)
+    assert np.abs(tr["qd"][-1]).max() < 1e-9
 
 
 def test_a_replan_is_warm_started_from_the_last_sequence(session) -> None:
