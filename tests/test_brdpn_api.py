@@ -611,3 +611,63 @@ def test_fixed_veto_is_validated_and_saved(
     meta = json.loads(off.save(tmp_path / "d").with_suffix(".json").read_text())
     assert "fixed_veto_m" not in meta and "evidence_weight" not in meta
     assert BRDPN.load(tmp_path / "d").fixed_veto_m == 0.025
+
+
+def _belief_rules_fingerprint() -> str:
+    """SHA-256 (16 hex digits) of the code and constants that build a `BeliefState`: the
+    state's fields, ``observe`` and its helpers, the belief net's modules, with docstrings,
+    comments and formatting normalised away (`ast.unparse`)."""
+    import ast
+    import hashlib
+    import inspect
+    import textwrap
+
+    from brdpn import api, belief_net, features, graph, nets, system
+
+    def code(obj: object) -> str:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(obj)))
+        for node in ast.walk(tree):
+            body = getattr(node, "body", None)
+            if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
+                    and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):  # fmt: skip
+                node.body = body[1:] or [ast.Pass()]
+        return ast.unparse(tree)
+
+    parts = [code(m) for m in (belief_net, features, graph, nets)]
+    parts += [code(f) for f in (system.belief_logits, system.pair_matrix)]
+    parts += [code(api.BeliefState), code(api._distance_track), code(api._readonly)]
+    parts += [code(getattr(api.BRDPN, f)) for f in ("observe", "_run_belief", "_rest_hand",
+                                                    "_closed_evidence")]  # fmt: skip
+    consts = ("HISTORY_FRAMES", "SEGMENT_MOVE_M", "EVIDENCE_FLOOR", "REST_FRAMES",
+              "DISTANCE_SMOOTHING", "DISTANCE_WARMUP")  # fmt: skip
+    parts += [f"{c}={getattr(api, c)!r}" for c in consts]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
+
+
+BELIEF_RULES = {1: "29532bd2f733310b"}
+"""`brdpn.api.BELIEF_STATE_VERSION` -> `_belief_rules_fingerprint` of its rules, as
+Python `BELIEF_RULES_PYTHON` writes the code back (`ast.unparse` may differ by version)."""
+
+BELIEF_RULES_PYTHON = (3, 11)
+
+
+def test_the_belief_state_rules_change_only_with_their_version() -> None:
+    """A service refuses to continue a checkpointed session built by other rules only if
+    the version was bumped with them (`service.model.state_id`): this fails on any change
+    to that code. A change that can alter a state: bump `BELIEF_STATE_VERSION` and add its
+    fingerprint here. One that cannot (a rename, a refactor with the same numbers): replace
+    the current version's fingerprint."""
+    import sys
+
+    from brdpn.api import BELIEF_STATE_VERSION
+
+    if sys.version_info[:2] != BELIEF_RULES_PYTHON:
+        pytest.skip(f"fingerprints are recorded on Python {BELIEF_RULES_PYTHON}")
+
+    now = _belief_rules_fingerprint()
+    assert BELIEF_RULES.get(BELIEF_STATE_VERSION) == now, (
+        f"the rules that build a BeliefState changed (fingerprint {now}, version "
+        f"{BELIEF_STATE_VERSION} has {BELIEF_RULES.get(BELIEF_STATE_VERSION)}): see this "
+        "test's docstring"
+    )
