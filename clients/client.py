@@ -312,6 +312,9 @@ class BrdpnClient:
             # every put in its first PUT_MATCH_WAIT_S waits for it, later ones check at once
             wait = max(0.0, entry.born + PUT_MATCH_WAIT_S - time.monotonic())
             if not _matched(entry.pub, wait):
+                # nobody serves it: keep no publisher for it (a put racing close_session,
+                # or one after it, would otherwise leave one cached until evicted)
+                self._forget_publisher(session_id, entry)
                 if not self.instances(timeout=1.0):
                     raise ServiceError(
                         wire.ErrorCode.UNAVAILABLE.value,
@@ -366,10 +369,15 @@ class BrdpnClient:
         entry.retired = True
         return [entry] if entry.users == 0 else []
 
-    def _forget_publisher(self, session_id: str) -> None:
+    def _forget_publisher(self, session_id: str, only: _Publisher | None = None) -> None:
+        """Drop the session's publisher from the cache (``only``: if it is still that one,
+        not a newer one); it is undeclared when its last user is done."""
         with self._pub_lock:
-            entry = self._publishers.pop(session_id, None)
-            done = self._retire(entry) if entry is not None else []
+            entry = self._publishers.get(session_id)
+            if entry is None or (only is not None and entry is not only):
+                return
+            del self._publishers[session_id]
+            done = self._retire(entry)
         for old in done:
             _undeclare(old.pub)
 
