@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -50,6 +51,20 @@ RUN_FILES: tuple[str, ...] = (
     "last.safetensors", "last.json", "best.safetensors", "best.json", "metrics.jsonl",
 )  # fmt: skip
 """What a training run writes in its ``--out`` (``--force`` removes them first)."""
+
+
+def _minutes(text: str) -> float:
+    """An argparse type: a finite number of minutes > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected finite minutes > 0, got {text!r}")
+    return value
+
+
+_minutes.__name__ = "minutes > 0"
 
 
 def _int_at_least(lo: int) -> Callable[[str], int]:
@@ -461,7 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
             "or --force",
         )  # fmt: skip
         s.add_argument(
-            "--budget-min", type=float, default=10.0,
+            "--budget-min", type=_minutes, default=10.0,
             help="wall-clock budget in minutes, counted from the start of training in this "
             "invocation (a resumed run gets this much more; default 10)",
         )  # fmt: skip
@@ -520,10 +535,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("recipe", help="the default CPU recipe: all four nets, then both models")
     s.add_argument("--data", default="data", help="root with train/ and val/ sparse-*-9 sets")
     s.add_argument("--out", required=True, help="recipe directory")
-    s.add_argument("--cpu-min", type=float, default=88.0, help="process-minutes, all four runs")
-    s.add_argument("--parallel", type=int, default=2, help="runs at a time (1 thread each)")
+    s.add_argument("--cpu-min", type=_minutes, default=88.0, help="process-minutes, all four runs")
+    s.add_argument("--parallel", type=POSITIVE, default=2, help="runs at a time (1 thread each)")
     s.add_argument("--seed", type=NON_NEGATIVE, default=0, help="seed of every run (default 0)")
-    s.add_argument("--toy", type=int, default=0, help="toy trajectories instead of --data")
+    s.add_argument("--toy", type=NON_NEGATIVE, default=0, help="toy trajectories instead of --data")
     s = sub.add_parser("package", help="combine a physics and a belief checkpoint into a model")
     s.add_argument("--physics", required=True)
     s.add_argument("--belief", required=True)

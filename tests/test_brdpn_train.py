@@ -597,6 +597,13 @@ def test_cli_refuses_bad_arguments_up_front(
         _refused(capsys, [*run, *out, "--device", "cuda"], "--device", "CUDA")
     _refused(capsys, ["physics", "--toy", "-3", *out], "--toy")
     _refused(capsys, ["physics", "--toy", "4", "--seed", "-1", *out], "--seed")
+    for minutes in ("nan", "inf", "0", "-5", "ten"):  # a NaN budget never ran out
+        _refused(capsys, ["physics", "--toy", "4", "--budget-min", minutes, *out], "--budget-min")
+    recipe = ["recipe", "--out", str(tmp_path / "rec")]
+    _refused(capsys, [*recipe, "--cpu-min", "nan"], "--cpu-min")
+    _refused(capsys, [*recipe, "--parallel", "0"], "--parallel")
+    _refused(capsys, [*recipe, "--toy", "-1"], "--toy")
+    assert not (tmp_path / "rec").exists()
     _refused(capsys, [*run, "--out", str(afile)], "--out", "not a directory")
     _refused(capsys, [*run, "--out", str(afile / "sub")], "--out", "not a directory")
     _refused(capsys, [*run, *out, "--resume", "--force"], "--force")
