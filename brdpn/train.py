@@ -183,8 +183,10 @@ class TrainConfig:
             raise ValueError("TrainConfig.loss_from must be in [0, window)")
         if self.init.startswith("release:") and self.arch != "release":
             raise ValueError("TrainConfig.init: release weights need arch='release'")
-        if self.budget_min <= 0:
-            raise ValueError("TrainConfig.budget_min must be positive")
+        if not (math.isfinite(self.budget_min) and self.budget_min > 0):
+            raise ValueError(
+                f"TrainConfig.budget_min must be finite and > 0, got {self.budget_min}"
+            )
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(
                 f"TrainConfig.max_steps must be >= 1 (or unset: the budget alone), got "

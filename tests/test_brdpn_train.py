@@ -100,6 +100,9 @@ def test_resume_continues_exactly(toy: tuple, tmp_path: Path) -> None:
               resume=True)  # fmt: skip
     with pytest.raises(ValueError, match="max_steps must be >= 1"):
         TrainConfig(**kw, max_steps=0)
+    for minutes in (float("nan"), float("inf"), 0.0):
+        with pytest.raises(ValueError, match="budget_min must be finite and > 0"):
+            TrainConfig(**{**kw, "budget_min": minutes})
     # a run saved before the check stored 0 for "no limit": it still loads (average, resume)
     assert TrainConfig.from_dict({**kw, "max_steps": 0}).max_steps is None
 
