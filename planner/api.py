@@ -413,6 +413,25 @@ def _within_limit(name: str, v: np.ndarray, limit: str, what: str) -> None:
         )
 
 
+def _can_level_off(qd: np.ndarray, qdd: np.ndarray) -> None:
+    """Refuse a UR10 start whose velocity passes its limit before the jerk limit can bring
+    the acceleration to zero: the velocity then is ``qd + qdd |qdd| / (2 jerk_max)``."""
+    from planner.ur10 import LIMITS, NUM_JOINTS
+
+    if qd.shape != (NUM_JOINTS,) or qdd.shape != (NUM_JOINTS,):
+        return
+    peak = qd + qdd * np.abs(qdd) / (2.0 * LIMITS.qddd_max)
+    over = np.flatnonzero(np.abs(peak) > LIMITS.qd_max + 1e-9)
+    if len(over):
+        j = int(over[0])
+        raise PlanRequestError(
+            f"qdd_start[{j}]",
+            f"{qdd[j]:.4f} with qd_start[{j}] = {qd[j]:.4f} takes the joint to {peak[j]:.4f},"
+            f" over its velocity limit {LIMITS.qd_max[j]:.4f}, before the jerk limit"
+            f" {LIMITS.qddd_max[j]:g} can level it off",
+        )
+
+
 def _index(name: str, i: object, n_objects: int) -> None:
     if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
         raise PlanRequestError(name, f"must be an object index (int), got {i!r}")
@@ -474,6 +493,8 @@ def validate_request(req: PlanRequest, n_objects: int, n_joints: int = 6) -> Non
         if getattr(req, name) is not None:
             _finite(name, getattr(req, name), n_joints)
             _within_limit(name, np.asarray(getattr(req, name), dtype=float), limit, what)
+    if req.qd_start is not None and req.qdd_start is not None:
+        _can_level_off(np.asarray(req.qd_start, dtype=float), np.asarray(req.qdd_start, float))
     if req.time_budget_s is None and req.sample_budget is None:
         raise PlanRequestError("time_budget_s", "set a time budget, a sample budget or both")
     if req.time_budget_s is not None and not (

@@ -91,7 +91,11 @@ def closed_loop(
         arm = getattr(world, "arm", None)
         q = tuple(map(float, arm.joint_positions())) if arm is not None else req.q_start
         left = max_pushes - k  # auto never explores on the last pushes
-        res = planner.plan(state, replace(req, q_start=q, seed=req.seed + k, pushes_left=left))
+        moving = {} if k == 0 and arm is None else {"qd_start": None, "qdd_start": None}
+        # (the simulated arm, and the arm after every push, is at rest)
+        res = planner.plan(
+            state, replace(req, q_start=q, seed=req.seed + k, pushes_left=left, **moving)
+        )
         if not res.ok:
             log.info("round %d: %s (%s)", k, res.status.value, res.message)
             empty = np.zeros((0, len(res.pred_mean[0]), 2))

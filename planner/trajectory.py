@@ -46,6 +46,10 @@ __all__ = ["FRAME_DT", "RobotPlan", "UnreachableError", "build_trajectory", "con
 FRAME_DT: float = 0.05
 """Model frame period (s), `brdpn.api.FRAME_DT`: predicted frames are this far apart."""
 
+TIP_BELOW_TABLE_M: float = 0.001
+"""How far under the table top a trajectory may take the pusher's tip (m), unless it
+starts lower: the contact phase runs at `PushSpace.push_z` (5 mm above)."""
+
 _DESCENT_STEPS = 3
 _MAX_PATH_ERROR_M = 0.006
 _NEAR_M = 0.01  # a low pusher must be this close (xy) to the push's start or end, or to
@@ -127,18 +131,33 @@ def _distance_to_path(p: np.ndarray, path: np.ndarray) -> np.ndarray:
 
 
 def _check_arm(
-    t: np.ndarray, down: np.ndarray, lowest: np.ndarray, low: np.ndarray, lift_end: int
+    t: np.ndarray,
+    tip_z: np.ndarray,
+    down: np.ndarray,
+    lowest: np.ndarray,
+    low: np.ndarray,
+    lift_end: int,
 ) -> None:
-    """Raise `UnreachableError` where the timed trajectory takes the arm too low or tilts
-    a low tool.
+    """Raise `UnreachableError` where the timed trajectory takes the arm or the pusher too
+    low or tilts a low tool.
 
     Every sample keeps each joint at least `LINK_CLEARANCE_M` above the table, or no lower
-    than the start pose already had it (a start below the clearance may only rise). Every
+    than the start pose already had it (a start below the clearance may only rise), and
+    the pusher's tip no more than `TIP_BELOW_TABLE_M` under the table top, or no lower than
+    it started ("pusher_too_low": a start moving down brakes through the table). Every
     ``low`` sample (tool point below half the approach height) has the tool pointing down
     (`TOOL_DOWN_COS`), except the lift out of a low start (the samples before ``lift_end``).
 
-    Shapes: t, down, lowest, low (S,).
+    Shapes: t, tip_z, down, lowest, low (S,).
     """
+    tip_floor = min(-TIP_BELOW_TABLE_M, float(tip_z[0])) - 1e-6
+    under = np.flatnonzero(tip_z < tip_floor)
+    if len(under):
+        k = int(under[np.argmin(tip_z[under])])
+        raise UnreachableError(
+            f"pusher_too_low: the pusher's tip comes {-tip_z[k] * 1000:.1f} mm under the"
+            f" table top at t = {t[k]:.2f} s"
+        )
     floor = min(LINK_CLEARANCE_M, float(lowest[0])) - 1e-6
     below = np.flatnonzero(lowest < floor)
     if len(below):
@@ -156,6 +175,20 @@ def _check_arm(
             f"tool_not_down: the low tool points {angle:.0f} deg away from straight down"
             f" at t = {t[k]:.2f} s"
         )
+
+
+def _check_limits(traj: JointTrajectory, limits: ArmLimits) -> None:
+    """Raise `UnreachableError` where a sample's joint velocity or acceleration is over the
+    limits (a moving start the request check let through; Ruckig keeps the rest within)."""
+    for name, values, bound in (("velocity", traj.qd, limits.qd_max),
+                                ("acceleration", traj.qdd, limits.qdd_max)):  # fmt: skip
+        over = np.abs(values) - bound
+        if over.max() > 1e-6:
+            k, j = np.unravel_index(int(np.argmax(over)), over.shape)
+            raise UnreachableError(
+                f"over_limits: joint {j}'s {name} {values[k, j]:.3f} is over its limit"
+                f" {bound[j]:.3f} at t = {traj.t[k]:.2f} s"
+            )
 
 
 def build_trajectory(
@@ -256,7 +289,8 @@ def build_trajectory(
     if lift:
         up_at = np.flatnonzero(xyz[:i_c0, 2] >= z_top - 0.005)
         lift_end = int(up_at[0]) if len(up_at) else i_c0
-    _check_arm(traj.t, down_cos, lowest, low, lift_end)
+    _check_arm(traj.t, xyz[:, 2], down_cos, lowest, low, lift_end)
+    _check_limits(traj, limits)
     err = _distance_to_path(xyz[i_c0 : i_c1 + 1, :2], xy_c)
     err = np.maximum(err, np.abs(xyz[i_c0 : i_c1 + 1, 2] - space.push_z))
     path_error = float(err.max())
@@ -269,10 +303,13 @@ def build_trajectory(
     if outside.any():
         raise UnreachableError("approach/retreat: the pusher dips low away from the push")
     if keep_out is not None and len(keep_out[0]):
-        checked = low.copy()
-        checked[:lift_end] = False
         lo, hi = (np.asarray(b, dtype=float) for b in keep_out)
-        clear = point_box_distance(xyz[checked, :2], lo, hi)  # (S', R)
+        clear = point_box_distance(xyz[:, :2], lo, hi)  # (S, R)
+        # the lift out of a low start is exempt for the boxes the start's disc is in only
+        # (a moving start's lift is not straight up: it must not drift into another)
+        exempt = np.zeros_like(clear, dtype=bool)
+        exempt[:lift_end] = clear[0] < pusher_radius
+        clear = np.where(low[:, None] & ~exempt, clear, np.inf)
         if clear.size and not (clear >= pusher_radius).all():
             raise UnreachableError(
                 f"pusher_in_keep_out: the pusher's disc comes within {clear.min() * 1000:.1f}"

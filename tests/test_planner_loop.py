@@ -107,3 +107,29 @@ def test_the_loop_stops_with_the_failed_plan_when_nothing_is_reachable() -> None
     assert len(steps) == 1 and not steps[0].result.ok
     assert steps[0].result.status.value == "no_reachable_candidate"
     assert steps[0].pos.shape == (0, 2, 2) and final.n_frames == state.n_frames
+
+
+def test_only_the_first_round_plans_from_the_callers_moving_start() -> None:
+    """A request's qd_start is the arm's state now: after a push the arm is at rest, so the
+    later rounds plan from rest (they kept the first round's velocities before)."""
+    pos = np.array([[0.0, 0.0], [0.11, 0.0], [-0.2, 0.12]])
+    d = np.array([0.1, 0.1, 0.1])
+    model = BRDPN.untrained("mixed", seed=0)
+    state = observe_at_rest(model, model.new_belief(d, 0.1), pos)
+    qd = (0.2, -0.1, 0.1, 0.0, 0.0, 0.3)
+    req = PlanRequest(
+        q_start=tuple(REST_Q),
+        goal=Goal(targets=(ObjectTarget(2, (0.12, 0.12), 0.01),)),  # 32 cm: two pushes
+        mode=PlanMode.TASK,
+        time_budget_s=None,
+        sample_budget=12,
+        n_hypotheses=2,
+        seed=5,
+        qd_start=qd,
+    )
+    with World(WorldConfig(arm=False)) as world:
+        world.reset(Scene(diameters=d, positions=pos))
+        steps, _ = closed_loop(model, world, state, req, max_pushes=2, execute="path")
+    assert len(steps) == 2 and all(s.result.ok for s in steps), steps[-1].result.message
+    np.testing.assert_allclose(steps[0].result.trajectory.qd[0], qd, atol=1e-9)
+    assert np.abs(steps[1].result.trajectory.qd[0]).max() == 0.0

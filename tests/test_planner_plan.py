@@ -392,6 +392,8 @@ def test_warm_start_seeds_the_search() -> None:
         ({"qd_start": (0.0, 0.0, float("nan"), 0.0, 0.0, 0.0)}, "qd_start"),
         ({"qd_start": (0.0, 0.0, 0.0, 4.0, 0.0, 0.0)}, "qd_start[3]"),  # above pi rad/s
         ({"qdd_start": (0.0, -50.0, 0.0, 0.0, 0.0, 0.0)}, "qdd_start[1]"),
+        # at its velocity limit and still accelerating: the jerk limit cannot level it off
+        ({"qd_start": (0, 0, 0, np.pi, 0, 0), "qdd_start": (0, 0, 0, 5.0, 0, 0)}, "qdd_start[3]"),
     ],
 )
 def test_bad_requests_raise_naming_the_field(change: dict, field: str) -> None:

@@ -174,6 +174,50 @@ def test_a_low_start_moving_sideways_lifts_in_place_or_is_refused() -> None:
         build_trajectory(path, low, 0.2, SPACE, DT, qd_start=np.array([0.5, 0, 0, 0, 0, 0]))
 
 
+def test_a_start_whose_velocity_overshoots_its_limit_is_refused() -> None:
+    """At the velocity limit and accelerating, the jerk limit lets the velocity climb
+    8 % over it before the acceleration is back to 0 (the request check refuses this
+    start first; the trajectory is checked too)."""
+    qd, qdd = np.zeros(6), np.zeros(6)
+    qd[3], qdd[3] = LIMITS.qd_max[3], LIMITS.qdd_max[3]
+    path = _path([0.0, -0.15, np.pi / 2, 0.2, 0.0, 0.0])
+    with pytest.raises(UnreachableError, match=r"over_limits: joint 3's velocity 3\.39"):
+        build_trajectory(path, REST_Q, 0.2, SPACE, DT, qd_start=qd, qdd_start=qdd)
+
+
+def test_a_low_start_moving_down_is_refused_before_the_tip_goes_through_the_table() -> None:
+    """From the low pose after a push, the tip moving down at 0.2 m/s brakes 9 mm under
+    the table top (no joint frame check sees the tip); at 0.05 m/s it stops above it."""
+    low = ik_path(np.array([[0.2, 0.2]]), SPACE.push_z, REST_Q).q[0]
+    path = _path([-0.2, 0.0, 0.0, 0.15, 0.0, 0.0])
+    down = np.array([0.0, 0.154, 0.092, 0.0, 0.0, 0.0])  # d(tip z)/dq: 0, -0.96, -0.57
+    with pytest.raises(UnreachableError, match=r"pusher_too_low: .* 8\.\d mm under"):
+        build_trajectory(path, low, 0.2, SPACE, DT, qd_start=down)
+    slow = build_trajectory(path, low, 0.2, SPACE, DT, qd_start=down / 4)
+    assert slow.pusher_xyz[:, 2].min() > 0.0
+
+
+def test_a_moving_low_start_may_not_drift_into_a_box_it_did_not_start_in() -> None:
+    """The lift out of a low start is exempt from keep-out for the boxes the pusher's disc
+    starts in only: moving, the lift is not straight up."""
+    low = ik_path(np.array([[0.2, 0.2]]), SPACE.push_z, REST_Q).q[0]
+    path = _path([-0.2, 0.0, 0.0, 0.15, 0.0, 0.0])
+    qd = np.array([-0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    free = build_trajectory(path, low, 0.2, SPACE, DT, qd_start=qd)
+    xyz = free.pusher_xyz
+    up = int(np.flatnonzero(xyz[:, 2] >= SPACE.push_z + SPACE.approach_height - 0.005)[0])
+    lift = xyz[:up][xyz[:up, 2] < SPACE.push_z + 0.5 * SPACE.approach_height]
+    d = lift[:, :2] - [0.2, 0.2]
+    u = d[np.argmax(np.linalg.norm(d, axis=1))]
+    assert np.linalg.norm(u) > 0.004  # the moving lift drifts
+    centre = np.array([0.2, 0.2]) + u / np.linalg.norm(u) * (0.025 + 0.002 + 0.05)
+    box = ((centre - 0.05)[None], (centre + 0.05)[None])  # 2 mm beyond the start's disc
+    build_trajectory(path, low, 0.2, SPACE, DT, keep_out=box, pusher_radius=0.025)  # at rest
+    with pytest.raises(UnreachableError, match="pusher_in_keep_out"):
+        build_trajectory(path, low, 0.2, SPACE, DT, keep_out=box, pusher_radius=0.025,
+                         qd_start=qd)  # fmt: skip
+
+
 def test_the_low_pusher_keeps_its_disc_out_of_keep_out_boxes() -> None:
     """Starting low inside a box, the lift out of it is allowed; every other low sample of
     the executed pusher keeps its 5 cm disc out of the box, or the push is refused."""
