@@ -21,8 +21,9 @@
 Scene, frames and path files are JSON with the fields of docs/PROTOCOL.md (units SI,
 table frame); ``-`` reads standard input. Errors print ``{"error": {code, message,
 field}}`` and exit 2 (3 for no answer; code ``bad_input`` when this side's input, such as a
-scene file, is missing or malformed). Write ``--straight=-0.2,0,...`` (with ``=``)
-when the first number is negative.
+scene file or an option, is missing or malformed). Number lists may start with a minus
+sign (``--q-start -1.79,-1.38,...``). ``plan`` and ``explore`` exit 1 when they found no
+push (the reply is printed all the same).
 """
 
 from __future__ import annotations
@@ -31,10 +32,11 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import zenoh
@@ -183,8 +185,39 @@ _PLAN_NUMBERS: tuple[tuple[str, type, float, str], ...] = (
 """plan / explore options: flag, type, default, help."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's JSON error (and the usage on stderr), exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        field = message.split("argument ", 1)[1].split(":", 1)[0] if "argument " in message else ""
+        _error("bad_input", message, field.split("/")[0])
+        raise SystemExit(2)
+
+
+VECTOR_OPTIONS = ("--straight", "--q-start", "--qd-start", "--qdd-start")
+"""Options whose value is a comma-separated list of numbers."""
+
+_NUMBERS = re.compile(r"^-\.?\d")
+
+
+def _attach_negative_lists(argv: list[str]) -> list[str]:
+    """``--q-start -1.79,...`` -> ``--q-start=-1.79,...``: argparse takes a value that
+    starts with a minus sign for an option unless it is attached."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in VECTOR_OPTIONS and i + 1 < len(argv) and _NUMBERS.match(argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="brdpn-client",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -272,8 +305,7 @@ def _parser() -> argparse.ArgumentParser:
         if name == "predict":
             s.add_argument(
                 "--straight", action="append", default=[],
-                help="a straight push x0,y0,x1,y1,speed (m, m/s; repeatable; write "
-                "--straight=-0.2,... when the first number is negative)",
+                help="a straight push x0,y0,x1,y1,speed (m, m/s; repeatable)",
             )  # fmt: skip
             s.add_argument(
                 "--path", action="append", default=[],
@@ -425,6 +457,9 @@ def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
     )
     out = {k: b.get(k) for k in keys}
     out["push"] = b["push"]
+    if b.get("pred_mean") is not None and len(b["pred_mean"]):  # where the objects end up
+        final = np.asarray(b["pred_mean"])[-1]
+        out["pred_final"] = dict(zip(b.get("object_ids", []), final.tolist(), strict=False))
     out["trajectory_samples"] = None if b["trajectory"] is None else len(b["trajectory"]["t"])
     return out
 
@@ -471,13 +506,22 @@ def _error(code: str, message: str, field: str = "") -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``brdpn-client``."""
-    args = _parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = _parser().parse_args(_attach_negative_lists(argv))
+    except SystemExit as e:  # --help (0), or a refused option (2, printed as JSON)
+        return int(e.code or 0)
     try:
         _check_args(args)
     except BadInputError as e:
         _error("bad_input", e.message, e.field)
         return 2
-    where = ", ".join(args.connect or ["tcp/127.0.0.1:7447"])
+    if args.connect:
+        where = ", ".join(args.connect)
+    elif args.zenoh_config:
+        where = f"the endpoints of {args.zenoh_config}"
+    else:
+        where = "tcp/127.0.0.1:7447"
     try:
         client = BrdpnClient(
             connect=args.connect,
@@ -513,6 +557,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if args.cmd == "instances" and not out["instances"]:
         return 1  # as grep: nothing found (scripts can test for a running service)
+    if args.cmd in ("plan", "explore") and out["status"] not in ("success", "goal_already_met"):
+        return 1  # no push found (no_reachable_candidate, timed_out, planning_failed)
     return 0
 
 

@@ -409,7 +409,7 @@ def _within_limit(name: str, v: np.ndarray, limit: str, what: str) -> None:
     if len(over):
         j = int(over[0])
         raise PlanRequestError(
-            f"{name}[{j}]", f"|{v[j]:.4f}| is above the joint's {what} limit {bound[j]:.4f}"
+            f"{name}[{j}]", f"|{v[j]:.6g}| is above the joint's {what} limit {bound[j]:.6g}"
         )
 
 
@@ -426,8 +426,8 @@ def _can_level_off(qd: np.ndarray, qdd: np.ndarray) -> None:
         j = int(over[0])
         raise PlanRequestError(
             f"qdd_start[{j}]",
-            f"{qdd[j]:.4f} with qd_start[{j}] = {qd[j]:.4f} takes the joint to {peak[j]:.4f},"
-            f" over its velocity limit {LIMITS.qd_max[j]:.4f}, before the jerk limit"
+            f"{qdd[j]:.6g} with qd_start[{j}] = {qd[j]:.6g} takes the joint to {peak[j]:.6g},"
+            f" over its velocity limit {LIMITS.qd_max[j]:.6g}, before the jerk limit"
             f" {LIMITS.qddd_max[j]:g} can level it off",
         )
 

@@ -311,7 +311,7 @@ class _Objective:
             "info_rel": info_rel,
             "coverage": cover,
             "pair_info": pair_info,
-            "goal_p": (w[:, None] * met).sum(0),
+            "goal_p": np.minimum((w[:, None] * met).sum(0), 1.0),  # w sums to 1 +- 1 ulp
             "broken": np.maximum(broken, 0.0),
         }
 
@@ -594,7 +594,11 @@ def _verify(
         chosen.append((r, robot))
     if not chosen:
         status = PlanStatus.TIMED_OUT if timed_out else PlanStatus.NO_REACHABLE_CANDIDATE
-        why = "; ".join(failures[:3])
+        counts: dict[str, int] = {}
+        for f in failures:  # the distinct reasons, most frequent first, with their counts
+            counts[f] = counts.get(f, 0) + 1
+        top = sorted(counts.items(), key=lambda kv: -kv[1])[:3]
+        why = "; ".join(f"{n} x {f}" if n > 1 else f for f, n in top)
         return None, status, f"{len(failures)} candidates failed IK/timing ({why})"
     r0, robot = chosen[0]
     i0 = int(order[r0])
@@ -1090,10 +1094,10 @@ def _check_reach(goal: Goal | None, scene: Scene, space: PushSpace) -> None:
     def limit_of(i: int) -> float:  # the farthest object i's centre can get
         return max(chain - float(d[i]) / 2, float(np.linalg.norm(pos[i])))
 
-    def refuse(field: str, dist: float, limit: float) -> None:
+    def refuse(field: str, dist: float, limit: float, what: str = "") -> None:
         raise PlanRequestError(
             field,
-            f"{dist:.2f} m from the table centre: no push reaches it (the pusher stays "
+            f"{dist:.2f} m from the table centre{what}: no push reaches it (the pusher stays "
             f"within {space.workspace_radius:.2f} m of the centre, so a pushed object's "
             f"centre gets at most about {limit:.2f} m from it)",
         )
@@ -1101,7 +1105,8 @@ def _check_reach(goal: Goal | None, scene: Scene, space: PushSpace) -> None:
     for k, t in enumerate(goal.targets):
         dist = float(np.linalg.norm(t.position)) - t.tolerance
         if dist > limit_of(t.index):
-            refuse(f"goal.targets[{k}].position", dist, limit_of(t.index))
+            refuse(f"goal.targets[{k}].position", dist, limit_of(t.index),
+                   " at its nearest point within the tolerance")  # fmt: skip
     for k, g in enumerate(goal.groups):
         lo, hi = np.asarray(g.region.lo, dtype=float), np.asarray(g.region.hi, dtype=float)
         nearest = float(np.linalg.norm(np.clip(np.zeros(2), lo, hi)))  # of the box to the centre

@@ -301,7 +301,12 @@ def build_trajectory(
     outside = low & (near > _NEAR_M)
     outside[i_c0 : i_c1 + 1] = False
     if outside.any():
-        raise UnreachableError("approach/retreat: the pusher dips low away from the push")
+        msg = "approach/retreat: the pusher dips low away from the push"
+        moving = qd_start is not None and np.any(np.asarray(qd_start) != 0)
+        if moving and low[0]:
+            msg += (" (the arm moves while the pusher is low, and drifts over the table while"
+                    " it brakes: slow it, or lift the pusher, before planning)")  # fmt: skip
+        raise UnreachableError(msg)
     if keep_out is not None and len(keep_out[0]):
         lo, hi = (np.asarray(b, dtype=float) for b in keep_out)
         clear = point_box_distance(xyz[:, :2], lo, hi)  # (S, R)

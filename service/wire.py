@@ -1432,9 +1432,19 @@ class PlanReply:
     trajectory t (S,), q/qd/qdd (S, D); pusher_xyz (S, 3); pred_t (T+1,) on the
     trajectory's clock from the contact phase's start, pred_hand (T+1, 2),
     pred_mean/pred_std (T+1, N, 2) (frame 0: the objects now); hypotheses (H, N, N).
+    Every field of the body reads as an attribute too: ``reply.trajectory["q"]``,
+    ``reply.push["path_xy"]``, ``reply.mode``.
     """
 
     body: dict[str, Any]
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "body" or name.startswith("__"):  # not set yet (copy, unpickling)
+            raise AttributeError(name)
+        try:
+            return self.body[name]
+        except KeyError:
+            raise AttributeError(f"PlanReply has no field {name!r}") from None
 
     def to_wire(self) -> dict[str, Any]:
         return _reply(self.body)

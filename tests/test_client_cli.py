@@ -94,10 +94,21 @@ def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.Captur
     rc, out = cli(port, "plan", sid, "--goal", str(goal), "--speed", "0.1", "--full",
                   capsys=capsys)  # fmt: skip
     assert rc == 0 and out["status"] == "success" and out["push"]["speed"] == 0.1
+    # joint vectors as copied from a robot: the first number negative, no "=" needed
+    rest = "-1.7912,-1.3819,1.8855,-2.0745,-1.570796,0"
     rc, out = cli(port, "plan", sid, "--goal", str(goal), "--sample-budget", "8", "--full",
-                  "--qd-start", "0.2,0,0,0,0,-0.3", capsys=capsys)  # fmt: skip
+                  "--q-start", rest, "--qd-start", "-0.2,0,0,0,0,-0.3", capsys=capsys)  # fmt: skip
     assert rc == 0 and out["status"] == "success", out
-    np.testing.assert_allclose(out["trajectory"]["qd"][0], [0.2, 0, 0, 0, 0, -0.3], atol=1e-9)
+    np.testing.assert_allclose(out["trajectory"]["q"][0], [float(x) for x in rest.split(",")])
+    np.testing.assert_allclose(out["trajectory"]["qd"][0], [-0.2, 0, 0, 0, 0, -0.3], atol=1e-9)
+    rc, out = cli(port, "plan", sid, "--goal", str(goal), "--sample-budget", "8", capsys=capsys)
+    assert rc == 0 and set(out["pred_final"]) == {"box", "can"}  # where the objects end up
+    # a plan that finds no push is printed and exits 1, as "nothing found"
+    wall = tmp_path / "wall.json"
+    wall.write_text(json.dumps({"targets": [{"object": "box", "position": [0.0, 0.1]}],
+                                "keep_out": [{"lo": [-0.6, -0.6], "hi": [0.6, 0.6]}]}))  # fmt: skip
+    rc, out = cli(port, "plan", sid, "--goal", str(wall), "--sample-budget", "8", capsys=capsys)
+    assert rc == 1 and out["status"] == "no_reachable_candidate", out
     rc, out = cli(port, "list", capsys=capsys)
     assert [s["session_id"] for s in out["sessions"]] == [sid]
     rc, out = cli(port, "close", sid, capsys=capsys)
@@ -191,6 +202,8 @@ def test_cli_refuses_malformed_files_naming_the_option(
         (["plan", "0" * 32, "--q-start", "a,b"], "--q-start"),
         (["plan", "0" * 32, "--qd-start", "0,x"], "--qd-start"),
         (["explore", "0" * 32, "--qdd-start", "0;1"], "--qdd-start"),
+        (["plan", "0" * 32, "--speed", "fast"], "--speed"),  # argparse's own, as JSON
+        (["plan", "0" * 32, "--mode", "dance"], "--mode"),
         (["--zenoh-config", "/nonexistent.json5", "info"], "--zenoh-config"),
     ],
 )

@@ -457,7 +457,10 @@ def test_a_start_moving_into_a_joint_limit_gives_no_plan_and_says_why() -> None:
     qd[0] = 2.0
     res = plan_scene(DYN, _scene(), _req(q_start=tuple(q), qd_start=tuple(qd)))
     assert res.status is PlanStatus.NO_REACHABLE_CANDIDATE
-    assert res.trajectory is None and "timing" in res.message
+    assert res.trajectory is None
+    # one reason, counted, not the same line three times
+    assert "candidates failed IK/timing (24 x timing: " in res.message, res.message
+    assert res.message.count("timing:") == 1
 
 
 def test_validate_request_accepts_the_defaults() -> None:

@@ -170,7 +170,7 @@ def test_a_low_start_moving_sideways_lifts_in_place_or_is_refused() -> None:
     drift = np.linalg.norm(xyz[:, :2] - [0.2, 0.2], axis=-1)
     near_push = np.linalg.norm(xyz[:, :2] - [-0.2, 0.0], axis=-1) < 0.01
     assert (drift[low_part & ~near_push] <= 0.01).all() and drift[: len(xyz) // 4].max() > 0
-    with pytest.raises(UnreachableError, match="dips low away"):
+    with pytest.raises(UnreachableError, match=r"dips low away .* slow it, or lift the pusher"):
         build_trajectory(path, low, 0.2, SPACE, DT, qd_start=np.array([0.5, 0, 0, 0, 0, 0]))
 
 

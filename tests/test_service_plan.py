@@ -123,7 +123,10 @@ def test_a_plan_from_a_moving_arm_starts_in_its_state(session) -> None:
     qd, qdd = (0.3, -0.2, 0.1, 0.0, 0.2, -0.4), (0.4, 0.0, -0.3, 0.0, 0.1, 0.0)
     r = c.plan(sid, _q(qd_start=qd, qdd_start=qdd))
     assert r.status == "success", r.body["message"]
-    tr = r.body["trajectory"]
+    tr = r.trajectory  # the body's fields read as attributes
+    assert tr is r.body["trajectory"] and r.mode == "task"
+    with pytest.raises(AttributeError, match="no field 'trajectroy'"):
+        r.trajectroy  # noqa: B018
     np.testing.assert_allclose(tr["q"][0], REST_Q)
     np.testing.assert_allclose(tr["qd"][0], qd, atol=1e-9)
     np.testing.assert_allclose(tr["qdd"][0], qdd, atol=1e-9)
