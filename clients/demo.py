@@ -59,7 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         report = _run(args.model, out, cfg)
     except (TimeoutError, ServiceError) as e:
-        log.error("%s; the service log is %s", e, out / "demo-service.log")
+        service_log = out / "demo-service.log"
+        try:  # the service's own last word (a missing checkpoint, a port taken, ...)
+            lines = service_log.read_text(errors="replace").strip().splitlines()
+            last = next((ln.strip() for ln in reversed(lines) if ln.strip()), "")
+        except OSError:
+            last = ""
+        log.error("%s%s; the service log is %s", e, f" ({last})" if last else "", service_log)
         return 2
     except KeyboardInterrupt:
         log.error("interrupted (the service was stopped)")

@@ -36,6 +36,7 @@ def test_demo_with_a_model_that_does_not_load_fails_naming_it(
     assert main(["--model", "default-mixd", "--pushes", "1", "--out", str(tmp_path)]) == 2
     assert "cannot load 'default-mixd'" in (tmp_path / "demo-service.log").read_text()
     assert "service exited with 2" in caplog.text
+    assert "cannot load 'default-mixd'" in caplog.text  # the reason, not only the log's path
 
 
 def test_demo_with_the_fixed_model_pushes_a_fixed_joint_scene(tmp_path: Path) -> None:
