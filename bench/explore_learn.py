@@ -21,10 +21,10 @@ rule picks among the same candidates: the explorer's current score, each feature
 the fitted combination, a random pick and the best in hindsight; and how the current
 score's pick improves with the number of candidates it picks from (``--pools``).
 
-    python bench/explore_learn.py collect --seeds 1,2,3,4,5,6 --scenes 30 --candidates 32 \\
+    python bench/explore_learn.py collect --seeds 1,2,3,4,5,6,7,8 --scenes 30 --candidates 40 \\
         --out bench/out/explore-learn.jsonl
-    python bench/explore_learn.py fit --data bench/out/explore-learn.jsonl --train 1,2,3,4 \\
-        --test 5,6
+    python bench/explore_learn.py fit --data bench/out/explore-learn.jsonl --train 1,2,3,4,5,6 \\
+        --test 7,8
 """
 
 from __future__ import annotations

@@ -183,9 +183,11 @@ class TrainConfig:
             raise ValueError("TrainConfig.loss_from must be in [0, window)")
         if self.init.startswith("release:") and self.arch != "release":
             raise ValueError("TrainConfig.init: release weights need arch='release'")
-        if not (math.isfinite(self.budget_min) and self.budget_min > 0):
+        steps_only = self.budget_min == math.inf and self.max_steps  # ends on max_steps
+        if not (self.budget_min > 0 and (math.isfinite(self.budget_min) or steps_only)):
             raise ValueError(
-                f"TrainConfig.budget_min must be finite and > 0, got {self.budget_min}"
+                "TrainConfig.budget_min must be > 0 and finite (inf only with max_steps),"
+                f" got {self.budget_min}"
             )
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(

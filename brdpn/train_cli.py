@@ -54,17 +54,14 @@ RUN_FILES: tuple[str, ...] = (
 
 
 def _minutes(text: str) -> float:
-    """An argparse type: a finite number of minutes > 0."""
+    """An argparse type: minutes > 0, not NaN (inf: no time limit, with --max-steps)."""
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected finite minutes > 0, got {text!r}")
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected minutes > 0, got {text!r}")
     return value
-
-
-_minutes.__name__ = "minutes > 0"
 
 
 def _int_at_least(lo: int) -> Callable[[str], int]:

@@ -190,15 +190,31 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.print_usage(sys.stderr)
-        field = message.split("argument ", 1)[1].split(":", 1)[0] if "argument " in message else ""
-        _error("bad_input", message, field.split("/")[0])
+        _error("bad_input", message, _option_named(message))
         raise SystemExit(2)
+
+
+_NAMED = (
+    re.compile(r"^argument ([^\s:]+)"),  # argument --speed: invalid ... (-h/--help: --help)
+    re.compile(r"^the following arguments are required: ([^\s,]+)"),
+    re.compile(r"^unrecognized arguments: (\S+)"),
+    re.compile(r"^ambiguous option: (-[^\s=]+)"),
+)
+
+
+def _option_named(message: str) -> str:
+    """The option (or positional) an argparse error message is about, '' if none."""
+    for pattern in _NAMED:
+        m = pattern.match(message)
+        if m:
+            return m.group(1).split("/")[-1]
+    return ""
 
 
 VECTOR_OPTIONS = ("--straight", "--q-start", "--qd-start", "--qdd-start")
 """Options whose value is a comma-separated list of numbers."""
 
-_NUMBERS = re.compile(r"^-\.?\d")
+_NUMBERS = re.compile(r"^-(\.?\d|inf|nan)", re.IGNORECASE)
 
 
 def _attach_negative_lists(argv: list[str]) -> list[str]:
@@ -207,6 +223,8 @@ def _attach_negative_lists(argv: list[str]) -> list[str]:
     out: list[str] = []
     i = 0
     while i < len(argv):
+        if argv[i] == "--":  # the rest are positionals, as they are
+            return out + argv[i:]
         if argv[i] in VECTOR_OPTIONS and i + 1 < len(argv) and _NUMBERS.match(argv[i + 1]):
             out.append(f"{argv[i]}={argv[i + 1]}")
             i += 2
@@ -403,6 +421,7 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
 
 
 def _joint_values(text: str, flag: str, unit: str) -> tuple[float, ...]:
+    """``"a,b,..."`` -> floats; `BadInputError` naming ``flag`` otherwise. Shapes: -> (D,)"""
     try:
         return tuple(float(x) for x in text.split(","))
     except ValueError:
@@ -457,7 +476,7 @@ def _plan(args: argparse.Namespace, c: BrdpnClient) -> Any:
     )
     out = {k: b.get(k) for k in keys}
     out["push"] = b["push"]
-    if b.get("pred_mean") is not None and len(b["pred_mean"]):  # where the objects end up
+    if b["push"] is not None and b.get("pred_mean") is not None:  # where the objects end up
         final = np.asarray(b["pred_mean"])[-1]
         out["pred_final"] = dict(zip(b.get("object_ids", []), final.tolist(), strict=False))
     out["trajectory_samples"] = None if b["trajectory"] is None else len(b["trajectory"]["t"])

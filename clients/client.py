@@ -312,9 +312,6 @@ class BrdpnClient:
             # every put in its first PUT_MATCH_WAIT_S waits for it, later ones check at once
             wait = max(0.0, entry.born + PUT_MATCH_WAIT_S - time.monotonic())
             if not _matched(entry.pub, wait):
-                # nobody serves it: keep no publisher for it (a put racing close_session,
-                # or one after it, would otherwise leave one cached until evicted)
-                self._forget_publisher(session_id, entry)
                 if not self.instances(timeout=1.0):
                     raise ServiceError(
                         wire.ErrorCode.UNAVAILABLE.value,
@@ -369,15 +366,12 @@ class BrdpnClient:
         entry.retired = True
         return [entry] if entry.users == 0 else []
 
-    def _forget_publisher(self, session_id: str, only: _Publisher | None = None) -> None:
-        """Drop the session's publisher from the cache (``only``: if it is still that one,
-        not a newer one); it is undeclared when its last user is done."""
+    def _forget_publisher(self, session_id: str) -> None:
+        """Drop the session's publisher from the cache; it is undeclared when its last user
+        is done."""
         with self._pub_lock:
-            entry = self._publishers.get(session_id)
-            if entry is None or (only is not None and entry is not only):
-                return
-            del self._publishers[session_id]
-            done = self._retire(entry)
+            entry = self._publishers.pop(session_id, None)
+            done = self._retire(entry) if entry is not None else []
         for old in done:
             _undeclare(old.pub)
 
@@ -430,10 +424,17 @@ class BrdpnClient:
         return [s for r in replies for s in wire.ListReply.from_wire(r).sessions]
 
     def close_session(self, session_id: str) -> wire.CloseReply:
+        """Close a session; its frames publisher goes too (also one that a put from another
+        thread declared while the close was on its way). A put after this declares a new
+        one, refused as ``not_found``, kept in the bounded cache so that later puts are
+        refused at once."""
         self._forget_publisher(session_id)
-        return wire.CloseReply.from_wire(
-            self._one(self.keys.session(session_id, "close"), "close", wire.EmptyRequest())
-        )
+        try:
+            return wire.CloseReply.from_wire(
+                self._one(self.keys.session(session_id, "close"), "close", wire.EmptyRequest())
+            )
+        finally:
+            self._forget_publisher(session_id)
 
     # ------------------------------------------------------------------ discovery
 

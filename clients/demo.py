@@ -59,12 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         report = _run(args.model, out, cfg)
     except (TimeoutError, ServiceError) as e:
-        service_log = out / "demo-service.log"
-        try:  # the service's own last word (a missing checkpoint, a port taken, ...)
-            lines = service_log.read_text(errors="replace").strip().splitlines()
-            last = next((ln.strip() for ln in reversed(lines) if ln.strip()), "")
-        except OSError:
-            last = ""
+        service_log, last = out / "demo-service.log", ""
+        if isinstance(e, TimeoutError) and "exited" in str(e):  # its own last word: the
+            try:  # reason it stopped (a missing checkpoint, a port taken, ...)
+                lines = service_log.read_text(errors="replace").strip().splitlines()
+                last = next((ln.strip() for ln in reversed(lines) if ln.strip()), "")
+            except OSError:
+                pass
         log.error("%s%s; the service log is %s", e, f" ({last})" if last else "", service_log)
         return 2
     except KeyboardInterrupt:

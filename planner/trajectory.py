@@ -213,7 +213,8 @@ def build_trajectory(
     ``keep_out`` (lo, hi), each (R, 2): boxes the pusher's disc (``pusher_radius``) must
     not overlap at any low sample of the trajectory (below half the approach height),
     checked on the forward kinematics of every sample; the lift from where the pusher
-    already is, when it starts low, is exempt (it leaves whatever it is in).
+    already is, when it starts low, is exempt (it leaves whatever it is in): from rest for
+    every box, from a moving start (whose lift drifts) for the boxes it starts in only.
 
     Raises:
         UnreachableError: an IK point fails (unreachable, joint limits, branch flip), Ruckig
@@ -221,8 +222,11 @@ def build_trajectory(
             braking), the contact phase leaves the path by more than 6 mm,
             the approach or retreat dips low away from the push's start or end point, an
             arm joint comes lower than `LINK_CLEARANCE_M` above the table (or lower than
-            in ``q_start``; "arm_too_low"), the low tool tilts ("tool_not_down"), or the
-            low pusher overlaps a keep-out box (message starting "pusher_in_keep_out").
+            in ``q_start``; "arm_too_low"), the pusher's tip more than
+            `TIP_BELOW_TABLE_M` under it ("pusher_too_low"), a joint's velocity or
+            acceleration goes over its limit ("over_limits"), the low tool tilts
+            ("tool_not_down"), or the low pusher overlaps a keep-out box (message
+            starting "pusher_in_keep_out").
 
     Shapes: path_xy (M, 2), q_start, qd_start, qdd_start (D,) -> RobotPlan.
     """
@@ -310,10 +314,11 @@ def build_trajectory(
     if keep_out is not None and len(keep_out[0]):
         lo, hi = (np.asarray(b, dtype=float) for b in keep_out)
         clear = point_box_distance(xyz[:, :2], lo, hi)  # (S, R)
-        # the lift out of a low start is exempt for the boxes the start's disc is in only
-        # (a moving start's lift is not straight up: it must not drift into another)
+        # the lift out of a low start is exempt (it leaves whatever box it is in); a moving
+        # start's lift is not straight up, so there only for the boxes it starts in
+        moving = any(v is not None and np.any(np.asarray(v) != 0) for v in (qd_start, qdd_start))
         exempt = np.zeros_like(clear, dtype=bool)
-        exempt[:lift_end] = clear[0] < pusher_radius
+        exempt[:lift_end] = clear[0] < pusher_radius if moving else True
         clear = np.where(low[:, None] & ~exempt, clear, np.inf)
         if clear.size and not (clear >= pusher_radius).all():
             raise UnreachableError(

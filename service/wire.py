@@ -1439,6 +1439,7 @@ class PlanReply:
     body: dict[str, Any]
 
     def __getattr__(self, name: str) -> Any:
+        """A body field (``reply.trajectory``); AttributeError naming an unknown one."""
         if name == "body" or name.startswith("__"):  # not set yet (copy, unpickling)
             raise AttributeError(name)
         try:

@@ -635,7 +635,9 @@ def _belief_rules_fingerprint() -> str:
         return ast.unparse(tree)
 
     parts = [code(m) for m in (belief_net, features, graph, nets)]
-    parts += [code(f) for f in (system.belief_logits, system.pair_matrix)]
+    parts += [code(getattr(system, f)) for f in ("belief_features", "belief_logits",
+                                                  "pair_matrix", "_counts", "_node_statics",
+                                                  "_scatter_nodes")]  # fmt: skip
     parts += [code(api.BeliefState), code(api._distance_track), code(api._readonly)]
     parts += [code(getattr(api.BRDPN, f)) for f in ("observe", "_run_belief", "_rest_hand",
                                                     "_closed_evidence")]  # fmt: skip
@@ -645,7 +647,7 @@ def _belief_rules_fingerprint() -> str:
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
 
 
-BELIEF_RULES = {1: "29532bd2f733310b"}
+BELIEF_RULES = {1: "a79810a9dda9e3b2"}
 """`brdpn.api.BELIEF_STATE_VERSION` -> `_belief_rules_fingerprint` of its rules, as
 Python `BELIEF_RULES_PYTHON` writes the code back (`ast.unparse` may differ by version)."""
 

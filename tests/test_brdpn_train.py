@@ -101,8 +101,9 @@ def test_resume_continues_exactly(toy: tuple, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="max_steps must be >= 1"):
         TrainConfig(**kw, max_steps=0)
     for minutes in (float("nan"), float("inf"), 0.0):
-        with pytest.raises(ValueError, match="budget_min must be finite and > 0"):
+        with pytest.raises(ValueError, match="budget_min must be > 0 and finite"):
             TrainConfig(**{**kw, "budget_min": minutes})
+    assert TrainConfig(**{**kw, "budget_min": float("inf")}, max_steps=5).max_steps == 5
     # a run saved before the check stored 0 for "no limit": it still loads (average, resume)
     assert TrainConfig.from_dict({**kw, "max_steps": 0}).max_steps is None
 
@@ -600,8 +601,9 @@ def test_cli_refuses_bad_arguments_up_front(
         _refused(capsys, [*run, *out, "--device", "cuda"], "--device", "CUDA")
     _refused(capsys, ["physics", "--toy", "-3", *out], "--toy")
     _refused(capsys, ["physics", "--toy", "4", "--seed", "-1", *out], "--seed")
-    for minutes in ("nan", "inf", "0", "-5", "ten"):  # a NaN budget never ran out
+    for minutes in ("nan", "0", "-5", "ten"):  # a NaN budget never ran out
         _refused(capsys, ["physics", "--toy", "4", "--budget-min", minutes, *out], "--budget-min")
+    _refused(capsys, ["physics", "--toy", "4", "--budget-min", "inf", *out], "inf only with")
     recipe = ["recipe", "--out", str(tmp_path / "rec")]
     _refused(capsys, [*recipe, "--cpu-min", "nan"], "--cpu-min")
     _refused(capsys, [*recipe, "--parallel", "0"], "--parallel")

@@ -204,6 +204,8 @@ def test_cli_refuses_malformed_files_naming_the_option(
         (["explore", "0" * 32, "--qdd-start", "0;1"], "--qdd-start"),
         (["plan", "0" * 32, "--speed", "fast"], "--speed"),  # argparse's own, as JSON
         (["plan", "0" * 32, "--mode", "dance"], "--mode"),
+        (["plan"], "session_id"),
+        (["plan", "0" * 32, "--nosuch", "1"], "--nosuch"),
         (["--zenoh-config", "/nonexistent.json5", "info"], "--zenoh-config"),
     ],
 )
@@ -346,3 +348,14 @@ def test_list_can_address_one_instance(
     assert {s["session_id"] for s in mine["sessions"]} == ids
     rc, out = cli(port, "--instance", "0" * 16, "list", capsys=capsys)
     assert rc != 0 and "error" in out  # nobody answers for that instance
+
+
+def test_negative_number_lists_are_attached_to_their_option_only() -> None:
+    from clients.cli import _attach_negative_lists
+
+    argv = ["plan", "-", "--q-start", "-1.79,-1.38", "--qd-start", "-inf,0", "--goal", "-",
+            "--straight", "-0.2,0,0.1,0,0.2", "--", "--qdd-start", "-1"]  # fmt: skip
+    assert _attach_negative_lists(argv) == [
+        "plan", "-", "--q-start=-1.79,-1.38", "--qd-start=-inf,0", "--goal", "-",
+        "--straight=-0.2,0,0.1,0,0.2", "--", "--qdd-start", "-1",
+    ]  # fmt: skip

@@ -164,12 +164,17 @@ def test_a_low_start_moving_sideways_lifts_in_place_or_is_refused() -> None:
     was, a fast one (0.5 rad/s, about 0.4 m/s at the pusher) would sweep the table."""
     low = ik_path(np.array([[0.2, 0.2]]), SPACE.push_z, REST_Q).q[0]
     path = _path([-0.2, 0.0, 0.0, 0.15, 0.0, 0.0])
+
+    def low_drift(plan: object) -> float:  # farthest the low lift gets from where it was
+        xyz = plan.pusher_xyz[: plan.phases[1].i0]
+        low_part = xyz[:, 2] < SPACE.push_z + 0.5 * SPACE.approach_height
+        near_push = np.linalg.norm(xyz[:, :2] - [-0.2, 0.0], axis=-1) < 0.01
+        return float(np.linalg.norm(xyz[low_part & ~near_push, :2] - [0.2, 0.2], axis=-1).max())
+
     slow = build_trajectory(path, low, 0.2, SPACE, DT, qd_start=np.array([0.1, 0, 0, 0, 0, 0]))
-    xyz = slow.pusher_xyz[: slow.phases[1].i0]
-    low_part = xyz[:, 2] < SPACE.push_z + 0.5 * SPACE.approach_height
-    drift = np.linalg.norm(xyz[:, :2] - [0.2, 0.2], axis=-1)
-    near_push = np.linalg.norm(xyz[:, :2] - [-0.2, 0.0], axis=-1) < 0.01
-    assert (drift[low_part & ~near_push] <= 0.01).all() and drift[: len(xyz) // 4].max() > 0
+    rest = build_trajectory(path, low, 0.2, SPACE, DT)
+    assert slow.trajectory.qd[0, 0] == pytest.approx(0.1)
+    assert low_drift(rest) + 0.002 < low_drift(slow) <= 0.01
     with pytest.raises(UnreachableError, match=r"dips low away .* slow it, or lift the pusher"):
         build_trajectory(path, low, 0.2, SPACE, DT, qd_start=np.array([0.5, 0, 0, 0, 0, 0]))
 

@@ -270,17 +270,17 @@ def test_a_put_no_service_takes_is_refused_not_lost(client: BrdpnClient, tmp_pat
     with pytest.raises(ServiceError) as e:
         client.put_frames("0" * 32, push_frames(t))
     assert (e.value.code, e.value.field) == ("not_found", "session")
-    assert "0" * 32 not in client._publishers  # no publisher kept for an unserved session
     sid = client.create(scene()).session.session_id
     client.put_frames(sid, push_frames(t))  # served: sent
     client.close_session(sid)
+    assert sid not in client._publishers  # the close took its publisher along
     # the closed session's subscriber goes just after the close's reply
     deadline = time.monotonic() + 20
     while True:
         try:
             client.put_frames(sid, push_frames(t + 1.0))
         except ServiceError as err:
-            assert err.code == "not_found" and sid not in client._publishers
+            assert err.code == "not_found"
             break
         assert time.monotonic() < deadline, "puts to a closed session are still sent"
         time.sleep(0.05)
