@@ -231,6 +231,7 @@ def build_trajectory(
     Shapes: path_xy (M, 2), q_start, qd_start, qdd_start (D,) -> RobotPlan.
     """
     timings = {"ik": 0.0, "ruckig": 0.0}
+    moving = any(v is not None and np.any(np.asarray(v) != 0) for v in (qd_start, qdd_start))
     q_start = np.asarray(q_start, dtype=float)
     path_xy = np.asarray(path_xy, dtype=float)
     t0 = time.perf_counter()
@@ -306,7 +307,6 @@ def build_trajectory(
     outside[i_c0 : i_c1 + 1] = False
     if outside.any():
         msg = "approach/retreat: the pusher dips low away from the push"
-        moving = qd_start is not None and np.any(np.asarray(qd_start) != 0)
         if moving and low[0]:
             msg += (" (the arm moves while the pusher is low, and drifts over the table while"
                     " it brakes: slow it, or lift the pusher, before planning)")  # fmt: skip
@@ -316,7 +316,6 @@ def build_trajectory(
         clear = point_box_distance(xyz[:, :2], lo, hi)  # (S, R)
         # the lift out of a low start is exempt (it leaves whatever box it is in); a moving
         # start's lift is not straight up, so there only for the boxes it starts in
-        moving = any(v is not None and np.any(np.asarray(v) != 0) for v in (qd_start, qdd_start))
         exempt = np.zeros_like(clear, dtype=bool)
         exempt[:lift_end] = clear[0] < pusher_radius if moving else True
         clear = np.where(low[:, None] & ~exempt, clear, np.inf)
