@@ -4,8 +4,8 @@
     brdpn-client health                       # exit 3 when no instance answers
     brdpn-client instances                    # exit 1 when none is found
     brdpn-client create --scene scene.json    # {"object_ids", "diameters", "positions", ...}
-    brdpn-client observe SID --frames frames.json [--new-push]   # {"t", "positions", "pusher"}
-    brdpn-client belief SID
+    brdpn-client observe SID --frames frames.json [--new-push] [--summary]   # {"t", ...}
+    brdpn-client belief SID [--summary]       # --summary: per pair its likeliest type only
     brdpn-client predict SID --straight 0,0,0.3,0,0.15 [--straight ...] [--path path.json]
                          [--n-hypotheses 8] [--seed 0] [--plot out/pred.png]
                          [--scene scene.json]   # the create file: objects' outlines in the plot
@@ -285,6 +285,12 @@ def _parser() -> argparse.ArgumentParser:
                 action="store_true",
                 help="these frames begin a new push (pusher out of contact since the last frame)",
             )
+        if name in ("observe", "belief"):
+            s.add_argument(
+                "--summary", action="store_true",
+                help="per pair only its most likely type, that type's probability and the "
+                "entropy (not the N x N x C arrays)",
+            )  # fmt: skip
         if name in ("plan", "explore"):
             if name == "plan":
                 s.add_argument(
@@ -363,7 +369,7 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
         new_push = f.get("new_push", False)
         if not isinstance(new_push, bool):
             raise BadInputError("--frames", "new_push: expected true or false")
-        return c.observe(
+        reply = c.observe(
             args.session_id,
             wire.Frames(
                 _array(f, "t", "--frames", 1),
@@ -372,8 +378,9 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
             ),
             new_push=args.new_push or new_push,
         )
+        return _belief_out(reply, args.summary)
     if args.cmd == "belief":
-        return c.belief(args.session_id)
+        return _belief_out(c.belief(args.session_id), args.summary)
     if args.cmd == "close":
         return c.close_session(args.session_id)
     if args.cmd in ("plan", "explore"):
@@ -418,6 +425,24 @@ def run(args: argparse.Namespace, c: BrdpnClient) -> Any:
             "plot": plot,
         }
     return reply
+
+
+def _belief_out(reply: wire.BeliefReply, summary: bool) -> Any:
+    """The reply, or with ``summary`` one line per pair: its most likely type, that type's
+    probability and the pair's entropy (bits)."""
+    if not summary:
+        return reply
+    classes = list(reply.joint_classes)
+    return {
+        "session_id": reply.session_id, "n_frames": reply.n_frames,
+        "frames_received": reply.frames_received, "joint_classes": classes,
+        "pairs": [
+            {"a": pb.a, "b": pb.b, "most_likely": pb.most_likely,
+             "p": pb.probabilities[classes.index(pb.most_likely)],
+             "entropy_bits": pb.entropy_bits}
+            for pb in reply.pairs
+        ],
+    }  # fmt: skip
 
 
 def _joint_values(text: str, flag: str, unit: str) -> tuple[float, ...]:

@@ -63,6 +63,12 @@ def test_cli_session_round_trip(port: int, tmp_path: Path, capsys: pytest.Captur
     assert rc == 0 and out["n_frames"] == 16  # the grid restarted: nothing bridges the gap
     rc, out = cli(port, "belief", sid, capsys=capsys)
     assert len(out["probabilities"]) == 2 and out["pairs"][0]["a"] == "box"
+    full = out
+    rc, out = cli(port, "belief", sid, "--summary", capsys=capsys)
+    assert rc == 0 and "probabilities" not in out and out["n_frames"] == 16
+    (pair,) = out["pairs"]
+    assert pair["most_likely"] == full["pairs"][0]["most_likely"]
+    assert pair["p"] == max(full["pairs"][0]["probabilities"])
     png = tmp_path / "pred.png"
     rc, out = cli(
         port,
