@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -594,10 +595,7 @@ def _verify(
         chosen.append((r, robot))
     if not chosen:
         status = PlanStatus.TIMED_OUT if timed_out else PlanStatus.NO_REACHABLE_CANDIDATE
-        counts: dict[str, int] = {}
-        for f in failures:  # the distinct reasons, most frequent first, with their counts
-            counts[f] = counts.get(f, 0) + 1
-        top = sorted(counts.items(), key=lambda kv: -kv[1])[:3]
+        top = Counter(failures).most_common(3)  # distinct reasons, most frequent first
         why = "; ".join(f"{n} x {f}" if n > 1 else f for f, n in top)
         return None, status, f"{len(failures)} candidates failed IK/timing ({why})"
     r0, robot = chosen[0]
